@@ -1,0 +1,256 @@
+"""Dataset folders (DESIGN.md section 6): reading, writing, and the simulator's ``truth/``.
+
+```
+DATASET/
+  dataset.json                 {"name", "crs" (optional), "scanners": [names], ...extra metadata}
+  <scanner>/scanner.json       role, model, pattern, rate_hz, T_world_sensor, clock
+  <scanner>/frames/<stamp_ns>.<pcd|ply|npz|bin|las|laz>
+  <scanner>/gnss.csv, <scanner>/ahrs.csv   optional
+  truth/frames.csv, truth/attacks.json     simulator only
+```
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from lidar_fg.errors import InputError
+from lidar_fg.io.frames import FRAME_EXTENSIONS, read_frame, write_frame
+from lidar_fg.io.nav import read_ahrs_csv, read_gnss_csv, write_ahrs_csv, write_gnss_csv
+from lidar_fg.io.tables import read_table, write_table
+from lidar_fg.types import AhrsSeries, Frame, GnssSeries, Recording, ScannerInfo
+
+TRUTH_COLUMNS = ("frame", "stamp", "t_true", "offset_true", "x", "y", "z", "qx", "qy", "qz", "qw", "attack")
+
+
+def _read_json(path: Path) -> dict:
+    if not path.is_file():
+        raise InputError("file not found", path)
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"invalid JSON ({e})", path) from None
+    if not isinstance(d, dict):
+        raise InputError("expected a JSON object", path)
+    return d
+
+
+def _frame_files(frames_dir: Path) -> tuple[list[int], list[Path]]:
+    """List frame files; reject unknown extensions, bad names and duplicated stamps."""
+    if not frames_dir.is_dir():
+        raise InputError("missing frames/ folder", frames_dir)
+    stamped: list[tuple[int, Path]] = []
+    for p in frames_dir.iterdir():
+        if p.name.startswith("."):
+            continue
+        if p.suffix.lower() not in FRAME_EXTENSIONS:
+            raise InputError(f"unknown frame extension {p.suffix!r} (known: {', '.join(FRAME_EXTENSIONS)})", p)
+        if not p.stem.isdigit():
+            raise InputError("frame file name must be <stamp_ns>.<ext> (integer nanoseconds)", p)
+        stamped.append((int(p.stem), p))
+    stamped.sort()
+    for (s0, p0), (s1, p1) in zip(stamped, stamped[1:], strict=False):
+        if s0 == s1:
+            raise InputError(f"duplicate stamp {s0} ns: '{p0.name}' and '{p1.name}'", frames_dir)
+    return [s for s, _ in stamped], [p for _, p in stamped]
+
+
+def _load_file_frame(paths: list[Path], stamps: list[int], i: int) -> Frame:
+    return read_frame(paths[i], stamps[i])
+
+
+@dataclass
+class Truth:
+    """Simulator ground truth: per target frame columns of ``truth/frames.csv`` and the attack list."""
+
+    frames: dict[str, np.ndarray]
+    attacks: list[dict] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.frames["frame"])
+
+
+@dataclass
+class Dataset:
+    """A dataset folder: recordings by scanner name plus metadata."""
+
+    root: Path
+    name: str
+    recordings: dict[str, Recording]
+    crs: str | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def references(self) -> list[Recording]:
+        return [r for r in self.recordings.values() if r.info.is_reference]
+
+    @property
+    def targets(self) -> list[Recording]:
+        return [r for r in self.recordings.values() if not r.info.is_reference]
+
+    @property
+    def reference(self) -> Recording:
+        """The (first) reference recording."""
+        if not self.references:
+            raise InputError("dataset has no reference scanner", self.root / "dataset.json")
+        return self.references[0]
+
+    @property
+    def target(self) -> Recording:
+        """The (first) target recording."""
+        if not self.targets:
+            raise InputError("dataset has no target scanner", self.root / "dataset.json")
+        return self.targets[0]
+
+    def truth(self) -> Truth | None:
+        """Ground truth, when the folder has ``truth/`` (never read by sync or detect)."""
+        return read_truth(self.root / "truth") if (self.root / "truth").is_dir() else None
+
+    def __repr__(self) -> str:
+        recs = ", ".join(f"{r.name}:{r.info.role}:{len(r)}" for r in self.recordings.values())
+        return f"Dataset({self.name!r}, crs={self.crs}, {recs}, root={str(self.root)!r})"
+
+
+def load_dataset(root: str | Path) -> Dataset:
+    """Open a dataset folder; frames stay on disk until iterated."""
+    root = Path(root)
+    if not root.is_dir():
+        raise InputError("dataset folder not found", root)
+    meta = _read_json(root / "dataset.json")
+    names = meta.get("scanners")
+    if not isinstance(names, list) or not names:
+        raise InputError("'scanners' must be a non-empty list of scanner names", root / "dataset.json")
+    crs = meta.get("crs")
+    recordings: dict[str, Recording] = {}
+    for entry in names:
+        name = entry if isinstance(entry, str) else entry.get("name") if isinstance(entry, dict) else None
+        if not name:
+            raise InputError(f"bad scanner entry {entry!r}", root / "dataset.json")
+        sdir = root / name
+        sj = _read_json(sdir / "scanner.json")
+        try:
+            info = ScannerInfo.from_dict(name, sj)
+        except KeyError as e:
+            raise InputError(f"missing key {e}", sdir / "scanner.json") from None
+        except InputError as e:
+            raise InputError(e.problem, sdir / "scanner.json") from None
+        stamps, paths = _frame_files(sdir / "frames")
+        gnss = read_gnss_csv(sdir / "gnss.csv", crs) if (sdir / "gnss.csv").is_file() else None
+        ahrs = read_ahrs_csv(sdir / "ahrs.csv") if (sdir / "ahrs.csv").is_file() else None
+        recordings[name] = Recording(
+            info,
+            stamps,
+            partial(_load_file_frame, paths, stamps),
+            names=[p.name for p in paths],
+            gnss=gnss,
+            ahrs=ahrs,
+            where=sdir / "frames",
+        )
+    return Dataset(root=root, name=meta.get("name", root.name), recordings=recordings, crs=crs, meta=meta)
+
+
+def read_truth(truth_dir: str | Path) -> Truth:
+    truth_dir = Path(truth_dir)
+    cols = read_table(truth_dir / "frames.csv", TRUTH_COLUMNS[:-1], text_columns=["attack"])
+    attacks_path = truth_dir / "attacks.json"
+    attacks = _read_json(attacks_path).get("attacks", []) if attacks_path.is_file() else []
+    return Truth(cols, attacks)
+
+
+class DatasetWriter:
+    """Writes a dataset folder scanner by scanner; ``close()`` (or the context manager) writes dataset.json.
+
+    >>> with DatasetWriter("out", name="demo", crs="EPSG:6677") as w:   # doctest: +SKIP
+    ...     w.add_scanner(info)
+    ...     w.write_frame(info.name, frame)
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        name: str | None = None,
+        crs: str | None = None,
+        meta: Mapping | None = None,
+        frame_format: str = "npz",
+        overwrite: bool = False,
+    ):
+        self.root = Path(root)
+        if self.root.exists() and any(self.root.iterdir()):
+            if not overwrite:
+                raise InputError("output folder exists and is not empty (use overwrite)", self.root)
+            shutil.rmtree(self.root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        ext = "." + frame_format.lstrip(".").lower()
+        if ext not in FRAME_EXTENSIONS:
+            raise InputError(f"unknown frame format {frame_format!r} (known: {', '.join(FRAME_EXTENSIONS)})")
+        self.ext = ext
+        self.name = name or self.root.name
+        self.crs = crs
+        self.meta = dict(meta or {})
+        self.scanners: dict[str, ScannerInfo] = {}
+        self._last_stamp: dict[str, int] = {}
+
+    def add_scanner(self, info: ScannerInfo) -> Path:
+        if info.name in self.scanners:
+            raise InputError(f"scanner '{info.name}' added twice", self.root)
+        self.scanners[info.name] = info
+        sdir = self.root / info.name
+        (sdir / "frames").mkdir(parents=True, exist_ok=True)
+        (sdir / "scanner.json").write_text(json.dumps(info.to_dict(), indent=2) + "\n")
+        return sdir
+
+    def write_frame(self, scanner: str, frame: Frame) -> Path:
+        """Write a frame as ``<scanner>/frames/<stamp_ns>.<ext>``; stamps must increase."""
+        if scanner not in self.scanners:
+            raise InputError(f"unknown scanner '{scanner}' (add_scanner first)", self.root)
+        last = self._last_stamp.get(scanner)
+        if last is not None and frame.stamp_ns <= last:
+            kind = "duplicate" if frame.stamp_ns == last else "decreasing"
+            raise InputError(f"{kind} stamp {frame.stamp_ns} ns after {last} ns", self.root / scanner, frame.index)
+        self._last_stamp[scanner] = frame.stamp_ns
+        return write_frame(self.root / scanner / "frames" / f"{frame.stamp_ns}{self.ext}", frame)
+
+    def write_gnss(self, scanner: str, gnss: GnssSeries, latlon: bool = False) -> Path:
+        if latlon and not self.crs:
+            raise InputError("writing GNSS as lat/lon needs the dataset crs", self.root)
+        return write_gnss_csv(self.root / scanner / "gnss.csv", gnss, self.crs if latlon else None)
+
+    def write_ahrs(self, scanner: str, ahrs: AhrsSeries) -> Path:
+        return write_ahrs_csv(self.root / scanner / "ahrs.csv", ahrs)
+
+    def write_truth(self, rows: Iterable[Mapping], attacks: Iterable[Mapping] = ()) -> Path:
+        """Write ``truth/frames.csv`` (columns :data:`TRUTH_COLUMNS`) and ``truth/attacks.json``."""
+        tdir = self.root / "truth"
+        write_table(tdir / "frames.csv", TRUTH_COLUMNS, rows)
+        (tdir / "attacks.json").write_text(json.dumps({"attacks": list(attacks)}, indent=2, default=float) + "\n")
+        return tdir
+
+    def close(self) -> Path:
+        d = {"name": self.name, **({"crs": self.crs} if self.crs else {}), "scanners": list(self.scanners)}
+        d.update({k: v for k, v in self.meta.items() if k not in d})
+        (self.root / "dataset.json").write_text(json.dumps(d, indent=2, default=_json_default) + "\n")
+        return self.root
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type, *_) -> None:
+        if exc_type is None:
+            self.close()
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
