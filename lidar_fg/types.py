@@ -117,7 +117,11 @@ class Frame:
 
 @dataclass
 class ScannerInfo:
-    """Static description of one scanner (``<scanner>/scanner.json``)."""
+    """Static description of one scanner (``<scanner>/scanner.json``).
+
+    ``gnss_lever_arm`` is the GNSS antenna position in the sensor frame (m), when the scanner carries
+    GNSS; ``extra`` keeps any further keys of scanner.json (round-tripped, not interpreted).
+    """
 
     name: str
     role: str
@@ -126,8 +130,12 @@ class ScannerInfo:
     rate_hz: float = 10.0
     T_world_sensor: np.ndarray | None = None
     clock: str = "ntp"
+    gnss_lever_arm: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.gnss_lever_arm is not None:
+            self.gnss_lever_arm = np.asarray(self.gnss_lever_arm, dtype=np.float64).reshape(3)
         if self.role not in ROLES:
             raise InputError(f"scanner '{self.name}': role must be one of {ROLES}, got {self.role!r}")
         if self.pattern not in PATTERNS:
@@ -156,11 +164,14 @@ class ScannerInfo:
             "rate_hz": self.rate_hz,
             "T_world_sensor": None if self.T_world_sensor is None else self.T_world_sensor.tolist(),
             "clock": self.clock,
+            **({"gnss_lever_arm": self.gnss_lever_arm.tolist()} if self.gnss_lever_arm is not None else {}),
+            **self.extra,
         }
 
     @classmethod
     def from_dict(cls, name: str, d: dict) -> ScannerInfo:
         T = d.get("T_world_sensor")
+        known = {"role", "model", "pattern", "rate_hz", "T_world_sensor", "clock", "gnss_lever_arm"}
         return cls(
             name=name,
             role=d["role"],
@@ -169,6 +180,8 @@ class ScannerInfo:
             rate_hz=float(d.get("rate_hz", 10.0)),
             T_world_sensor=None if T is None else np.asarray(T, dtype=np.float64),
             clock=d.get("clock", "ntp"),
+            gnss_lever_arm=d.get("gnss_lever_arm"),
+            extra={k: v for k, v in d.items() if k not in known},
         )
 
 

@@ -1,0 +1,172 @@
+"""Benchmark registry and runner: named benchmarks -> JSON + a Markdown table.
+
+A benchmark is a function taking a :class:`BenchContext`; it times the parts it cares about with
+``ctx.timer(name)`` (each ``with`` block is one sample; per-item samples via ``ctx.add_time``) and
+returns a dict of metrics. The runner records median and p95 of every timer, the metrics, and a line
+describing the machine.
+
+    @benchmark("io.read_pcd_100k", "read a 100k-point binary PCD")
+    def _(ctx):
+        path = ctx.tmp / "f.pcd"; ...
+        for _ in range(ctx.repeat(20)):
+            with ctx.timer("read"):
+                read_frame(path)
+        return {"points": 100_000}
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import os
+import platform
+import tempfile
+import time
+import traceback
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+_REGISTRY: dict[str, Benchmark] = {}
+
+
+@dataclass
+class Benchmark:
+    name: str
+    description: str
+    func: Callable[[BenchContext], dict]
+
+
+def benchmark(name: str, description: str = "") -> Callable:
+    """Register ``func`` as the benchmark ``name``."""
+
+    def deco(func: Callable[[BenchContext], dict]) -> Callable[[BenchContext], dict]:
+        if name in _REGISTRY:
+            raise ValueError(f"benchmark {name!r} registered twice")
+        _REGISTRY[name] = Benchmark(name, description or (func.__doc__ or "").strip().split("\n")[0], func)
+        return func
+
+    return deco
+
+
+def registry() -> dict[str, Benchmark]:
+    """All benchmarks, importing the modules that define them."""
+    from lidar_fg.bench import entries  # noqa: F401  (registers on import)
+
+    return dict(sorted(_REGISTRY.items()))
+
+
+@dataclass
+class BenchContext:
+    tmp: Path
+    quick: bool = False
+    timings: dict[str, list[float]] = field(default_factory=dict)
+
+    def repeat(self, n: int) -> int:
+        """``n`` repetitions, or a few when running quick (smoke) mode."""
+        return max(1, min(n, 3)) if self.quick else n
+
+    @contextmanager
+    def timer(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        yield
+        self.add_time(name, time.perf_counter() - t0)
+
+    def add_time(self, name: str, seconds: float) -> None:
+        self.timings.setdefault(name, []).append(seconds)
+
+
+def machine_line() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError):
+        mem = float("nan")
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, {platform.system()} {platform.release()}, "
+        f"Python {platform.python_version()}, numpy {np.__version__}"
+    )
+
+
+def _stats(samples: list[float]) -> dict[str, float]:
+    a = np.asarray(samples) * 1e3
+    return {"n": len(a), "median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)),
+            "mean_ms": float(a.mean()), "min_ms": float(a.min())}
+
+
+def run(patterns: list[str] | None = None, out: Path | None = None, quick: bool = False,
+        echo: Callable[[str], None] = print) -> dict:
+    """Run the benchmarks whose names match any glob in ``patterns``; write ``bench.json`` and ``bench.md``."""
+    benches = registry()
+    chosen = [b for n, b in benches.items() if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
+    if not chosen:
+        raise ValueError(f"no benchmark matches {patterns}; known: {', '.join(benches)}")
+    results = {"machine": machine_line(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": quick,
+               "benchmarks": {}}
+    for b in chosen:
+        echo(f"[bench] {b.name}: {b.description}")
+        with tempfile.TemporaryDirectory(prefix="lidar_fg_bench_") as tmp:
+            ctx = BenchContext(Path(tmp), quick=quick)
+            t0 = time.perf_counter()
+            try:
+                metrics, error = b.func(ctx) or {}, None
+            except Exception as e:  # a failing benchmark is reported, the others still run
+                metrics, error = {}, f"{type(e).__name__}: {e}"
+                echo(traceback.format_exc())
+            entry = {"description": b.description, "wall_s": time.perf_counter() - t0,
+                     "timings": {k: _stats(v) for k, v in ctx.timings.items()}, "metrics": metrics}
+            if error:
+                entry["error"] = error
+            results["benchmarks"][b.name] = entry
+    md = to_markdown(results)
+    echo(md)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        from lidar_fg.io.outputs import write_summary
+
+        write_summary(out / "bench.json", results)
+        (out / "bench.md").write_text(md)
+        echo(f"[bench] wrote {out / 'bench.json'} and {out / 'bench.md'}")
+    return results
+
+
+def _fmt(v: object) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def to_markdown(results: dict) -> str:
+    lines = [f"Machine: {results['machine']}  ", f"Date: {results['date']}" + (" (quick)" if results["quick"] else ""),
+             "", "| benchmark | timer | n | median ms | p95 ms |", "|---|---|---|---|---|"]
+    for name, e in results["benchmarks"].items():
+        if "error" in e:
+            lines.append(f"| {name} | ERROR: {e['error']} | | | |")
+        for tname, s in e["timings"].items():
+            lines.append(f"| {name} | {tname} | {s['n']} | {s['median_ms']:.2f} | {s['p95_ms']:.2f} |")
+    lines += ["", "| benchmark | metric | value |", "|---|---|---|"]
+    for name, e in results["benchmarks"].items():
+        for k, v in _flatten(e["metrics"]).items():
+            lines.append(f"| {name} | {k} | {_fmt(v)} |")
+    return "\n".join(lines) + "\n"
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
