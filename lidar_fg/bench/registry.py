@@ -17,7 +17,6 @@ describing the machine.
 from __future__ import annotations
 
 import fnmatch
-import json
 import os
 import platform
 import tempfile
@@ -100,19 +99,24 @@ def machine_line() -> str:
 
 def _stats(samples: list[float]) -> dict[str, float]:
     a = np.asarray(samples) * 1e3
-    return {"n": len(a), "median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)),
-            "mean_ms": float(a.mean()), "min_ms": float(a.min())}
+    return {
+        "n": len(a),
+        "median_ms": float(np.median(a)),
+        "p95_ms": float(np.percentile(a, 95)),
+        "mean_ms": float(a.mean()),
+        "min_ms": float(a.min()),
+    }
 
 
-def run(patterns: list[str] | None = None, out: Path | None = None, quick: bool = False,
-        echo: Callable[[str], None] = print) -> dict:
+def run(
+    patterns: list[str] | None = None, out: Path | None = None, quick: bool = False, echo: Callable[[str], None] = print
+) -> dict:
     """Run the benchmarks whose names match any glob in ``patterns``; write ``bench.json`` and ``bench.md``."""
     benches = registry()
     chosen = [b for n, b in benches.items() if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
     if not chosen:
         raise ValueError(f"no benchmark matches {patterns}; known: {', '.join(benches)}")
-    results = {"machine": machine_line(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": quick,
-               "benchmarks": {}}
+    results = {"machine": machine_line(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": quick, "benchmarks": {}}
     for b in chosen:
         echo(f"[bench] {b.name}: {b.description}")
         with tempfile.TemporaryDirectory(prefix="lidar_fg_bench_") as tmp:
@@ -123,8 +127,12 @@ def run(patterns: list[str] | None = None, out: Path | None = None, quick: bool 
             except Exception as e:  # a failing benchmark is reported, the others still run
                 metrics, error = {}, f"{type(e).__name__}: {e}"
                 echo(traceback.format_exc())
-            entry = {"description": b.description, "wall_s": time.perf_counter() - t0,
-                     "timings": {k: _stats(v) for k, v in ctx.timings.items()}, "metrics": metrics}
+            entry = {
+                "description": b.description,
+                "wall_s": time.perf_counter() - t0,
+                "timings": {k: _stats(v) for k, v in ctx.timings.items()},
+                "metrics": metrics,
+            }
             if error:
                 entry["error"] = error
             results["benchmarks"][b.name] = entry
@@ -147,8 +155,13 @@ def _fmt(v: object) -> str:
 
 
 def to_markdown(results: dict) -> str:
-    lines = [f"Machine: {results['machine']}  ", f"Date: {results['date']}" + (" (quick)" if results["quick"] else ""),
-             "", "| benchmark | timer | n | median ms | p95 ms |", "|---|---|---|---|---|"]
+    lines = [
+        f"Machine: {results['machine']}  ",
+        f"Date: {results['date']}" + (" (quick)" if results["quick"] else ""),
+        "",
+        "| benchmark | timer | n | median ms | p95 ms |",
+        "|---|---|---|---|---|",
+    ]
     for name, e in results["benchmarks"].items():
         if "error" in e:
             lines.append(f"| {name} | ERROR: {e['error']} | | | |")

@@ -6,7 +6,8 @@ Headers are checked against the file size first, because Open3D reads a truncate
 without complaint and reports a truncated PCD only as an empty cloud.
 
 Field names: ``t`` is per-point time in seconds relative to the frame stamp (the dataset contract);
-``intensity`` also accepts ``scalar_intensity``, ``reflectivity`` and ``remission``. Any other
+a ``t`` field holding absolute times (some drivers write Unix seconds there) is
+kept as ``extra["t_absolute"]`` instead; ``intensity`` also accepts ``scalar_intensity``, ``reflectivity`` and ``remission``. Any other
 per-point field (ring, absolute timestamps, ...) is kept in ``Frame.extra`` under its own name.
 """
 
@@ -26,6 +27,7 @@ from lidar_fg.types import Frame
 log = logging.getLogger(__name__)
 
 FRAME_EXTENSIONS = (".pcd", ".ply", ".npz", ".bin", ".las", ".laz")
+MAX_RELATIVE_TIME = 1000.0  # s; a per-point 't' beyond this is an absolute time, not an offset from the stamp
 INTENSITY_NAMES = ("intensity", "scalar_intensity", "reflectivity", "remission")
 
 _PCD_SIZES = {
@@ -54,8 +56,8 @@ _PLY_SIZES = {
 
 
 # ----------------------------------------------------------------------------------------------- headers
-def _check_pcd(path: Path, data: bytes) -> int:
-    """Validate a PCD header against the file; return the declared point count."""
+def _check_pcd(path: Path, data: bytes) -> dict:
+    """Validate a PCD header against the file; return n, kind, names, sizes, types, counts, body_start."""
     m = re.search(rb"(?m)^DATA[ \t]+(\S+)[^\n]*\n", data[:65536])
     if m is None:
         raise InputError("not a PCD file, or a truncated header: no DATA line", path)
@@ -69,6 +71,7 @@ def _check_pcd(path: Path, data: bytes) -> int:
     try:
         n = int(fields["POINTS"][0]) if "POINTS" in fields else int(fields["WIDTH"][0]) * int(fields["HEIGHT"][0])
         sizes = [int(s) for s in fields["SIZE"]]
+        types = [t.upper() for t in fields["TYPE"]]
         counts = [int(c) for c in fields.get("COUNT", ["1"] * len(sizes))]
         kind = m.group(1).decode("ascii", errors="replace").lower()
         names = fields["FIELDS"]
@@ -76,6 +79,8 @@ def _check_pcd(path: Path, data: bytes) -> int:
         raise InputError(f"corrupt PCD header ({e!r})", path) from None
     if not {"x", "y", "z"} <= set(names):
         raise InputError(f"PCD has no x y z fields (fields: {' '.join(names)})", path)
+    if not len(names) == len(sizes) == len(types) == len(counts):
+        raise InputError("corrupt PCD header: FIELDS, SIZE, TYPE and COUNT differ in length", path)
     body = len(data) - (line_end + 1)
     point_size = sum(s * c for s, c in zip(sizes, counts, strict=False))
     if kind == "binary":
@@ -98,7 +103,26 @@ def _check_pcd(path: Path, data: bytes) -> int:
             raise InputError(f"truncated PCD: header declares {n} points, file holds {lines} lines", path)
     else:
         raise InputError(f"unknown PCD DATA kind {kind!r}", path)
-    return n
+    return {
+        "n": n,
+        "kind": kind,
+        "names": names,
+        "sizes": sizes,
+        "types": types,
+        "counts": counts,
+        "body_start": line_end + 1,
+    }
+
+
+def _pcd_dtype(path: Path, h: dict) -> np.dtype:
+    parts = []
+    for i, (name, size, typ, count) in enumerate(zip(h["names"], h["sizes"], h["types"], h["counts"], strict=True)):
+        code = _PCD_SIZES.get(typ, {}).get(size)
+        if code is None:
+            raise InputError(f"corrupt PCD header: field {name!r} has TYPE {typ} SIZE {size}", path)
+        name = name if name != "_" else f"_pad{i}"
+        parts.append((name, "<" + code) if count == 1 else (name, "<" + code, (count,)))
+    return np.dtype(parts)
 
 
 def _check_ply(path: Path, data: bytes) -> int:
@@ -159,6 +183,9 @@ def _split_fields(path: Path, xyz: np.ndarray, fields: dict[str, np.ndarray], st
         if len(arr) != n:
             raise InputError(f"field '{name}' has {len(arr)} values for {n} points", path)
     t = fields.pop("t", None)
+    if t is not None and len(t) and np.nanmax(np.abs(t)) > MAX_RELATIVE_TIME:
+        log.warning("%s: per-point 't' holds absolute times; kept as extra field 't_absolute'", path)
+        fields["t_absolute"], t = t, None
     intensity = None
     for name in INTENSITY_NAMES:
         if name in fields:
@@ -192,7 +219,16 @@ def _read_o3d(path: Path, stamp_ns: int) -> Frame:
     import open3d as o3d
 
     data = path.read_bytes()
-    n = _check_pcd(path, data) if path.suffix.lower() == ".pcd" else _check_ply(path, data)
+    if path.suffix.lower() == ".pcd":
+        h = _check_pcd(path, data)
+        n = h["n"]
+        if h["kind"] == "binary" and n:  # numpy is ~20x faster than Open3D for uncompressed binary PCD
+            a = np.frombuffer(data, dtype=_pcd_dtype(path, h), count=n, offset=h["body_start"])
+            xyz = np.column_stack([a["x"], a["y"], a["z"]])
+            fields = {k: a[k].copy() for k in a.dtype.names if k not in ("x", "y", "z") and not k.startswith("_pad")}
+            return _split_fields(path, xyz, fields, stamp_ns)
+    else:
+        n = _check_ply(path, data)
     if n == 0:
         return _split_fields(path, np.zeros((0, 3)), {}, stamp_ns)
     pc = o3d.t.io.read_point_cloud(str(path))
@@ -300,8 +336,11 @@ def _empty_header(path: Path, frame: Frame) -> None:
         path.write_text(f"ply\nformat binary_little_endian 1.0\nelement vertex 0\n{props}end_header\n")
 
 
-def write_frame(path: str | Path, frame: Frame, compressed: bool = True) -> Path:
-    """Write a frame; the format follows the extension. Returns the path."""
+def write_frame(path: str | Path, frame: Frame, compressed: bool | None = None) -> Path:
+    """Write a frame; the format follows the extension. Returns the path.
+
+    ``compressed`` defaults to False for PCD/PLY (uncompressed binary PCD reads fastest) and True for NPZ.
+    """
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in _READERS:
@@ -321,7 +360,7 @@ def write_frame(path: str | Path, frame: Frame, compressed: bool = True) -> Path
             pc.point.t = o3d.core.Tensor(frame.t.reshape(-1, 1))
         for k, v in frame.extra.items():
             pc.point[k] = o3d.core.Tensor(np.ascontiguousarray(v.reshape(len(v), -1)))
-        if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False, compressed=compressed):
+        if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False, compressed=bool(compressed)):
             raise InputError("Open3D failed to write the frame", path, frame.index)
     elif ext == ".npz":
         arrays = {"points": frame.points, **frame.extra}
@@ -329,7 +368,7 @@ def write_frame(path: str | Path, frame: Frame, compressed: bool = True) -> Path
             arrays["t"] = frame.t
         if frame.intensity is not None:
             arrays["intensity"] = frame.intensity
-        (np.savez_compressed if compressed else np.savez)(path, **arrays)
+        (np.savez if compressed is False else np.savez_compressed)(path, **arrays)
     elif ext == ".bin":
         inten = frame.intensity if frame.intensity is not None else np.zeros(len(frame), np.float32)
         np.column_stack([frame.points, inten]).astype("<f4").tofile(path)
@@ -345,7 +384,7 @@ def write_frame(path: str | Path, frame: Frame, compressed: bool = True) -> Path
         las = laspy.LasData(header)
         las.x, las.y, las.z = frame.points[:, 0], frame.points[:, 1], frame.points[:, 2]
         if frame.intensity is not None:
-            las.intensity = np.clip(frame.intensity, 0, 65535).astype(np.uint16)
+            las.intensity = np.rint(np.clip(frame.intensity, 0, 65535)).astype(np.uint16)
         if frame.t is not None:
             las.t = frame.t
         las.write(path)

@@ -1,0 +1,156 @@
+"""``lidar-fg`` command line: thin commands over the library; errors map to exit codes here only.
+
+Exit codes: 0 ok, 1 internal library error, 2 bad input data, 3 bad configuration, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from lidar_fg import __version__
+from lidar_fg.errors import LidarFgError
+
+log = logging.getLogger("lidar_fg")
+
+
+# ------------------------------------------------------------------------------------------------ commands
+def cmd_info(args: argparse.Namespace) -> int:
+    from lidar_fg.io.dataset import load_dataset
+
+    ds = load_dataset(args.dataset)
+    print(describe_dataset(ds))
+    return 0
+
+
+def describe_dataset(ds) -> str:
+    """A short human-readable summary of a dataset (reads the first frame of each scanner)."""
+    lines = [f"dataset {ds.name!r} at {ds.root} (crs: {ds.crs or 'local'})"]
+    for rec in ds.recordings.values():
+        lines.append(f"  {rec!r}")
+        if len(rec):
+            f = rec[0]
+            rate = (len(rec) - 1) / (rec.stamps[-1] - rec.stamps[0]) if len(rec) > 1 else float("nan")
+            lines.append(f"    first frame: {f!r}; measured rate {rate:.2f} Hz")
+    truth = ds.truth()
+    if truth is not None:
+        lines.append(f"  truth: {len(truth)} target frames, {len(truth.attacks)} attacks")
+    return "\n".join(lines)
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from lidar_fg.io import importers
+
+    src = Path(args.source)
+    common = dict(scanner=args.scanner, role=args.role, model=args.model, clock=args.clock,
+                  frame_format=args.format, overwrite=args.overwrite)
+    if src.is_dir() and not _is_ros2_bag(src):
+        out = importers.import_pcd_folder(src, Path(args.out), stamp_from=args.stamp_from, **common)
+    else:
+        out = importers.import_bag(src, Path(args.out), topic=args.topic, **common)
+    print(f"wrote dataset {out}")
+    return 0
+
+
+def _is_ros2_bag(path: Path) -> bool:
+    return (path / "metadata.yaml").is_file() or any(path.glob("*.db3")) or any(path.glob("*.mcap"))
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from lidar_fg.sim import simulate
+
+    out = simulate(args.scenario, out=Path(args.out), frames=args.frames, seed=args.seed, attacks=tuple(args.attack),
+                   preview=args.preview, overwrite=args.overwrite, progress=not args.quiet)
+    print(f"wrote dataset {out}" + (f" and {out / 'preview.png'}" if args.preview else ""))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from lidar_fg.bench import registry, run
+
+    if args.list:
+        for name, b in registry().items():
+            print(f"{name:32s} {b.description}")
+        return 0
+    run(args.names or None, out=Path(args.out), quick=args.quick)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from lidar_fg.demo import run_demo
+
+    run_demo(Path(args.out), frames=args.frames, seed=args.seed)
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------ parser
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lidar-fg", description=__doc__.splitlines()[0])
+    p.add_argument("--version", action="version", version=f"lidar_fg {__version__}")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser("info", help="summarise a dataset folder")
+    s.add_argument("dataset")
+    s.set_defaults(func=cmd_info)
+
+    s = sub.add_parser("import", help="ROS 1/2 bag, MCAP or a folder of PCD files -> dataset folder")
+    s.add_argument("source", help="bag file, ROS 2 bag folder, .mcap, or a folder of .pcd/.ply files")
+    s.add_argument("--out", required=True, help="dataset folder to write")
+    s.add_argument("--topic", help="PointCloud2 topic (default: the only one in the bag)")
+    s.add_argument("--scanner", default="target", help="scanner name in the dataset (default: target)")
+    s.add_argument("--role", default="target", choices=["reference", "target"])
+    s.add_argument("--model", default="unknown")
+    s.add_argument("--clock", default="ntp", choices=["gnss", "ntp", "free"])
+    s.add_argument("--format", default="npz", choices=["npz", "pcd", "ply", "bin", "las", "laz"])
+    s.add_argument("--stamp-from", default="auto", choices=["auto", "name", "field"],
+                   help="PCD folders: frame stamp from the file name or the per-point time field")
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=cmd_import)
+
+    s = sub.add_parser("simulate", help="simulate a multi-LiDAR scenario with ground truth")
+    s.add_argument("scenario", choices=["rooftop", "playground", "street"])
+    s.add_argument("--frames", type=int, default=300, help="target frames (default 300)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True)
+    s.add_argument("--attack", action="append", default=[], metavar="KIND[:key=value,...]",
+                   help="inject an attack (repeatable)")
+    s.add_argument("--preview", action="store_true", help="also save a bird's-eye preview.png")
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("bench", help="run benchmarks; writes bench.json and bench.md")
+    s.add_argument("names", nargs="*", help="benchmark names or globs (default: all)")
+    s.add_argument("--out", default="bench_out")
+    s.add_argument("--quick", action="store_true", help="few repetitions, small sizes (smoke run)")
+    s.add_argument("--list", action="store_true", help="list the benchmarks and exit")
+    s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser("demo", help="run the main job on an embedded default scenario")
+    s.add_argument("--out", default="demo_out")
+    s.add_argument("--frames", type=int, default=60)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except LidarFgError as e:
+        print(f"lidar-fg {args.command}: error: {e}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""Config objects, the CLI's error mapping, and the benchmark runner."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from conftest import make_frame
+
+from lidar_fg.bench.registry import BenchContext, run, to_markdown
+from lidar_fg.cli import main
+from lidar_fg.config import Config
+from lidar_fg.errors import ConfigError
+from lidar_fg.io.dataset import DatasetWriter
+from lidar_fg.types import ScannerInfo
+
+
+@dataclass
+class Inner(Config):
+    voxel: float = 0.2
+    neighbours: int = 20
+
+
+@dataclass
+class Outer(Config):
+    name: str = "x"
+    window: tuple[float, float] = (-0.5, 0.5)
+    inner: Inner = field(default_factory=Inner)
+
+
+def test_config_round_trip_and_unknown_keys(tmp_path):
+    c = Outer(name="y", inner=Inner(voxel=0.1))
+    back = Outer.load(c.save(tmp_path / "c.json"))
+    assert back == c and isinstance(back.inner, Inner) and back.window == (-0.5, 0.5)
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['voxl'\]"):
+        Outer.from_dict({"inner": {"voxl": 1}})
+
+
+def _dataset(root):
+    with DatasetWriter(root, name="cli") as w:
+        w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
+        w.add_scanner(ScannerInfo("tgt", "target"))
+        for k in range(3):
+            w.write_frame("ref", make_frame(100, stamp_ns=10**9 + k * 10**8, seed=k))
+            w.write_frame("tgt", make_frame(100, stamp_ns=10**9 + k * 10**8 + 7, seed=k + 5))
+    return root
+
+
+def test_cli_info(tmp_path, capsys):
+    assert main(["info", str(_dataset(tmp_path / "ds"))]) == 0
+    out = capsys.readouterr().out
+    assert "Recording('tgt', role=target" in out and "frames=3" in out and "measured rate 10.00 Hz" in out
+
+
+def test_cli_bad_input_exit_code_names_file(tmp_path, capsys):
+    root = _dataset(tmp_path / "ds")
+    (root / "tgt" / "frames" / "5.xyz").write_text("")
+    assert main(["info", str(root)]) == 2
+    err = capsys.readouterr().err
+    assert "5.xyz" in err and "unknown frame extension" in err
+
+
+def test_bench_runner_writes_json_and_markdown(tmp_path):
+    res = run(["io.*"], out=tmp_path, quick=True, echo=lambda s: None)
+    data = json.loads((tmp_path / "bench.json").read_text())
+    assert set(data["benchmarks"]) == {"io.read_pcd_100k", "io.iterate_300_frames"}
+    entry = data["benchmarks"]["io.read_pcd_100k"]
+    assert entry["metrics"]["points_binary"] == 100_000
+    assert entry["timings"]["read_binary"]["median_ms"] > 0
+    assert data["benchmarks"]["io.iterate_300_frames"]["metrics"]["frames_per_s_median"] > 0
+    md = (tmp_path / "bench.md").read_text()
+    assert md == to_markdown(res) and "| io.read_pcd_100k | read_binary |" in md and "Machine:" in md
+
+
+def test_bench_unknown_name():
+    with pytest.raises(ValueError, match="no benchmark matches"):
+        run(["nope.*"], echo=lambda s: None)
+
+
+def test_bench_context_quick_repeat(tmp_path):
+    assert BenchContext(tmp_path, quick=True).repeat(20) == 3
+    assert BenchContext(tmp_path).repeat(20) == 20
