@@ -45,8 +45,14 @@ def cmd_import(args: argparse.Namespace) -> int:
     from lidar_fg.io import importers
 
     src = Path(args.source)
-    common = dict(scanner=args.scanner, role=args.role, model=args.model, clock=args.clock,
-                  frame_format=args.format, overwrite=args.overwrite)
+    common = dict(
+        scanner=args.scanner,
+        role=args.role,
+        model=args.model,
+        clock=args.clock,
+        frame_format=args.format,
+        overwrite=args.overwrite,
+    )
     if src.is_dir() and not _is_ros2_bag(src):
         out = importers.import_pcd_folder(src, Path(args.out), stamp_from=args.stamp_from, **common)
     else:
@@ -62,8 +68,16 @@ def _is_ros2_bag(path: Path) -> bool:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from lidar_fg.sim import simulate
 
-    out = simulate(args.scenario, out=Path(args.out), frames=args.frames, seed=args.seed, attacks=tuple(args.attack),
-                   preview=args.preview, overwrite=args.overwrite, progress=not args.quiet)
+    out = simulate(
+        args.scenario,
+        out=Path(args.out),
+        frames=args.frames,
+        seed=args.seed,
+        attacks=tuple(args.attack),
+        preview=args.preview,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
     print(f"wrote dataset {out}" + (f" and {out / 'preview.png'}" if args.preview else ""))
     return 0
 
@@ -106,8 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default="unknown")
     s.add_argument("--clock", default="ntp", choices=["gnss", "ntp", "free"])
     s.add_argument("--format", default="npz", choices=["npz", "pcd", "ply", "bin", "las", "laz"])
-    s.add_argument("--stamp-from", default="auto", choices=["auto", "name", "field"],
-                   help="PCD folders: frame stamp from the file name or the per-point time field")
+    s.add_argument(
+        "--stamp-from",
+        default="auto",
+        choices=["auto", "name", "field"],
+        help="PCD folders: frame stamp from the file name or the per-point time field",
+    )
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=cmd_import)
 
@@ -116,8 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, default=300, help="target frames (default 300)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True)
-    s.add_argument("--attack", action="append", default=[], metavar="KIND[:key=value,...]",
-                   help="inject an attack (repeatable)")
+    s.add_argument(
+        "--attack", action="append", default=[], metavar="KIND[:key=value,...]", help="inject an attack (repeatable)"
+    )
     s.add_argument("--preview", action="store_true", help="also save a bird's-eye preview.png")
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

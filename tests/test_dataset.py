@@ -23,16 +23,27 @@ def _write(root, n=4, fmt="npz", gnss=True):
         for info in (ref, tgt):
             w.add_scanner(info)
             for k in range(n):
-                f = make_frame(200 + k, stamp_ns=1_700_000_000_000_000_000 + k * 100_000_000 + (info.name == "tgt") * 33,
-                               seed=k)
+                f = make_frame(
+                    200 + k, stamp_ns=1_700_000_000_000_000_000 + k * 100_000_000 + (info.name == "tgt") * 33, seed=k
+                )
                 frames[info.name].append(f)
                 w.write_frame(info.name, f)
         if gnss:
             t = 1.7e9 + np.arange(n) * 0.1
-            w.write_gnss("tgt", GnssSeries(t, np.column_stack([-1e4 + t - t[0], -3.5e4 + 0 * t, 10 + 0 * t]), 0.02 + 0 * t))
+            w.write_gnss(
+                "tgt", GnssSeries(t, np.column_stack([-1e4 + t - t[0], -3.5e4 + 0 * t, 10 + 0 * t]), 0.02 + 0 * t)
+            )
             w.write_ahrs("tgt", AhrsSeries(t, np.tile([0.1, -0.2, 45.0], (n, 1)), np.full(n, 0.3)))
-        rows = [dict(zip(TRUTH_COLUMNS, [k, 1.7e9 + 0.1 * k, 1.7e9 + 0.1 * k + 0.2, 0.2, 1.0, 2.0, 3.0, 0, 0, 0, 1, "none"],
-                         strict=True)) for k in range(n)]
+        rows = [
+            dict(
+                zip(
+                    TRUTH_COLUMNS,
+                    [k, 1.7e9 + 0.1 * k, 1.7e9 + 0.1 * k + 0.2, 0.2, 1.0, 2.0, 3.0, 0, 0, 0, 1, "none"],
+                    strict=True,
+                )
+            )
+            for k in range(n)
+        ]
         w.write_truth(rows, attacks=[{"kind": "tree", "start": 1}])
     return frames
 

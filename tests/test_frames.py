@@ -161,7 +161,7 @@ def test_real_pjlab_fields(real_data):
     assert 70_000 < len(f) < 90_000
     assert f.intensity is not None and set(f.extra) == {"ring", "timestamp"}
     ts = f.extra["timestamp"]
-    assert 1.6e9 < ts.min() and 0.05 < ts.max() - ts.min() < 0.15  # absolute Unix seconds over one sweep
+    assert ts.min() > 1.6e9 and 0.05 < ts.max() - ts.min() < 0.15  # absolute Unix seconds over one sweep
     assert f.extra["ring"].max() < 64
 
 

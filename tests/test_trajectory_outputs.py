@@ -57,8 +57,9 @@ def test_kitti_round_trip(tmp_path):
 def test_real_kitti_poses(real_data):
     T = read_kitti(real_data / "ouster" / "OS-1-128_v2.3.0_1024x10_lb_n3_poses_kitti.txt")
     assert len(T) >= 3
-    np.testing.assert_allclose(T[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2), np.tile(np.eye(3), (len(T), 1, 1)),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        T[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2), np.tile(np.eye(3), (len(T), 1, 1)), atol=1e-5
+    )
 
 
 def test_trajectory_bad_inputs(tmp_path):
