@@ -2,12 +2,15 @@
 
 from lidar_fg.io.dataset import Dataset, DatasetWriter, Truth, load_dataset, read_truth
 from lidar_fg.io.frames import FRAME_EXTENSIONS, read_frame, write_frame
+from lidar_fg.io.importers import import_bag, import_pcd_folder
 
 __all__ = [
     "FRAME_EXTENSIONS",
     "Dataset",
     "DatasetWriter",
     "Truth",
+    "import_bag",
+    "import_pcd_folder",
     "load_dataset",
     "read_frame",
     "read_truth",

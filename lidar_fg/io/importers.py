@@ -46,7 +46,7 @@ import numpy as np
 
 from lidar_fg.errors import InputError
 from lidar_fg.io.dataset import DatasetWriter
-from lidar_fg.io.frames import _split_fields, read_frame
+from lidar_fg.io.frames import FRAME_EXTENSIONS, _split_fields, read_frame
 from lidar_fg.types import Frame, ScannerInfo
 
 log = logging.getLogger(__name__)
@@ -137,6 +137,8 @@ def _build_frame(where: Path, xyz: np.ndarray, fields: dict[str, np.ndarray], st
         t, kind = _time_to_relative(fields[name], name, stamp_ns)
         if t is None:
             log.warning("%s: %s: per-point '%s' is %s; kept in extra, no 't'", where, label, name, kind)
+            if name == "t":  # never leave absolute times under the contract's name
+                fields["t_absolute"] = fields.pop("t")
         else:
             del fields[name]
             fields["t"] = t
@@ -264,6 +266,16 @@ def _infer_pattern(model: str, field_names: Iterable[str]) -> str:
     return "spinning"
 
 
+def _preflight(out: Path, overwrite: bool, frame_format: str, info: dict) -> None:
+    """Fail on bad arguments before reading any data (the checks DatasetWriter and ScannerInfo repeat)."""
+    if "." + frame_format.lstrip(".").lower() not in FRAME_EXTENSIONS:
+        raise InputError(f"unknown frame format {frame_format!r} (known: {', '.join(FRAME_EXTENSIONS)})")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise InputError("output folder exists and is not empty (use overwrite)", out)
+    rate = 10.0 if info["rate_hz"] is None else info["rate_hz"]
+    ScannerInfo(**{**info, "pattern": info["pattern"] or "spinning", "rate_hz": rate})
+
+
 def _progress(it: Iterable, total: int, desc: str, enabled: bool) -> Iterable:
     if not enabled:
         return it
@@ -296,6 +308,8 @@ def import_bag(
     in stamp order (see the module docstring for duplicate/decreasing stamps and per-point time).
     """
     bag, out = Path(bag), Path(out)
+    args = {"name": scanner, "role": role, "model": model, "pattern": pattern, "rate_hz": rate_hz}
+    _preflight(out, overwrite, frame_format, {**args, "T_world_sensor": T_world_sensor, "clock": clock})
     reader = _open_bag(bag)
     try:
         topic = _select_topic(reader, bag, topic)
@@ -305,7 +319,7 @@ def import_bag(
         first: dict[int, int] = {}
         field_names: set[str] = set()
         frame_id = ""
-        for i, msg in _bag_messages(reader, bag, topic):
+        for i, msg in _progress(_bag_messages(reader, bag, topic), total, "stamps", progress):
             s = _stamp_ns(msg)
             if s in first:
                 raise InputError(
@@ -481,6 +495,8 @@ def import_pcd_folder(
         raise InputError(f"stamp_from must be 'auto', 'name' or 'field', got {stamp_from!r}")
     if not folder.is_dir():
         raise InputError("folder not found", folder)
+    args = {"name": scanner, "role": role, "model": model, "pattern": pattern, "rate_hz": rate_hz}
+    _preflight(out, overwrite, frame_format, {**args, "T_world_sensor": T_world_sensor, "clock": clock})
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in (".pcd", ".ply"))
     if not files:
         raise InputError("no .pcd or .ply files", folder)
