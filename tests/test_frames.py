@@ -148,7 +148,7 @@ def test_every_real_pcd_and_ply(real_data):
             if name == "positions":
                 continue
             if name == "t":  # qt.pcd writes absolute Unix seconds in 't'
-                assert f.t is None and f.extra["t_absolute"].min() > 1e9, path
+                assert f.t is None and f.extra["t_raw"].min() > 1e9, path
                 continue
             got = f.intensity if name in ("intensity", "scalar_intensity") else f.extra[name]
             assert got is not None and len(got) == len(f), (path, name)

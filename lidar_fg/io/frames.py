@@ -5,10 +5,11 @@ NaN/inf coordinates are dropped and counted in ``Frame.n_invalid`` (and logged),
 Headers are checked against the file size first, because Open3D reads a truncated binary PLY
 without complaint and reports a truncated PCD only as an empty cloud.
 
-Field names: ``t`` is per-point time in seconds relative to the frame stamp (the dataset contract);
-a ``t`` field holding absolute times (some drivers write Unix seconds there) is
-kept as ``extra["t_absolute"]`` instead; ``intensity`` also accepts ``scalar_intensity``, ``reflectivity`` and ``remission``. Any other
-per-point field (ring, absolute timestamps, ...) is kept in ``Frame.extra`` under its own name.
+Field names: ``t`` is per-point time in seconds relative to the frame stamp (the dataset contract).
+A ``t`` field whose values cannot be seconds within a frame (beyond +-1000: absolute Unix seconds, or
+nanoseconds as some drivers write) is kept as ``extra["t_raw"]`` instead; ``lidar-fg import`` converts
+such fields properly. ``intensity`` also accepts ``scalar_intensity``, ``reflectivity`` and
+``remission``. Any other per-point field (ring, absolute timestamps, ...) is kept in ``Frame.extra``.
 """
 
 from __future__ import annotations
@@ -184,8 +185,8 @@ def _split_fields(path: Path, xyz: np.ndarray, fields: dict[str, np.ndarray], st
             raise InputError(f"field '{name}' has {len(arr)} values for {n} points", path)
     t = fields.pop("t", None)
     if t is not None and len(t) and np.nanmax(np.abs(t)) > MAX_RELATIVE_TIME:
-        log.warning("%s: per-point 't' holds absolute times; kept as extra field 't_absolute'", path)
-        fields["t_absolute"], t = t, None
+        log.warning("%s: per-point 't' is not seconds relative to the stamp; kept as extra field 't_raw'", path)
+        fields["t_raw"], t = t, None
     intensity = None
     for name in INTENSITY_NAMES:
         if name in fields:

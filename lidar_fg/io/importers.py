@@ -53,7 +53,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["TIME_FIELDS", "decode_pointcloud2", "import_bag", "import_pcd_folder", "stamp_from_filename"]
 
-TIME_FIELDS = ("t", "time", "timestamp", "time_stamp", "offset_time", "t_ns", "t_absolute")
+TIME_FIELDS = ("t", "time", "timestamp", "time_stamp", "offset_time", "t_ns", "t_raw")
 SAME_CLOCK_S = 2.0  # absolute per-point times farther than this from the stamp are on another clock
 POINTCLOUD2 = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2")
 _PC2_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -138,7 +138,7 @@ def _build_frame(where: Path, xyz: np.ndarray, fields: dict[str, np.ndarray], st
         if t is None:
             log.warning("%s: %s: per-point '%s' is %s; kept in extra, no 't'", where, label, name, kind)
             if name == "t":  # never leave absolute times under the contract's name
-                fields["t_absolute"] = fields.pop("t")
+                fields["t_raw"] = fields.pop("t")
         else:
             del fields[name]
             fields["t"] = t
