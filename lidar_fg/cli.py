@@ -61,6 +61,18 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_matrix(path: Path):
+    import numpy as np
+
+    from lidar_fg.errors import InputError
+
+    try:
+        T = np.loadtxt(path, dtype=float).reshape(4, 4)
+    except (OSError, ValueError) as e:
+        raise InputError(f"expected a 4x4 matrix of numbers ({e})", path) from None
+    return T
+
+
 def _is_ros2_bag(path: Path) -> bool:
     return (path / "metadata.yaml").is_file() or any(path.glob("*.db3")) or any(path.glob("*.mcap"))
 
@@ -119,6 +131,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--role", default="target", choices=["reference", "target"])
     s.add_argument("--model", default="unknown")
     s.add_argument("--clock", default="ntp", choices=["gnss", "ntp", "free"])
+    s.add_argument("--pattern", choices=["spinning", "non_repetitive"], help="default: inferred")
+    s.add_argument("--rate-hz", type=float, help="default: from the median stamp spacing")
+    s.add_argument("--T-world-sensor", dest="T_world_sensor", metavar="FILE",
+                   help="text file with the 4x4 T_world_sensor (required for --role reference)")
     s.add_argument("--format", default="npz", choices=["npz", "pcd", "ply", "bin", "las", "laz"])
     s.add_argument(
         "--stamp-from",

@@ -82,3 +82,24 @@ def test_bench_unknown_name():
 def test_bench_context_quick_repeat(tmp_path):
     assert BenchContext(tmp_path, quick=True).repeat(20) == 3
     assert BenchContext(tmp_path).repeat(20) == 20
+
+
+def test_cli_import_pcd_folder(tmp_path, capsys):
+    from lidar_fg.io.dataset import load_dataset
+    from lidar_fg.io.frames import write_frame
+
+    src = tmp_path / "pcds"
+    frames = [make_frame(50, stamp_ns=1_600_000_000_000_000_000 + k * 100_000_000, seed=k) for k in range(3)]
+    for f in frames:
+        write_frame(src / f"{f.stamp_ns}.pcd", f)
+    T = np.eye(4)
+    T[:3, 3] = [-9000.0, -35000.0, 5.0]
+    np.savetxt(tmp_path / "T.txt", T)
+    code = main(["import", str(src), "--out", str(tmp_path / "ds"), "--scanner", "rs", "--role", "reference",
+                 "--T-world-sensor", str(tmp_path / "T.txt"), "--clock", "gnss"])
+    assert code == 0, capsys.readouterr().err
+    rec = load_dataset(tmp_path / "ds").reference
+    assert rec.name == "rs" and len(rec) == 3 and rec.info.clock == "gnss"
+    np.testing.assert_array_equal(rec.info.T_world_sensor, T)
+    np.testing.assert_array_equal(rec[2].points, frames[2].points)
+    assert rec.stamps_ns.tolist() == [f.stamp_ns for f in frames]
