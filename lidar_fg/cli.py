@@ -50,6 +50,9 @@ def cmd_import(args: argparse.Namespace) -> int:
         role=args.role,
         model=args.model,
         clock=args.clock,
+        pattern=args.pattern,
+        rate_hz=args.rate_hz,
+        T_world_sensor=_read_matrix(Path(args.T_world_sensor)) if args.T_world_sensor else None,
         frame_format=args.format,
         overwrite=args.overwrite,
     )
