@@ -1,0 +1,268 @@
+"""Stage b (first half): a static base map from reference frames that contain moving objects.
+
+No frame needs to be free of moving objects. Frames are grouped into observation windows (``window_s``
+long, so that a non-repetitive scanner covers its field of view); a cell counts as occupied in a window
+when any point fell in it. Two models, selected by ``BaseMapConfig.method``:
+
+* ``voxel_temporal`` (per-voxel temporal statistics): a 3D voxel is static when it was occupied in at
+  least ``static_fraction`` of the windows in which it was observed, i.e. occupied or passed through by
+  a ray (free-space evidence from ray marching, see :class:`BaseMapBuilder`). Overhangs (tree canopies,
+  balconies) are handled because the test is 3D.
+* ``elevation_grid`` (the paper's elevation-based occupancy grid with time thresholds): per 2D cell the
+  ground height (low quantile of per-window minima) and the static elevation (the ``static_fraction``
+  quantile of per-window maximum heights above ground); a point is static when its height above ground is
+  at most the static elevation plus ``elevation_margin``.
+
+Either way the map's *points* (for registration) are the centroids of the static 3D voxels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from lidar_fg.config import Config
+
+_B = 21  # bits per axis in packed voxel keys
+_OFF = 1 << (_B - 1)
+
+
+@dataclass
+class BaseMapConfig(Config):
+    method: str = "voxel_temporal"  # or "elevation_grid"
+    voxel_size: float = 0.2
+    window_s: float = 0.5  # observation window; a Livox frame alone covers its FoV only partly
+    static_fraction: float = 0.5  # occupied in at least this fraction of windows -> static
+    min_windows: int = 3  # fewer windows than this: every occupied voxel counts as static
+    free_space_rays: int = 6000  # rays per frame traced for free-space evidence (0: occupancy counts only)
+    neighbour_voxels: int = 1  # motion test: a point is static when a static voxel is within this many voxels
+    cell_size: float = 0.25  # elevation grid
+    elevation_margin: float = 0.15
+    ground_quantile: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.method not in ("voxel_temporal", "elevation_grid"):
+            raise ValueError(f"BaseMapConfig.method must be voxel_temporal or elevation_grid, got {self.method!r}")
+
+
+def pack_keys(ijk: np.ndarray) -> np.ndarray:
+    """(N, 3) integer voxel coordinates -> (N,) int64 keys (each axis within +-2^20)."""
+    ijk = ijk.astype(np.int64) + _OFF
+    return (ijk[:, 0] << (2 * _B)) | (ijk[:, 1] << _B) | ijk[:, 2]
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    return pack_keys(np.floor(points / voxel))
+
+
+def _neighbour_offsets(r: int) -> np.ndarray:
+    g = np.arange(-r, r + 1)
+    off = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    return (off[:, 0] << (2 * _B)) + (off[:, 1] << _B) + off[:, 2]
+
+
+@dataclass
+class BaseMap:
+    """Static structure seen by the reference, in the map frame."""
+
+    cfg: BaseMapConfig
+    points: np.ndarray  # (M, 3) centroids of static voxels
+    keys: np.ndarray  # (M,) sorted packed keys of static voxels
+    dilated_keys: np.ndarray  # sorted keys of static voxels grown by neighbour_voxels
+    n_windows: int
+    occupancy: np.ndarray  # (M,) fraction of observed windows in which each static voxel was occupied
+    grid: ElevationGrid | None = None
+    ground: GroundGrid | None = None
+
+    def static_mask(self, points: np.ndarray) -> np.ndarray:
+        """True where a point is explained by the static map (the neighbour search of the paper)."""
+        if len(points) == 0:
+            return np.zeros(0, bool)
+        if self.grid is not None:
+            return self.grid.static_mask(points)
+        k = voxel_keys(points, self.cfg.voxel_size)
+        pos = np.searchsorted(self.dilated_keys, k)
+        pos = np.minimum(pos, len(self.dilated_keys) - 1)
+        return self.dilated_keys[pos] == k
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def __repr__(self) -> str:
+        c = self.cfg
+        return f"BaseMap({c.method}, {len(self)} static voxels of {c.voxel_size} m, {self.n_windows} windows)"
+
+
+@dataclass
+class GroundGrid:
+    """Lowest static height per 2D cell: the local ground (NaN where the reference saw nothing)."""
+
+    cell: float
+    origin: np.ndarray
+    z: np.ndarray  # (H, W)
+
+    @classmethod
+    def from_points(cls, points: np.ndarray, cell: float) -> GroundGrid:
+        origin = points[:, :2].min(axis=0) - cell
+        ij = np.floor((points[:, :2] - origin) / cell).astype(np.int64)
+        shape = tuple(ij.max(axis=0) + 2)
+        z = np.full(shape, np.inf)
+        np.minimum.at(z, (ij[:, 0], ij[:, 1]), points[:, 2])
+        z[~np.isfinite(z)] = np.nan
+        return cls(cell, origin, z)
+
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        ij = np.floor((xy[:, :2] - self.origin) / self.cell).astype(np.int64)
+        inside = (ij >= 0).all(axis=1) & (ij[:, 0] < self.z.shape[0]) & (ij[:, 1] < self.z.shape[1])
+        out = np.full(len(xy), np.nan)
+        out[inside] = self.z[ij[inside, 0], ij[inside, 1]]
+        return out
+
+
+@dataclass
+class ElevationGrid:
+    cell: float
+    origin: np.ndarray  # (2,) min corner
+    ground: np.ndarray  # (H, W) ground height, NaN where never seen
+    elevation: np.ndarray  # (H, W) static elevation above ground
+    margin: float
+
+    def _ij(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ij = np.floor((points[:, :2] - self.origin) / self.cell).astype(np.int64)
+        inside = (
+            (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < self.ground.shape[0]) & (ij[:, 1] < self.ground.shape[1])
+        )
+        return ij[:, 0].clip(0, self.ground.shape[0] - 1), ij[:, 1].clip(0, self.ground.shape[1] - 1), inside
+
+    def static_mask(self, points: np.ndarray) -> np.ndarray:
+        i, j, inside = self._ij(points)
+        g, e = self.ground[i, j], self.elevation[i, j]
+        h = points[:, 2] - g
+        return inside & np.isfinite(g) & (h <= e + self.margin)
+
+
+def free_space_keys(points: np.ndarray, origin: np.ndarray, voxel: float, max_rays: int, rng) -> np.ndarray:
+    """Keys of the voxels that rays from ``origin`` to ``points`` pass through.
+
+    A ray stops short of its return by 1.5 voxels divided by the sine of its elevation angle (capped at
+    10 voxels): a ray grazing the ground would otherwise mark the ground voxels in front of its return as
+    free.
+    """
+    if len(points) > max_rays:
+        points = points[rng.choice(len(points), max_rays, replace=False)]
+    d = points - origin
+    r = np.linalg.norm(d, axis=1)
+    sin_el = np.abs(d[:, 2]) / np.maximum(r, 1e-9)
+    stop = np.minimum(1.5 * voxel / np.maximum(sin_el, 1e-3), 10 * voxel)
+    n = np.floor((r - stop) / voxel).astype(np.int64).clip(min=0)
+    if n.sum() == 0:
+        return np.zeros(0, np.int64)
+    ray = np.repeat(np.arange(len(points)), n)
+    step = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    s = (step + 0.5) * voxel / np.maximum(r[ray], 1e-9)
+    samples = origin + d[ray] * s[:, None]
+    return np.unique(voxel_keys(samples, voxel))
+
+
+class BaseMapBuilder:
+    """Accumulates reference frames (map frame) and builds a :class:`BaseMap`.
+
+    With the sensor origin given to :meth:`add`, voxels also collect free-space evidence (rays that pass
+    through them); a voxel is then static when it is occupied in at least ``static_fraction`` of the
+    windows in which it was observed (occupied or passed through). This is what makes the map work for a
+    non-repetitive scanner whose far, sparse returns hit a static voxel only now and then: a voxel that
+    rays never pass through is never "free". Without origins, the fraction is over all windows.
+    """
+
+    def __init__(self, cfg: BaseMapConfig | None = None):
+        self.cfg = cfg or BaseMapConfig()
+        self._windows: list[list[np.ndarray]] = []
+        self._free: list[list[np.ndarray]] = []
+        self._window_start: float | None = None
+        self._rng = np.random.default_rng(0)
+
+    def add(self, points_map: np.ndarray, t: float, origin: np.ndarray | None = None) -> None:
+        """Add one reference frame taken at reference time ``t`` (s), seen from ``origin`` (map frame)."""
+        if self._window_start is None or t - self._window_start >= self.cfg.window_s - 1e-9:
+            self._windows.append([])
+            self._free.append([])
+            self._window_start = t
+        pts = np.asarray(points_map, dtype=np.float64)
+        self._windows[-1].append(pts)
+        if origin is not None and self.cfg.free_space_rays > 0:
+            self._free[-1].append(
+                free_space_keys(
+                    pts, np.asarray(origin, float), self.cfg.voxel_size, self.cfg.free_space_rays, self._rng
+                )
+            )
+
+    @property
+    def n_windows(self) -> int:
+        return len(self._windows)
+
+    def build(self) -> BaseMap:
+        cfg = self.cfg
+        if not self._windows:
+            raise ValueError("BaseMapBuilder.build: no reference frames were added")
+        occ_keys, free_keys, sums, counts = [], [], [], []
+        for w, fr in zip(self._windows, self._free, strict=True):
+            pts = np.concatenate(w) if w else np.zeros((0, 3))
+            k = voxel_keys(pts, cfg.voxel_size)
+            uk, inv = np.unique(k, return_inverse=True)
+            occ_keys.append(uk)
+            sums.append(np.stack([np.bincount(inv, pts[:, a], len(uk)) for a in range(3)], 1))
+            counts.append(np.bincount(inv, minlength=len(uk)))
+            if fr:
+                f = np.unique(np.concatenate(fr))
+                free_keys.append(f[~np.isin(f, uk, assume_unique=True)])
+        uk, inv, n_occ = np.unique(np.concatenate(occ_keys), return_inverse=True, return_counts=True)
+        s = np.stack([np.bincount(inv, np.concatenate(sums)[:, a], len(uk)) for a in range(3)], 1)
+        c = np.bincount(inv, np.concatenate(counts), len(uk))
+        n_w = len(self._windows)
+        if free_keys:
+            fk, n_free_u = np.unique(np.concatenate(free_keys), return_counts=True)
+            pos = np.minimum(np.searchsorted(fk, uk), len(fk) - 1)
+            n_free = np.where(fk[pos] == uk, n_free_u[pos], 0)
+            ratio = n_occ / (n_occ + n_free)
+            static = ratio >= cfg.static_fraction
+        else:
+            need = 1 if n_w < cfg.min_windows else max(1, int(np.ceil(cfg.static_fraction * n_w)))
+            ratio = n_occ / n_w
+            static = n_occ >= need
+        keys = uk[static]
+        centroids = s[static] / c[static, None]
+        dil = np.unique((keys[:, None] + _neighbour_offsets(cfg.neighbour_voxels)[None, :]).ravel())
+        grid = self._elevation_grid() if cfg.method == "elevation_grid" else None
+        ground = GroundGrid.from_points(centroids, cfg.cell_size * 2) if len(centroids) else None
+        return BaseMap(cfg, centroids, keys, dil, n_w, ratio[static], grid, ground)
+
+    def _elevation_grid(self) -> ElevationGrid:
+        cfg = self.cfg
+        allp = np.concatenate([np.concatenate(w) for w in self._windows if w])
+        origin = allp[:, :2].min(axis=0) - cfg.cell_size
+        shape = tuple((np.floor((allp[:, :2].max(axis=0) - origin) / cfg.cell_size) + 2).astype(int))
+        n_cells = shape[0] * shape[1]
+        mins, maxs = [], []
+        for w in self._windows:
+            p = np.concatenate(w)
+            ij = np.floor((p[:, :2] - origin) / cfg.cell_size).astype(np.int64)
+            flat = ij[:, 0] * shape[1] + ij[:, 1]
+            lo = np.full(n_cells, np.inf)
+            hi = np.full(n_cells, -np.inf)
+            np.minimum.at(lo, flat, p[:, 2])
+            np.maximum.at(hi, flat, p[:, 2])
+            mins.append(lo)
+            maxs.append(hi)
+        lo = np.stack(mins)  # (W, cells)
+        hi = np.stack(maxs)
+        seen = np.isfinite(lo)
+        ground = np.full(n_cells, np.nan)
+        elev = np.full(n_cells, np.nan)
+        cols = seen.any(axis=0)  # cells seen at least once
+        lo_n = np.where(seen[:, cols], lo[:, cols], np.nan)
+        ground[cols] = np.nanquantile(lo_n, cfg.ground_quantile, axis=0)
+        height = np.where(seen[:, cols], hi[:, cols] - ground[None, cols], np.nan)
+        # static elevation: exceeded in fewer than static_fraction of the windows where the cell was seen
+        elev[cols] = np.nanquantile(height, cfg.static_fraction, axis=0)
+        return ElevationGrid(cfg.cell_size, origin, ground.reshape(shape), elev.reshape(shape), cfg.elevation_margin)
