@@ -80,8 +80,8 @@ def test_bench_unknown_name():
 
 
 def test_bench_context_quick_repeat(tmp_path):
-    assert BenchContext(tmp_path, quick=True).repeat(20) == 3
-    assert BenchContext(tmp_path).repeat(20) == 20
+    assert BenchContext(tmp=tmp_path, quick=True).repeat(20) == 3
+    assert BenchContext(tmp=tmp_path).repeat(20) == 20
 
 
 def test_cli_import_pcd_folder(tmp_path, capsys):

@@ -50,6 +50,6 @@ def iterate_300(ctx: BenchContext) -> dict:
         rec = load_dataset(root).target
         with ctx.timer("iterate_all"):
             n = sum(1 for _ in rec)
-        rates.append(n / ctx.timings["iterate_all"][-1])
+        rates.append(n / ctx.samples["iterate_all"][-1])
     metrics["frames_per_s_median"] = float(np.median(rates))
     return metrics

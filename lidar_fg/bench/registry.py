@@ -1,7 +1,7 @@
 """Benchmark registry and runner: named benchmarks -> JSON + a Markdown table.
 
 A benchmark is a function taking a :class:`BenchContext`; it times the parts it cares about with
-``ctx.timer(name)`` (each ``with`` block is one sample; per-item samples via ``ctx.add_time``) and
+``ctx.timer(name)`` (each ``with`` block is one sample; per-item samples via ``ctx.add``) and
 returns a dict of metrics. The runner records median and p95 of every timer, the metrics, and a line
 describing the machine.
 
@@ -22,12 +22,13 @@ import platform
 import tempfile
 import time
 import traceback
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from lidar_fg.timing import Timings
 
 _REGISTRY: dict[str, Benchmark] = {}
 
@@ -59,23 +60,15 @@ def registry() -> dict[str, Benchmark]:
 
 
 @dataclass
-class BenchContext:
-    tmp: Path
+class BenchContext(Timings):
+    """Timings (``ctx.timer(name)``, ``ctx.add(name, s)``) plus a temporary folder and the quick flag."""
+
+    tmp: Path = Path(".")
     quick: bool = False
-    timings: dict[str, list[float]] = field(default_factory=dict)
 
     def repeat(self, n: int) -> int:
         """``n`` repetitions, or a few when running quick (smoke) mode."""
         return max(1, min(n, 3)) if self.quick else n
-
-    @contextmanager
-    def timer(self, name: str) -> Iterator[None]:
-        t0 = time.perf_counter()
-        yield
-        self.add_time(name, time.perf_counter() - t0)
-
-    def add_time(self, name: str, seconds: float) -> None:
-        self.timings.setdefault(name, []).append(seconds)
 
 
 def machine_line() -> str:
@@ -97,17 +90,6 @@ def machine_line() -> str:
     )
 
 
-def _stats(samples: list[float]) -> dict[str, float]:
-    a = np.asarray(samples) * 1e3
-    return {
-        "n": len(a),
-        "median_ms": float(np.median(a)),
-        "p95_ms": float(np.percentile(a, 95)),
-        "mean_ms": float(a.mean()),
-        "min_ms": float(a.min()),
-    }
-
-
 def run(
     patterns: list[str] | None = None, out: Path | None = None, quick: bool = False, echo: Callable[[str], None] = print
 ) -> dict:
@@ -120,7 +102,7 @@ def run(
     for b in chosen:
         echo(f"[bench] {b.name}: {b.description}")
         with tempfile.TemporaryDirectory(prefix="lidar_fg_bench_") as tmp:
-            ctx = BenchContext(Path(tmp), quick=quick)
+            ctx = BenchContext(tmp=Path(tmp), quick=quick)
             t0 = time.perf_counter()
             try:
                 metrics, error = b.func(ctx) or {}, None
@@ -130,7 +112,7 @@ def run(
             entry = {
                 "description": b.description,
                 "wall_s": time.perf_counter() - t0,
-                "timings": {k: _stats(v) for k, v in ctx.timings.items()},
+                "timings": ctx.summary(),
                 "metrics": metrics,
             }
             if error:

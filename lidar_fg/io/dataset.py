@@ -68,13 +68,38 @@ def _load_file_frame(paths: list[Path], stamps: list[int], i: int) -> Frame:
 
 @dataclass
 class Truth:
-    """Simulator ground truth: per target frame columns of ``truth/frames.csv`` and the attack list."""
+    """Simulator ground truth: per target frame columns of ``truth/frames.csv``, the attack list, and
+    (read on demand) per-point actor labels, actor tracks and reference frame times."""
 
     frames: dict[str, np.ndarray]
     attacks: list[dict] = field(default_factory=list)
+    root: Path | None = None
 
     def __len__(self) -> int:
         return len(self.frames["frame"])
+
+    def labels(self, scanner: str, stamp_ns: int) -> np.ndarray:
+        """Per-point actor id of one frame (0 static, > 0 actor), in the frame file's point order."""
+        path = self._path("labels", scanner, f"{stamp_ns}.npz")
+        with np.load(path) as d:
+            return d["label"]
+
+    def actors(self) -> dict[str, np.ndarray]:
+        """Actor tracks: ``times`` (reference clock), ``ids``, ``kind``, ``positions`` (A, T, 3), ``yaw``,
+        ``visible``, ``sizes``, ``rig_id``."""
+        with np.load(self._path("actors.npz")) as d:
+            return {k: d[k] for k in d.files}
+
+    def reference_frames(self) -> dict[str, np.ndarray]:
+        return read_table(self._path("reference_frames.csv"), ["frame", "stamp", "t_true"])
+
+    def _path(self, *parts: str) -> Path:
+        if self.root is None:
+            raise InputError("truth has no folder to read from")
+        p = self.root.joinpath(*parts)
+        if not p.exists():
+            raise InputError("missing ground-truth file", p)
+        return p
 
 
 @dataclass
@@ -161,7 +186,7 @@ def read_truth(truth_dir: str | Path) -> Truth:
     cols = read_table(truth_dir / "frames.csv", TRUTH_COLUMNS[:-1], text_columns=["attack"])
     attacks_path = truth_dir / "attacks.json"
     attacks = _read_json(attacks_path).get("attacks", []) if attacks_path.is_file() else []
-    return Truth(cols, attacks)
+    return Truth(cols, attacks, truth_dir)
 
 
 class DatasetWriter:
