@@ -172,9 +172,10 @@ class Actor:
         z = self.ground.z_at(xy[:, 0], xy[:, 1]) + self.z_base
         return poses_from_ypr(np.column_stack([xy, z]), heading), vis
 
-    def part_poses(self, tau: np.ndarray) -> list[np.ndarray]:
-        T, _ = self.base_pose(tau)
-        return [T] * len(self.parts)
+    def part_poses(self, tau: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        """(T_local_part (N, 4, 4) per part, visible (N,)) at times ``tau``."""
+        T, vis = self.base_pose(tau)
+        return [T] * len(self.parts), vis
 
     def center_offset(self, tau: np.ndarray) -> np.ndarray:
         """Box centre in the actor frame (N, 3)."""
@@ -190,15 +191,14 @@ class Actor:
 
     def bound(self, tau0: float, tau1: float) -> tuple[np.ndarray, float, bool]:
         """A sphere (centre, radius) holding the actor over [tau0, tau1], and whether it is visible then."""
-        tm = 0.5 * (tau0 + tau1)
-        c, _, vis = self.track(np.array([tau0, tm, tau1]))
+        xy, _, vis = self.motion.state(np.array([tau0, 0.5 * (tau0 + tau1), tau1]))
+        z = float(self.ground.z_at(xy[1, 0], xy[1, 1])) + self.z_base + 0.5 * self.size[2]
         r = self.radius + self.motion.max_speed * 0.5 * (tau1 - tau0) + 0.05
-        return c[1], r, bool(vis.any())
+        return np.array([xy[1, 0], xy[1, 1], z]), r, bool(vis.any())
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, tau: np.ndarray):
         """Nearest hit over all parts, each posed at the ray's own time."""
-        poses = self.part_poses(tau)
-        _, vis = self.base_pose(tau)
+        poses, vis = self.part_poses(tau)
         best_t = np.full(len(origins), np.inf)
         best_c = np.zeros(len(origins))
         best_r = np.zeros(len(origins))
@@ -241,7 +241,10 @@ class Pedestrian(Actor):
         self.gait_phase = float(rng.uniform(0, 2 * np.pi))
         self.jump_height = float(rng.uniform(0.25, 0.6)) if posture == "jump" else 0.0
         self.jump_period = float(rng.uniform(0.75, 1.05))
-        self.radius += self.jump_height
+        if posture != "sit":  # box depth covers swinging legs and anything carried in front
+            reach = self.leg_len * np.sin(self.swing) + 0.08 * s
+            self.size[0] = 2 * max(float(np.abs(body.vertices[:, 0]).max()), reach, 0.225 * s)
+        self.radius = 0.5 * float(np.linalg.norm(self.size)) + 0.3 + self.jump_height
         self.sway_freq = float(rng.uniform(0.1, 0.3))
         if posture == "sit":  # thighs forward at seat height: a shorter, deeper box
             self.size = np.array([0.9 * self.leg_len + 0.3, 0.55 * s, H - self.leg_len + 0.15])
@@ -279,15 +282,20 @@ class Pedestrian(Actor):
             return np.radians(8.0) * np.sin(2 * np.pi * tau / self.jump_period)
         return self.swing * np.sin(2 * np.pi * self.f_stride * tau + self.gait_phase)
 
-    def part_poses(self, tau: np.ndarray) -> list[np.ndarray]:
-        T, _ = self.base_pose(tau)
+    def part_poses(self, tau: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+        T, vis = self.base_pose(tau)
         a = self.leg_angles(tau)
         out = [T]
         signs = (1.0, 1.0) if self.posture in ("sit", "jump") else (1.0, -1.0)
+        ca, sa = np.cos(a), np.sin(a)
         for side, sign in zip((1.0, -1.0), signs, strict=True):
-            hip = np.tile([0.0, side * self.hip_w, self.leg_len], (len(a), 1))
-            out.append(T @ poses_from_ypr(hip, 0.0, sign * a))
-        return out
+            # T @ [Ry(sign * a) | hip]: rotate the x and z columns, offset by the hip in the body frame
+            L = T.copy()
+            L[:, :3, 0] = ca[:, None] * T[:, :3, 0] - sign * sa[:, None] * T[:, :3, 2]
+            L[:, :3, 2] = sign * sa[:, None] * T[:, :3, 0] + ca[:, None] * T[:, :3, 2]
+            L[:, :3, 3] = T[:, :3, 3] + side * self.hip_w * T[:, :3, 1] + self.leg_len * T[:, :3, 2]
+            out.append(L)
+        return out, vis
 
 
 def car_mesh(rng: np.random.Generator, length: float, width: float, height: float, paint: float) -> Mesh:

@@ -24,7 +24,7 @@ from lidar_fg.sim.clocks import TargetClock, sweep_times, to_ns
 from lidar_fg.sim.meshes import rot_z
 from lidar_fg.sim.navigation import simulate_ahrs, simulate_gnss
 from lidar_fg.sim.raycast import SweepResult, cast_sweep
-from lidar_fg.sim.scanners import MODEL_NAMES, make_scanner
+from lidar_fg.sim.scanners import MODEL_NAMES, ScannerModel, make_scanner
 from lidar_fg.sim.scenarios import SCENARIOS, Scenario, ScenarioConfig, build_scenario, default_config
 from lidar_fg.types import Frame, ScannerInfo
 
@@ -90,6 +90,31 @@ def _write_frame(writer: DatasetWriter, name: str, frame: Frame, res: SweepResul
     np.savez_compressed(label_dir / f"{frame.stamp_ns}.npz", label=res.label.astype(np.uint16))
 
 
+@dataclass
+class World:
+    """Everything drawn from the seed before casting: config, timeline, world frame, scene, scanner models."""
+
+    cfg: ScenarioConfig
+    timeline: Timeline
+    T_world_local: np.ndarray
+    scenario: Scenario
+    reference_model: ScannerModel
+    target_model: ScannerModel
+    rngs: dict[str, np.random.Generator]
+
+
+def build_world(scenario: str, frames: int, seed: int, config: ScenarioConfig | None = None) -> World:
+    """Draw the scene, clocks and scanners exactly as :func:`simulate` does (tests rebuild truth with it)."""
+    cfg = (config if config is not None else default_config(scenario)).replace(scenario=scenario)
+    names = ("layout", "clock", "world", "nav", "reference", "target", "phase")
+    rngs = dict(zip(names, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)), strict=True))
+    tl = _timeline(cfg, rngs["clock"], frames)
+    T_world_local = _world_frame(cfg, rngs["world"])
+    scn = build_scenario(cfg, rngs["layout"], float(tl.t_ref[-1] - tl.t_begin))
+    ref_model, tgt_model = make_scanner(cfg.reference, rngs["phase"]), make_scanner(cfg.target, rngs["phase"])
+    return World(cfg, tl, T_world_local, scn, ref_model, tgt_model, rngs)
+
+
 def _check_attacks(attacks) -> list[dict]:
     specs = [parse_attack_spec(a) for a in attacks]
     for s in specs:
@@ -111,14 +136,10 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
     if int(frames) < 1:
         raise ConfigError(f"frames must be >= 1, got {frames}")
     _check_attacks(attacks)
-    cfg = (config if config is not None else default_config(scenario)).replace(scenario=scenario)
-    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(7)]
-    rng_layout, rng_clock, rng_world, rng_nav, rng_ref, rng_tgt, rng_phase = streams
-    tl = _timeline(cfg, rng_clock, int(frames))
-    T_world_local = _world_frame(cfg, rng_world)
-    duration = float(tl.t_ref[-1] - tl.t_begin)
-    scn = build_scenario(cfg, rng_layout, duration)
-    ref_model, tgt_model = make_scanner(cfg.reference, rng_phase), make_scanner(cfg.target, rng_phase)
+    w = build_world(scenario, int(frames), int(seed), config)
+    cfg, tl, T_world_local, scn = w.cfg, w.timeline, w.T_world_local, w.scenario
+    ref_model, tgt_model = w.reference_model, w.target_model
+    rng_nav, rng_ref, rng_tgt = w.rngs["nav"], w.rngs["reference"], w.rngs["target"]
     mobile = scn.target_is_mobile
     has_nav = mobile  # mobile rigs carry RTK-GNSS + AHRS; fixed targets carry neither
 

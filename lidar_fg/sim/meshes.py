@@ -178,7 +178,8 @@ def tree(base, rng: np.random.Generator, height: float | None = None, conifer: b
         rr = rng.uniform(0.3, 1.0) ** 0.5
         if conifer:
             zf = rng.uniform(-1, 1)
-            p = crown_c + [u[0] * crown_r * (1 - zf) / 2 * rr, u[1] * crown_r * (1 - zf) / 2 * rr, zf * (h - trunk_h) / 2]
+            w = crown_r * (1 - zf) / 2 * rr
+            p = crown_c + [u[0] * w, u[1] * w, zf * (h - trunk_h) / 2]
         else:
             p = crown_c + u * [crown_r * rr, crown_r * rr, (h - trunk_h) / 2 * rr]
         s = crown_r * rng.uniform(0.18, 0.32)

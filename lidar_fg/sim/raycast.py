@@ -38,7 +38,7 @@ def cast_sweep(static: StaticScene, actors: list[Actor], scanner: ScannerModel, 
     pat = scanner.rays(scan_time)
     tau = tau_start + pat.t
     if callable(T_local_sensor):
-        T = T_local_sensor(tau)
+        T = _interpolated_poses(T_local_sensor, tau)
         origins = T[:, :3, 3]
         dirs = np.einsum("nij,nj->ni", T[:, :3, :3], pat.dirs)
     else:
@@ -51,6 +51,20 @@ def cast_sweep(static: StaticScene, actors: list[Actor], scanner: ScannerModel, 
     keep, r, inten = scanner.returns(rng, t_hit, cos_inc, refl)
     pts = pat.dirs[keep] * r[keep, None]
     return SweepResult(pts, pat.t[keep], inten[keep], label[keep], len(dirs))
+
+
+def _interpolated_poses(T_at, tau: np.ndarray, step: float = 2e-4) -> np.ndarray:
+    """T_at(tau) for many rays from samples every ``step`` s (linear; errors ~1e-9 for smooth motion)."""
+    t0, t1 = float(tau.min()), float(tau.max())
+    n = max(2, int(np.ceil((t1 - t0) / step)) + 1)
+    grid = np.linspace(t0, t1, n)
+    Tg = T_at(grid)
+    out = np.zeros((len(tau), 4, 4))
+    out[:, 3, 3] = 1.0
+    for r in range(3):
+        for c in range(4):
+            out[:, r, c] = np.interp(tau, grid, Tg[:, r, c])
+    return out
 
 
 def _cast_actors(actors: list[Actor], origins: np.ndarray, dirs: np.ndarray, tau: np.ndarray, t_hit: np.ndarray,
@@ -72,17 +86,18 @@ def _cast_actors(actors: list[Actor], origins: np.ndarray, dirs: np.ndarray, tau
             cands.append((a, w, r, dist))
     if not cands:
         return
-    W = np.stack([w for _, w, _, _ in cands], 1)  # (3, A)
+    U = np.stack([w / max(d, 1e-9) for _, w, _, d in cands], 1)  # (3, A) unit directions to the centres
     R = np.array([r for _, _, r, _ in cands])
     D = np.array([d for _, _, _, d in cands])
-    P = dirs @ W  # (N, A) along-ray distance of the sphere centres
-    d2 = D[None] ** 2 - P**2
-    hit = (d2 < R[None] ** 2) & (P > -R[None])
-    entry = P - np.sqrt(np.maximum(R[None] ** 2 - d2, 0.0))
-    hit &= entry < np.minimum(t_hit, max_range)[:, None]
+    # a ray can touch sphere j iff its angle to the centre is below asin(R/D) (always, when inside)
+    cos_thr = np.where(R < D, np.sqrt(np.maximum(1 - (R / np.maximum(D, 1e-9)) ** 2, 0.0)), -2.0)
+    hit = (dirs @ U) > cos_thr[None]
     for j in np.flatnonzero(hit.any(axis=0)):
         idx = np.flatnonzero(hit[:, j])
-        a = cands[j][0]
+        a, _, r, d = cands[j]
+        idx = idx[d - r < np.minimum(t_hit[idx], max_range)]  # occluded by a nearer static hit
+        if not len(idx):
+            continue
         t, c, rf = a.cast(origins[idx], dirs[idx], tau[idx])
         m = t < t_hit[idx]
         sel = idx[m]

@@ -15,7 +15,7 @@ import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.errors import ConfigError
-from lidar_fg.sim import meshes as M
+from lidar_fg.sim import meshes as mk
 from lidar_fg.sim.actors import (
     Actor,
     Car,
@@ -72,7 +72,7 @@ class ScenarioConfig(Config):
     ahrs: AhrsConfig = field(default_factory=AhrsConfig)
     layout: LayoutConfig = field(default_factory=LayoutConfig)
     crs: str = "EPSG:6677"
-    origin_x: tuple[float, float] = (-12000.0, -8000.0)
+    origin_x: tuple[float, float] = (-14000.0, -10500.0)
     origin_y: tuple[float, float] = (-40000.0, -30000.0)
     origin_z: tuple[float, float] = (5.0, 40.0)
     world_yaw_deg: tuple[float, float] = (-180.0, 180.0)
@@ -205,8 +205,8 @@ def _benches(rng, lay: Layout, ground: Ground, n: int, lo, hi, parts: list[Mesh]
         if xy is None:
             continue
         yaw = float(rng.uniform(-np.pi, np.pi))
-        parts.append(M.bench((*xy, float(ground.z_at(*xy))), yaw))
-        back = M.rot_z(yaw) @ [0.0, 0.08, 0.0]
+        parts.append(mk.bench((*xy, float(ground.z_at(*xy))), yaw))
+        back = mk.rot_z(yaw) @ [0.0, 0.08, 0.0]
         seats.append((xy + back[:2], yaw - np.pi / 2))
     return seats
 
@@ -218,9 +218,9 @@ def _trees(rng, lay: Layout, ground: Ground, n: int, lo, hi, parts: list[Mesh], 
             continue
         z = float(ground.z_at(*xy))
         if planter:
-            parts.append(M.box((1.8, 1.8, 0.6), (*xy, z + 0.3), float(rng.uniform(0, np.pi)), 0.35))
+            parts.append(mk.box((1.8, 1.8, 0.6), (*xy, z + 0.3), float(rng.uniform(0, np.pi)), 0.35))
             z += 0.6
-        parts.append(M.tree((*xy, z), rng, float(rng.uniform(3.0, 6.0) if planter else rng.uniform(4.5, 10.0)),
+        parts.append(mk.tree((*xy, z), rng, float(rng.uniform(3.0, 6.0) if planter else rng.uniform(4.5, 10.0)),
                             conifer=bool(rng.random() < 0.2)))
 
 
@@ -229,12 +229,12 @@ def _poles(rng, lay: Layout, ground: Ground, n: int, lo, hi, parts: list[Mesh]) 
         xy = lay.place(lo, hi, 0.5)
         if xy is not None:
             h = float(rng.uniform(3.0, 5.0))
-            m = M.pole((*xy, float(ground.z_at(*xy))), h, lamp=bool(rng.random() < 0.7))
+            m = mk.pole((*xy, float(ground.z_at(*xy))), h, lamp=bool(rng.random() < 0.7))
             c = np.array([*xy, 0.0])
             yaw = float(rng.uniform(-np.pi, np.pi))
             T = np.eye(4)
-            T[:3, :3] = M.rot_z(yaw)
-            T[:3, 3] = c - M.rot_z(yaw) @ c
+            T[:3, :3] = mk.rot_z(yaw)
+            T[:3, 3] = c - mk.rot_z(yaw) @ c
             parts.append(m.transformed(T))
 
 
@@ -242,8 +242,8 @@ def _handheld_mount(rng: np.random.Generator, person: Pedestrian, pitch_deg: flo
     """T_body_sensor in front of the chest, and the scanner + pole + GNSS antenna mesh in the body frame."""
     z = 0.92 * person.size[2]
     T = poses_from_ypr(np.array([[0.38, 0.0, z]]), 0.0, np.radians(pitch_deg))[0]
-    parts = [M.box((0.09, 0.1, 0.08), (0, 0, 0), 0, 0.3), M.cylinder(0.012, 0.29, (0, 0, 0.04), 6, 0.4),
-             M.cylinder(0.075, 0.03, (0, 0, 0.29), 10, 0.6), M.cylinder(0.015, 0.5, (-0.05, 0, -0.5), 6, 0.3)]
+    parts = [mk.box((0.09, 0.1, 0.08), (0, 0, 0), 0, 0.3), mk.cylinder(0.012, 0.29, (0, 0, 0.04), 6, 0.4),
+             mk.cylinder(0.075, 0.03, (0, 0, 0.29), 10, 0.6), mk.cylinder(0.015, 0.5, (-0.05, 0, -0.5), 6, 0.3)]
     return T, Mesh.concat(parts).transformed(T)
 
 
@@ -279,10 +279,12 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
     deck = Ground.generate(rng, -W / 2, W / 2, -D / 2, D / 2, 1.0, (0.01 * np.cos(a), 0.01 * np.sin(a)), 0.01, 0.003)
     street = Ground.generate(rng, -W / 2 - 70, W / 2 + 70, -D / 2 - 70, D / 2 + 70, 2.0, (0.0, 0.0), 0.05, 0.01,
                              z0=-hb)
-    parts: list[Mesh] = [deck.mesh(0.3, rng), street.mesh(0.2, rng), M.box((W, D, hb), (0, 0, -hb / 2 - 0.08), 0, 0.3)]
+    parts: list[Mesh] = [deck.mesh(0.3, rng), street.mesh(0.2, rng), mk.box((W, D, hb), (0, 0, -hb / 2 - 0.08), 0, 0.3)]
     ph = rng.uniform(1.0, 1.2)
-    for (cx, cy, sx, sy) in ((0, D / 2, W + 0.6, 0.3), (0, -D / 2, W + 0.6, 0.3), (W / 2, 0, 0.3, D), (-W / 2, 0, 0.3, D)):
-        parts.append(M.box((sx, sy, ph + 0.2), (cx, cy, float(deck.z_at(cx * 0.99, cy * 0.99)) + ph / 2 - 0.1), 0, 0.4))
+    edges = ((0, D / 2, W + 0.6, 0.3), (0, -D / 2, W + 0.6, 0.3), (W / 2, 0, 0.3, D), (-W / 2, 0, 0.3, D))
+    for cx, cy, sx, sy in edges:  # parapets
+        z = float(deck.z_at(cx * 0.99, cy * 0.99))
+        parts.append(mk.box((sx, sy, ph + 0.2), (cx, cy, z + ph / 2 - 0.1), 0, 0.4))
     for _ in range(int(rng.integers(5, 9))):  # neighbours
         side = rng.integers(4)
         along = rng.uniform(-0.6, 0.6) * (W if side < 2 else D)
@@ -290,7 +292,7 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
         bw, bd, bh = rng.uniform(12, 30), rng.uniform(10, 25), hb + rng.uniform(-8, 15)
         cx, cy = [(along, D / 2 + gap + bd / 2), (along, -D / 2 - gap - bd / 2),
                   (W / 2 + gap + bd / 2, along), (-W / 2 - gap - bd / 2, along)][side]
-        parts.append(M.box((bw, bd, bh), (cx, cy, -hb + bh / 2), 0, float(rng.uniform(0.25, 0.5))))
+        parts.append(mk.box((bw, bd, bh), (cx, cy, -hb + bh / 2), 0, float(rng.uniform(0.25, 0.5))))
 
     lay = Layout(rng)
     inner_lo, inner_hi = np.array([-W / 2 + 2, -D / 2 + 2]), np.array([W / 2 - 2, D / 2 - 2])
@@ -298,7 +300,7 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
     corner = np.array([rng.choice([-1, 1]) * (W / 2 - 1.2), rng.choice([-1, 1]) * (D / 2 - 1.2)])
     mast_h = rng.uniform(2.6, 3.6)
     zc = float(deck.z_at(*corner))
-    parts.append(M.cylinder(0.05, mast_h - 0.1, (*corner, zc), 8, 0.5))
+    parts.append(mk.cylinder(0.05, mast_h - 0.1, (*corner, zc), 8, 0.5))
     lay.circles.append((corner, 1.5))
     yaw_ref = _look_at_yaw(corner, (0, 0)) + np.radians(rng.uniform(-10, 10))
     T_ref = poses_from_ypr(np.array([[*corner, zc + mast_h]]), yaw_ref, np.radians(rng.uniform(6, 11)),
@@ -318,19 +320,19 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
         th, tw, td = rng.uniform(0.8, 1.2), rng.uniform(6, 9), rng.uniform(5, 7)
         z = float(deck.z_at(*tl))
         ty = float(rng.uniform(0, np.pi))
-        parts.append(M.box((tw, td, th), (*tl, z + th / 2 - 0.05), ty, 0.35))
+        parts.append(mk.box((tw, td, th), (*tl, z + th / 2 - 0.05), ty, 0.35))
         n = int(np.ceil(th / 0.17))
-        base = np.array([*tl, z]) + M.rot_z(ty) @ [tw / 2 + n * 0.3, 0, 0]
-        parts.append(M.stairs(n, 2.0, 0.3, th / n, base, ty + np.pi))
+        base = np.array([*tl, z]) + mk.rot_z(ty) @ [tw / 2 + n * 0.3, 0, 0]
+        parts.append(mk.stairs(n, 2.0, 0.3, th / n, base, ty + np.pi))
     sh = lay.place(inner_lo + 3, inner_hi - 3, 3.5)
     if sh is not None:  # stair house
-        parts.append(M.box((rng.uniform(4, 6), rng.uniform(3, 5), rng.uniform(2.7, 3.3)),
+        parts.append(mk.box((rng.uniform(4, 6), rng.uniform(3, 5), rng.uniform(2.7, 3.3)),
                            (*sh, float(deck.z_at(*sh)) + 1.45), float(rng.uniform(0, np.pi)), 0.4))
     for _ in range(int(rng.integers(2, 6))):  # HVAC units
         p = lay.place(inner_lo, inner_hi, 1.6)
         if p is not None:
             h = rng.uniform(0.9, 1.8)
-            parts.append(M.box((rng.uniform(1, 3), rng.uniform(1, 2), h), (*p, float(deck.z_at(*p)) + h / 2),
+            parts.append(mk.box((rng.uniform(1, 3), rng.uniform(1, 2), h), (*p, float(deck.z_at(*p)) + h / 2),
                                float(rng.uniform(0, np.pi)), 0.55))
     _trees(rng, lay, deck, _count(rng, L.trees), inner_lo, inner_hi, parts, planter=True)
     seats = _benches(rng, lay, deck, _count(rng, L.benches), inner_lo, inner_hi, parts)
@@ -348,7 +350,7 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
     sway = _sway(rng, rig.f_stride)
 
     def target_pose(tau: np.ndarray) -> np.ndarray:
-        return rig.part_poses(tau)[0] @ T_body_mount @ sway(tau)
+        return rig.part_poses(tau)[0][0] @ T_body_mount @ sway(tau)
 
     _add_walkers_on(rng, walk_paths, deck, ids, actors)
     _add_people(rng, lay, deck, ids, L, inner_lo, inner_hi, actors, seats)
@@ -384,11 +386,11 @@ def build_playground(cfg: ScenarioConfig, rng: np.random.Generator, duration: fl
         along = np.array([0, 1.0]) if k < 2 else np.array([1.0, 0])
         for u in np.arange(-half, half + 0.01, 2.5):
             p = c + along * u
-            parts.append(M.cylinder(0.04, 1.2, (*p, float(ground.z_at(*p)) - 0.1), 6, 0.5))
+            parts.append(mk.cylinder(0.04, 1.2, (*p, float(ground.z_at(*p)) - 0.1), 6, 0.5))
         zmid = float(ground.z_at(*c))
         for hz in (0.5, 1.05):
             yaw = 0.0 if k >= 2 else np.pi / 2
-            parts.append(M.box((2 * half, 0.05, 0.06), (*c, zmid + hz), yaw, 0.5))
+            parts.append(mk.box((2 * half, 0.05, 0.06), (*c, zmid + hz), yaw, 0.5))
     for _ in range(int(rng.integers(1, 4))):  # buildings outside the fence
         side = rng.integers(4)
         bw, bd, bh = rng.uniform(20, 40), rng.uniform(10, 16), rng.uniform(6, 14)
@@ -396,7 +398,7 @@ def build_playground(cfg: ScenarioConfig, rng: np.random.Generator, duration: fl
         gap = half + rng.uniform(3, 10) + bd / 2
         cx, cy = [(along, gap), (along, -gap), (gap, along), (-gap, along)][side]
         yaw = 0.0 if side < 2 else np.pi / 2
-        parts.append(M.box((bw, bd, bh), (cx, cy, float(ground.z_at(cx, cy)) + bh / 2 - 0.5), yaw, 0.35))
+        parts.append(mk.box((bw, bd, bh), (cx, cy, float(ground.z_at(cx, cy)) + bh / 2 - 0.5), yaw, 0.35))
     lo, hi = np.array([-half + 2, -half + 2]), np.array([half - 2, half - 2])
     lay = Layout(rng)
     ref_xy = rng.uniform(lo + 4, hi - 4) * 0.6
@@ -431,19 +433,19 @@ def build_playground(cfg: ScenarioConfig, rng: np.random.Generator, duration: fl
             continue
         z = float(ground.z_at(*p))
         yaw = float(rng.uniform(0, np.pi))
-        frame = [M.cylinder(0.05, 2.6, (sx * 1.0, sy * 1.0, 0), 8, 0.6) for sx in (-1, 1) for sy in (-1, 1)]
-        frame += [M.box((2.2, 2.2, 0.08), (0, 0, 1.4), 0, 0.45), M.box((2.3, 2.3, 0.6), (0, 0, 2.9), 0, 0.6)]
-        slide = M.box((3.0, 0.6, 0.05), (2.3, 0, 0.7), 0, 0.7)
+        frame = [mk.cylinder(0.05, 2.6, (sx * 1.0, sy * 1.0, 0), 8, 0.6) for sx in (-1, 1) for sy in (-1, 1)]
+        frame += [mk.box((2.2, 2.2, 0.08), (0, 0, 1.4), 0, 0.45), mk.box((2.3, 2.3, 0.6), (0, 0, 2.9), 0, 0.6)]
+        slide = mk.box((3.0, 0.6, 0.05), (2.3, 0, 0.7), 0, 0.7)
         slide.vertices[:, 2] += -(slide.vertices[:, 0] - 2.3) * 0.45
         T = np.eye(4)
-        T[:3, :3] = M.rot_z(yaw)
+        T[:3, :3] = mk.rot_z(yaw)
         T[:3, 3] = [*p, z]
         parts.append(Mesh.concat(frame + [slide]).transformed(T))
     # low wall
     wl = lay.place(lo + 6, hi - 6, 4.0)
     if wl is not None:
         wlen, wh = rng.uniform(8, 18), rng.uniform(0.6, 1.2)
-        parts.append(M.box((wlen, 0.3, wh + 0.3), (*wl, float(ground.z_at(*wl)) + wh / 2 - 0.15),
+        parts.append(mk.box((wlen, 0.3, wh + 0.3), (*wl, float(ground.z_at(*wl)) + wh / 2 - 0.15),
                            float(rng.uniform(0, np.pi)), 0.4))
     _trees(rng, lay, ground, _count(rng, L.trees), lo, hi, parts)
     seats = _benches(rng, lay, ground, _count(rng, L.benches), lo, hi, parts)
@@ -461,7 +463,7 @@ def build_playground(cfg: ScenarioConfig, rng: np.random.Generator, duration: fl
     for xy, z, h in ((ref_xy, zr, ref_h), (tgt_xy, zt, T_tgt[2, 3] - zt)):
         for k in range(3):  # tripod legs
             aa = 2 * np.pi * k / 3
-            leg = M.cylinder(0.015, h - 0.1, (0, 0, 0), 5, 0.4)
+            leg = mk.cylinder(0.015, h - 0.1, (0, 0, 0), 5, 0.4)
             leg.vertices[:, :2] += np.outer(1 - leg.vertices[:, 2] / (h - 0.1), [0.45 * np.cos(aa), 0.45 * np.sin(aa)])
             parts.append(leg.translated([*xy, z]))
     ids = _Ids()
@@ -497,19 +499,19 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
                          np.linspace(y_r0, y_r1, 8), np.linspace(y_r1 + 0.02, y_r1 + walk_w, 4),
                          np.arange(y_r1 + walk_w + 1.0, 45, 1.5)])
     xs = np.arange(-half_len - 20, half_len + 20.01, 1.0)
-    X, Y = np.meshgrid(xs, ys)
+    gx, gy = np.meshgrid(xs, ys)
     slope = rng.uniform(-0.025, 0.025)
-    road = (Y >= y_r0) & (Y <= y_r1)
-    camber = np.where(road, -0.02 * np.abs(Y - (y_r0 + y_r1) / 2), -0.02 * (y_r1 - y_r0) / 2)
+    road = (gy >= y_r0) & (gy <= y_r1)
+    camber = np.where(road, -0.02 * np.abs(gy - (y_r0 + y_r1) / 2), -0.02 * (y_r1 - y_r0) / 2)
     curb = np.where(road, 0.0, 0.14)
-    und = 0.06 * _smooth_noise(rng, X.shape, 12.0)
-    Z = slope * X + camber + curb + und + 0.004 * rng.normal(size=X.shape)
+    und = 0.06 * _smooth_noise(rng, gx.shape, 12.0)
+    Z = slope * gx + camber + curb + und + 0.004 * rng.normal(size=gx.shape)
     ground = Ground(xs, ys, Z)
     refl = np.where(road[:-1, :-1], 0.15, 0.3) * (1 + 0.15 * rng.normal(size=(len(ys) - 1, len(xs) - 1)))
-    parts: list[Mesh] = [M.heightfield(xs, ys, Z, np.clip(refl, 0.05, 0.6))]
+    parts: list[Mesh] = [mk.heightfield(xs, ys, Z, np.clip(refl, 0.05, 0.6))]
     for yl in (0.0,):  # lane marking: brighter dashes
         for x0 in np.arange(-half_len, half_len, 9.0):
-            parts.append(M.box((3.0, 0.15, 0.02), (x0, yl, float(ground.z_at(x0, yl)) + 0.005), 0, 0.8))
+            parts.append(mk.box((3.0, 0.15, 0.02), (x0, yl, float(ground.z_at(x0, yl)) + 0.005), 0, 0.8))
     # buildings along both sides
     for side in (-1, 1):
         edge = (y_r0 - walk_w) if side < 0 else (y_r1 + walk_w)
@@ -522,11 +524,11 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
             cx = x + bw / 2
             cy = edge + side * (setback + bd / 2)
             z0 = float(ground.z_at(cx, edge))
-            parts.append(M.box((bw, bd, bh + 1), (cx, cy, z0 + bh / 2 - 0.5), 0, float(rng.uniform(0.2, 0.5))))
+            parts.append(mk.box((bw, bd, bh + 1), (cx, cy, z0 + bh / 2 - 0.5), 0, float(rng.uniform(0.2, 0.5))))
             for _ in range(int(rng.integers(0, 6))):  # balconies, pillars, signs
                 fx = cx + rng.uniform(-bw / 2 + 1, bw / 2 - 1)
                 fz = z0 + rng.uniform(0.5, bh - 1)
-                parts.append(M.box((rng.uniform(1, 4), rng.uniform(0.3, 1.2), rng.uniform(0.1, 1.0)),
+                parts.append(mk.box((rng.uniform(1, 4), rng.uniform(0.3, 1.2), rng.uniform(0.1, 1.0)),
                                    (fx, edge + side * setback, fz), 0, float(rng.uniform(0.2, 0.7))))
             x += bw + gap
     lay = Layout(rng)
@@ -536,13 +538,13 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
         ytree = (y_r0 - 1.6) if side < 0 else (y_r1 + 1.6)
         x = -half_len + rng.uniform(0, 10)
         while x < half_len:
-            parts.append(M.pole((x, ycurb, float(ground.z_at(x, ycurb))), float(rng.uniform(6, 8)), 0.1, True))
+            parts.append(mk.pole((x, ycurb, float(ground.z_at(x, ycurb))), float(rng.uniform(6, 8)), 0.1, True))
             lay.circles.append((np.array([x, ycurb]), 0.4))
             x += rng.uniform(25, 35)
         x = -half_len + rng.uniform(0, 8)
         while x < half_len:
             if rng.random() < 0.6:
-                parts.append(M.tree((x, ytree, float(ground.z_at(x, ytree))), rng, float(rng.uniform(5, 9))))
+                parts.append(mk.tree((x, ytree, float(ground.z_at(x, ytree))), rng, float(rng.uniform(5, 9))))
                 lay.circles.append((np.array([x, ytree]), 0.8))
             x += rng.uniform(8, 15)
     # reference on a roadside pole
@@ -550,7 +552,7 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
     ref_xy = np.array([rng.uniform(-20, 20), (y_r0 - 0.8) if side < 0 else (y_r1 + 0.8)])
     ref_h = rng.uniform(3.5, 5.0)
     zr = float(ground.z_at(*ref_xy))
-    parts.append(M.cylinder(0.09, ref_h - 0.12, (*ref_xy, zr), 10, 0.5))
+    parts.append(mk.cylinder(0.09, ref_h - 0.12, (*ref_xy, zr), 10, 0.5))
     T_ref = poses_from_ypr(np.array([[*ref_xy, zr + ref_h]]), rng.uniform(-np.pi, np.pi),
                            np.radians(rng.uniform(-1.5, 1.5)), np.radians(rng.uniform(-1.5, 1.5)))[0]
     ids = _Ids()
@@ -565,9 +567,9 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
     size = (float(rig_rng.uniform(4.3, 4.8)), 1.8, float(rig_rng.uniform(1.45, 1.6)))
     T_car_mount = poses_from_ypr(np.array([[0.25 * size[0], 0.0, size[2] + 0.22]]), 0.0,
                                  np.radians(rng.uniform(2, 6)))[0]
-    rack = Mesh.concat([M.box((1.2, 1.3, 0.06), (0.1 * size[0], 0, size[2] + 0.05), 0, 0.3),
-                        M.box((0.09, 0.1, 0.08), (0, 0, 0), 0, 0.3).transformed(T_car_mount),
-                        M.cylinder(0.075, 0.03, (0, 0, 0.29), 10, 0.6).transformed(T_car_mount)])
+    rack = Mesh.concat([mk.box((1.2, 1.3, 0.06), (0.1 * size[0], 0, size[2] + 0.05), 0, 0.3),
+                        mk.box((0.09, 0.1, 0.08), (0, 0, 0), 0, 0.3).transformed(T_car_mount),
+                        mk.cylinder(0.075, 0.03, (0, 0, 0.29), 10, 0.6).transformed(T_car_mount)])
     rig = Car(ids(), rig_motion, ground, rig_rng, extra_body=rack, kind="rig_vehicle", size=size)
     actors.append(rig)
 
