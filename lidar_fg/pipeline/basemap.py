@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lidar_fg.arrays import unique_keys
 from lidar_fg.config import Config
 
 _B = 21  # bits per axis in packed voxel keys
@@ -36,6 +37,7 @@ class BaseMapConfig(Config):
     static_fraction: float = 0.5  # occupied in at least this fraction of windows -> static
     min_windows: int = 3  # fewer windows than this: every occupied voxel counts as static
     free_space_rays: int = 6000  # rays per frame traced for free-space evidence (0: occupancy counts only)
+    free_space_max_range: float = 40.0  # m; rays are traced this far at most (cost grows with length)
     neighbour_voxels: int = 1  # motion test: a point is static when a static voxel is within this many voxels
     cell_size: float = 0.25  # elevation grid
     elevation_margin: float = 0.15
@@ -142,7 +144,9 @@ class ElevationGrid:
         return inside & np.isfinite(g) & (h <= e + self.margin)
 
 
-def free_space_keys(points: np.ndarray, origin: np.ndarray, voxel: float, max_rays: int, rng) -> np.ndarray:
+def free_space_keys(
+    points: np.ndarray, origin: np.ndarray, voxel: float, max_rays: int, rng, max_range: float = np.inf
+) -> np.ndarray:
     """Keys of the voxels that rays from ``origin`` to ``points`` pass through.
 
     A ray stops short of its return by 1.5 voxels divided by the sine of its elevation angle (capped at
@@ -155,14 +159,14 @@ def free_space_keys(points: np.ndarray, origin: np.ndarray, voxel: float, max_ra
     r = np.linalg.norm(d, axis=1)
     sin_el = np.abs(d[:, 2]) / np.maximum(r, 1e-9)
     stop = np.minimum(1.5 * voxel / np.maximum(sin_el, 1e-3), 10 * voxel)
-    n = np.floor((r - stop) / voxel).astype(np.int64).clip(min=0)
+    n = np.floor((np.minimum(r - stop, max_range)) / voxel).astype(np.int64).clip(min=0)
     if n.sum() == 0:
         return np.zeros(0, np.int64)
     ray = np.repeat(np.arange(len(points)), n)
     step = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
     s = (step + 0.5) * voxel / np.maximum(r[ray], 1e-9)
     samples = origin + d[ray] * s[:, None]
-    return np.unique(voxel_keys(samples, voxel))
+    return unique_keys(voxel_keys(samples, voxel))
 
 
 class BaseMapBuilder:
@@ -209,19 +213,19 @@ class BaseMapBuilder:
         for w, fr in zip(self._windows, self._free, strict=True):
             pts = np.concatenate(w) if w else np.zeros((0, 3))
             k = voxel_keys(pts, cfg.voxel_size)
-            uk, inv = np.unique(k, return_inverse=True)
+            uk, inv = unique_keys(k, return_inverse=True)
             occ_keys.append(uk)
             sums.append(np.stack([np.bincount(inv, pts[:, a], len(uk)) for a in range(3)], 1))
             counts.append(np.bincount(inv, minlength=len(uk)))
             if fr:
-                f = np.unique(np.concatenate(fr))
+                f = unique_keys(np.concatenate(fr))
                 free_keys.append(f[~np.isin(f, uk, assume_unique=True)])
-        uk, inv, n_occ = np.unique(np.concatenate(occ_keys), return_inverse=True, return_counts=True)
+        uk, inv, n_occ = unique_keys(np.concatenate(occ_keys), return_inverse=True, return_counts=True)
         s = np.stack([np.bincount(inv, np.concatenate(sums)[:, a], len(uk)) for a in range(3)], 1)
         c = np.bincount(inv, np.concatenate(counts), len(uk))
         n_w = len(self._windows)
         if free_keys:
-            fk, n_free_u = np.unique(np.concatenate(free_keys), return_counts=True)
+            fk, n_free_u = unique_keys(np.concatenate(free_keys), return_counts=True)
             pos = np.minimum(np.searchsorted(fk, uk), len(fk) - 1)
             n_free = np.where(fk[pos] == uk, n_free_u[pos], 0)
             ratio = n_occ / (n_occ + n_free)
@@ -232,7 +236,7 @@ class BaseMapBuilder:
             static = n_occ >= need
         keys = uk[static]
         centroids = s[static] / c[static, None]
-        dil = np.unique((keys[:, None] + _neighbour_offsets(cfg.neighbour_voxels)[None, :]).ravel())
+        dil = unique_keys((keys[:, None] + _neighbour_offsets(cfg.neighbour_voxels)[None, :]).ravel())
         grid = self._elevation_grid() if cfg.method == "elevation_grid" else None
         ground = GroundGrid.from_points(centroids, cfg.cell_size * 2) if len(centroids) else None
         return BaseMap(cfg, centroids, keys, dil, n_w, ratio[static], grid, ground)

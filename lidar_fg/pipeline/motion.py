@@ -101,9 +101,18 @@ def euclidean_clusters(points: np.ndarray, eps: float, min_points: int) -> np.nd
 
 
 def detect_objects(
-    points_map: np.ndarray, basemap: BaseMap, frame: int, t: float, cfg: MotionConfig
+    points_map: np.ndarray,
+    basemap: BaseMap,
+    frame: int,
+    t: float,
+    cfg: MotionConfig,
+    point_times: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[Cluster]]:
-    """Moving mask and the clusters of moving points of one reference frame."""
+    """Moving mask and the clusters of moving points of one reference frame.
+
+    A cluster's time is the mean of its points' times when ``point_times`` (absolute, reference clock)
+    are given (a sweep lasts 100 ms; the object was seen at its own instant), else the frame time ``t``.
+    """
     moving = moving_mask(points_map, basemap)
     idx = np.flatnonzero(moving)
     labels = euclidean_clusters(points_map[idx], cfg.cluster_eps, cfg.min_cluster_points)
@@ -115,7 +124,8 @@ def detect_objects(
     for k in range(labels.max() + 1 if len(labels) else 0):
         sel = idx[labels == k]
         p = points_map[sel]
-        c = Cluster(frame, t, p.mean(axis=0), p.min(axis=0), p.max(axis=0), sel)
+        tc = float(point_times[sel].mean()) if point_times is not None else t
+        c = Cluster(frame, tc, p.mean(axis=0), p.min(axis=0), p.max(axis=0), sel)
         if c.extent <= cfg.max_cluster_extent:
             clusters.append(c)
             moving[sel] = True

@@ -16,8 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lidar_fg.arrays import unique_keys
 from lidar_fg.config import Config
 from lidar_fg.geometry import make_T, transform_points
+from lidar_fg.pipeline.basemap import voxel_keys
 from lidar_fg.types import Frame
 
 
@@ -80,8 +82,7 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Indices of one representative point per voxel (the first in input order), sorted."""
     if voxel <= 0 or len(points) == 0:
         return np.arange(len(points))
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, idx = np.unique(keys, axis=0, return_index=True)
+    _, idx = unique_keys(voxel_keys(points, voxel), return_index=True)
     return np.sort(idx)
 
 

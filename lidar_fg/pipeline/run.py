@@ -1,0 +1,171 @@
+"""Paper stages a-c over a dataset: the reference model (base map, moving objects, tracks, cleaned map)
+and the target's initial poses.
+
+    ref = build_reference_model(dataset.reference, cfg)          # a. + b. + c. on the reference side
+    init = initialise_target(ref, dataset.target, cfg)           # a. + b. (rig, initial pose) on the target side
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lidar_fg.config import Config
+from lidar_fg.errors import InputError
+from lidar_fg.geometry import invert, transform_points
+from lidar_fg.pipeline.basemap import BaseMap, BaseMapBuilder, BaseMapConfig
+from lidar_fg.pipeline.clean import CleanConfig, Plane, Region, common_region, fill_ground, fit_planes
+from lidar_fg.pipeline.locate import (
+    LocateConfig,
+    RigObservation,
+    global_registration,
+    identify_rig,
+    pose_from_gnss_ahrs,
+)
+from lidar_fg.pipeline.motion import Cluster, MotionConfig, ObjectTracker, Track, detect_objects
+from lidar_fg.pipeline.preprocess import (
+    PreparedFrame,
+    PreprocessConfig,
+    map_origin,
+    preprocess_reference,
+    preprocess_target,
+)
+from lidar_fg.timing import Timings
+from lidar_fg.types import GnssSeries, Recording
+
+
+@dataclass
+class PipelineConfig(Config):
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    basemap: BaseMapConfig = field(default_factory=BaseMapConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    locate: LocateConfig = field(default_factory=LocateConfig)
+    clean: CleanConfig = field(default_factory=CleanConfig)
+    basemap_max_frames: int = 0  # reference frames used for the base map (0: all)
+    global_reg_frames: int = 10  # levelled target frames accumulated for global registration (fixed targets)
+
+
+@dataclass
+class ReferenceModel:
+    """What the trusted reference gives: its frames in the map frame, the base map and the moving objects."""
+
+    T_map_world: np.ndarray
+    T_map_sensor: np.ndarray
+    frames: list[PreparedFrame]
+    times: np.ndarray  # reference-clock time of each frame's stamp
+    basemap: BaseMap
+    moving: list[np.ndarray]  # per frame: moving mask over the prepared points
+    clusters: list[list[Cluster]]
+    tracks: list[Track]
+    planes: list[Plane]
+    ground_fill: np.ndarray  # ground points added where the reference left gaps
+    timings: Timings
+
+    @property
+    def map_points(self) -> np.ndarray:
+        """Static map for registration: base-map voxel centroids plus the filled ground."""
+        return np.vstack([self.basemap.points, self.ground_fill])
+
+
+@dataclass
+class TargetInit:
+    """Initial target poses (map frame) and how they were obtained."""
+
+    T_map_sensor: np.ndarray  # (K, 4, 4), one per target frame
+    method: str  # "gnss_ahrs" | "given" | "global_registration"
+    rig: RigObservation | None = None
+    fitness: float = float("nan")
+    region: Region | None = None
+    timings: Timings = field(default_factory=Timings)
+
+
+def _progress(it, total: int, desc: str, enabled: bool):
+    if not enabled:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, total=total, desc=desc, unit="frame", leave=False)
+
+
+def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, progress: bool = False) -> ReferenceModel:
+    """Stages a-c on the reference: preprocess every frame, build the base map, detect and track moving
+    objects, fit ground and wall planes and fill ground gaps."""
+    cfg = cfg or PipelineConfig()
+    if not ref.info.is_reference or ref.info.T_world_sensor is None:
+        raise InputError(f"scanner '{ref.name}' is not a surveyed reference")
+    timings = Timings()
+    T_map_world = map_origin(ref.info.T_world_sensor)
+    T_map_sensor = T_map_world @ ref.info.T_world_sensor
+    origin = T_map_sensor[:3, 3]
+    frames, times = [], ref.stamps.copy()  # reference clock = GNSS time: stamps are true times
+    for frame in _progress(ref, len(ref), "reference: preprocess", progress):
+        with timings.timer("preprocess.reference"):
+            frames.append(preprocess_reference(frame, T_map_sensor, cfg.preprocess))
+    n_map = len(frames) if cfg.basemap_max_frames <= 0 else min(cfg.basemap_max_frames, len(frames))
+    with timings.timer("basemap.build"):
+        builder = BaseMapBuilder(cfg.basemap)
+        for p, t in zip(frames[:n_map], times[:n_map], strict=True):
+            builder.add(p.points, t, origin=origin)
+        basemap = builder.build()
+    tracker = ObjectTracker(cfg.motion)
+    moving, clusters = [], []
+    for k, (p, t) in enumerate(_progress(zip(frames, times, strict=True), len(frames), "reference: motion", progress)):
+        with timings.timer("locate.motion"):
+            point_t = t + p.t if p.t is not None else None
+            mv, cl = detect_objects(p.points, basemap, k, t, cfg.motion, point_times=point_t)
+            tracker.update(cl, t)
+        moving.append(mv)
+        clusters.append(cl)
+    with timings.timer("clean.planes_and_fill"):
+        planes = fit_planes(basemap.points, cfg.clean)
+        ground_idx = np.concatenate([p.index for p in planes if p.kind == "ground"] or [np.zeros(0, np.int64)])
+        fill = fill_ground(basemap.points[ground_idx], cfg.clean)
+    return ReferenceModel(
+        T_map_world, T_map_sensor, frames, times, basemap, moving, clusters, tracker.tracks, planes, fill, timings
+    )
+
+
+def gnss_in_map(gnss: GnssSeries, T_map_world: np.ndarray) -> GnssSeries:
+    return GnssSeries(gnss.t, transform_points(T_map_world, gnss.xyz), gnss.sigma)
+
+
+def initialise_target(
+    ref: ReferenceModel, tgt: Recording, cfg: PipelineConfig | None = None, progress: bool = False
+) -> TargetInit:
+    """Initial ``T_map_sensor`` for every target frame: from GNSS + AHRS (with the rig identified among the
+    reference's moving objects), from a given pose, or from global registration against the base map."""
+    cfg = cfg or PipelineConfig()
+    timings = Timings()
+    K = len(tgt)
+    if tgt.gnss is not None and len(tgt.gnss) >= 2:
+        with timings.timer("locate.rig"):
+            gnss_map = gnss_in_map(tgt.gnss, ref.T_map_world)
+            rig = identify_rig(ref.tracks, gnss_map, cfg.locate)
+        poses = np.stack([pose_from_gnss_ahrs(s, 0.0, gnss_map, tgt.ahrs, tgt.info.gnss_lever_arm) for s in tgt.stamps])
+        init = TargetInit(poses, "gnss_ahrs", rig=rig, timings=timings)
+    elif tgt.info.T_world_sensor is not None:
+        init = TargetInit(np.tile(ref.T_map_world @ tgt.info.T_world_sensor, (K, 1, 1)), "given", timings=timings)
+    else:
+        with timings.timer("locate.global_registration"):
+            n = min(cfg.global_reg_frames, K)
+            first = preprocess_target(tgt[0], cfg.preprocess)
+            acc = [first.points]
+            for k in range(1, n):  # a fixed target: frames share one levelling
+                f = tgt[k]
+                acc.append(
+                    transform_points(
+                        first.T_out_sensor, f.points[preprocess_target(f, cfg.preprocess, level=False).index]
+                    )
+                )
+            T_map_level, fitness = global_registration(np.vstack(acc), ref.map_points, cfg.locate)
+        T = T_map_level @ first.T_out_sensor
+        init = TargetInit(np.tile(T, (K, 1, 1)), "global_registration", fitness=fitness, timings=timings)
+    with timings.timer("clean.region"):
+        f0 = tgt[0]
+        init.region = common_region(ref.basemap.points, transform_points(init.T_map_sensor[0], f0.points), cfg.clean)
+    return init
+
+
+def T_world_map(ref: ReferenceModel) -> np.ndarray:
+    return invert(ref.T_map_world)
