@@ -14,37 +14,50 @@ def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
 
-def evaluate_motion(ds: Dataset, ref: ReferenceModel, max_range: float = 30.0) -> dict:
-    """Point-level precision/recall of moving points for actors within ``max_range`` of the reference,
-    and false moving points / false clusters on static structure per frame."""
+def _moving_actor_ids(actors: dict, t: float, min_speed: float) -> set[int]:
+    """Actors whose speed (3D, so jumpers count) at time ``t`` exceeds ``min_speed``."""
+    times, pos = actors["times"], actors["positions"]
+    if len(times) < 2:
+        return set()
+    i = int(np.clip(np.searchsorted(times, t), 1, len(times) - 1))
+    v = np.linalg.norm(pos[:, i] - pos[:, i - 1], axis=1) / max(times[i] - times[i - 1], 1e-6)
+    return {int(a) for a, s in zip(actors["ids"], v, strict=True) if s > min_speed}
+
+
+def evaluate_motion(ds: Dataset, ref: ReferenceModel, max_range: float = 30.0, min_speed: float = 0.2) -> dict:
+    """Moving-point detection against the truth, for points within ``max_range`` of the reference.
+
+    ``recall``: of the points of actors moving faster than ``min_speed`` (standing/sitting actors are part of
+    the static scene while they stay); ``precision``: of the points flagged moving, the share on actors;
+    false moving points / false clusters on static structure per frame (all ranges).
+    """
     truth = ds.truth()
     rec = ds.reference
+    actors = truth.actors()
+    kinds = dict(zip(actors["ids"].tolist(), actors["kind"].tolist(), strict=True))
     origin = ref.T_map_sensor[:3, 3]
     tp = fp = fn = 0
     false_pts, false_clusters, per_kind = [], [], {}
     for k, prep in enumerate(ref.frames):
         labels = truth.labels(rec.name, int(rec.stamps_ns[k]))[prep.index]
         near = np.linalg.norm(prep.points - origin, axis=1) <= max_range
-        actor, pred = labels > 0, ref.moving[k]
-        tp += int((actor & pred & near).sum())
-        fp += int((~actor & pred & near).sum())
-        fn += int((actor & ~pred & near).sum())
-        false_pts.append(int((~actor & pred).sum()))
+        moving_ids = _moving_actor_ids(actors, ref.times[k] + 0.05, min_speed)
+        is_moving_actor = np.isin(labels, list(moving_ids)) & (labels > 0)
+        pred = ref.moving[k]
+        tp += int((is_moving_actor & pred & near).sum())
+        fn += int((is_moving_actor & ~pred & near).sum())
+        fp += int(((labels == 0) & pred & near).sum())
+        false_pts.append(int(((labels == 0) & pred).sum()))
         false_clusters.append(sum(1 for c in ref.clusters[k] if np.mean(labels[c.index] == 0) > 0.5))
-    actors = truth.actors()
-    kinds = dict(zip(actors["ids"].tolist(), actors["kind"].tolist(), strict=True))
-    for k, prep in enumerate(ref.frames):  # recall per actor kind (pedestrian, jumper, car, rig, ...)
-        labels = truth.labels(rec.name, int(rec.stamps_ns[k]))[prep.index]
-        near = np.linalg.norm(prep.points - origin, axis=1) <= max_range
-        for a in np.unique(labels[(labels > 0) & near]):
+        for a in np.unique(labels[is_moving_actor & near]):
             m = (labels == a) & near
             d = per_kind.setdefault(kinds.get(int(a), "unknown"), [0, 0])
-            d[0] += int((m & ref.moving[k]).sum())
+            d[0] += int((m & pred).sum())
             d[1] += int(m.sum())
     return {
         "precision": tp / max(tp + fp, 1),
         "recall": tp / max(tp + fn, 1),
-        "actor_points_within_range": tp + fn,
+        "moving_actor_points_within_range": tp + fn,
         "recall_by_kind": {k: v[0] / max(v[1], 1) for k, v in sorted(per_kind.items())},
         "false_moving_points_per_frame": float(np.mean(false_pts)),
         "false_clusters_per_frame": float(np.mean(false_clusters)),
