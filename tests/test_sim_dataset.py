@@ -32,7 +32,7 @@ def runs(tmp_path_factory) -> dict[str, Path]:
 
 
 def _labels(root: Path, scanner: str, stamp_ns: int) -> np.ndarray:
-    return np.load(root / "truth" / "labels" / scanner / f"{stamp_ns}.npz")["label"]
+    return read_truth(root / "truth").labels(scanner, stamp_ns)
 
 
 def test_scenario_names():
@@ -104,7 +104,7 @@ def test_moving_actor_points_sit_on_truth_tracks(runs, name):
     """Reference points labelled as an actor lie in its truth box at their per-point times, not 1 m along the track."""
     root = runs[name]
     ds = load_dataset(root)
-    a = np.load(root / "truth" / "actors.npz")
+    a = read_truth(root / "truth").actors()
     speed = np.linalg.norm(np.diff(a["positions"], axis=1), axis=2).max(1) / np.diff(a["times"])[0]
     T = ds.reference.info.T_world_sensor
     right, wrong, n_moving = [], [], 0
@@ -227,3 +227,12 @@ def test_attacks_reserved(tmp_path):
     with pytest.raises(LidarFgError, match=r"not implemented yet \(issue 7\): tree"):
         simulate("rooftop", tmp_path / "x", frames=1, attacks=("tree:start=10,end=50",), progress=False)
     assert not (tmp_path / "x").exists()
+
+
+def test_gnss_latlon_option(tmp_path):
+    cfg = ScenarioConfig.from_dict({"gnss": {"latlon": True}})
+    a = simulate("rooftop", tmp_path / "ll", frames=1, seed=5, config=cfg, progress=False)
+    b = simulate("rooftop", tmp_path / "xy", frames=1, seed=5, progress=False)
+    assert "lat" in (a / "target" / "gnss.csv").read_text().splitlines()[0]
+    ga, gb = load_dataset(a).target.gnss, load_dataset(b).target.gnss
+    assert np.allclose(ga.t, gb.t) and np.abs(ga.xyz - gb.xyz).max() < 1e-3

@@ -22,6 +22,14 @@ def rooftop_300(ctx: BenchContext) -> dict:
     n_tgt = len(list((out / "target" / "frames").iterdir()))
     ctx.add("per_target_frame", wall / max(n_tgt, 1))
     ppf = {scene["models"][role]: v for role, v in scene["points_per_frame"].items()}
-    return {"frames": frames, "target_frames_written": n_tgt, "reference_frames_written": n_ref,
-            "wall_s": wall, "frames_per_s": n_tgt / wall, "sweeps_per_s": (n_ref + n_tgt) / wall,
-            "points_per_frame": ppf, "static_triangles": scene["n_static_triangles"], "actors": scene["n_actors"]}
+    return {
+        "frames": frames,
+        "target_frames_written": n_tgt,
+        "reference_frames_written": n_ref,
+        "wall_s": wall,
+        "frames_per_s": n_tgt / wall,
+        "sweeps_per_s": (n_ref + n_tgt) / wall,
+        "points_per_frame": ppf,
+        "static_triangles": scene["n_static_triangles"],
+        "actors": scene["n_actors"],
+    }
