@@ -149,17 +149,16 @@ def free_space_keys(
 ) -> np.ndarray:
     """Keys of the voxels that rays from ``origin`` to ``points`` pass through.
 
-    A ray stops short of its return by 1.5 voxels divided by the sine of its elevation angle (capped at
-    10 voxels): a ray grazing the ground would otherwise mark the ground voxels in front of its return as
-    free.
+    A ray stops 1.5 voxels short of its return. A ray grazing the ground marks some ground voxels in front
+    of its return free; measured on the simulator this costs nothing, because the motion test also
+    accepts a static neighbour voxel (``neighbour_voxels``). Excluding the lowest voxels of each column
+    from free marks was tried and hurt: where the ground is never hit, the lowest voxel is a person's feet.
     """
     if len(points) > max_rays:
         points = points[rng.choice(len(points), max_rays, replace=False)]
     d = points - origin
     r = np.linalg.norm(d, axis=1)
-    sin_el = np.abs(d[:, 2]) / np.maximum(r, 1e-9)
-    stop = np.minimum(1.5 * voxel / np.maximum(sin_el, 1e-3), 10 * voxel)
-    n = np.floor((np.minimum(r - stop, max_range)) / voxel).astype(np.int64).clip(min=0)
+    n = np.floor((np.minimum(r - 1.5 * voxel, max_range)) / voxel).astype(np.int64).clip(min=0)
     if n.sum() == 0:
         return np.zeros(0, np.int64)
     ray = np.repeat(np.arange(len(points)), n)
