@@ -18,8 +18,10 @@ from lidar_fg.pipeline.basemap import BaseMap
 
 @dataclass
 class MotionConfig(Config):
-    cluster_eps: float = 0.5  # m, Euclidean clustering distance
-    min_cluster_points: int = 8  # smaller clusters are noise
+    cluster_eps: float = 0.5  # m, Euclidean clustering distance near the sensor ...
+    cluster_eps_per_m: float = 0.03  # ... growing with range (a spinning scanner's rings spread with distance)
+    cluster_eps_max: float = 1.0  # m, upper bound of the range-grown distance
+    min_cluster_points: int = 6  # smaller clusters are noise
     max_cluster_extent: float = 8.0  # m; larger "objects" are unmapped structure, not actors
     track_gate: float = 1.5  # m, association gate beyond the constant-velocity prediction
     max_speed: float = 15.0  # m/s, bounds the gate for new tracks
@@ -84,12 +86,28 @@ def moving_mask(points_map: np.ndarray, basemap: BaseMap) -> np.ndarray:
     return ~basemap.static_mask(points_map)
 
 
-def euclidean_clusters(points: np.ndarray, eps: float, min_points: int) -> np.ndarray:
-    """Cluster label per point (-1 for points in clusters smaller than ``min_points``)."""
+def euclidean_clusters(
+    points: np.ndarray,
+    eps: float,
+    min_points: int,
+    ranges: np.ndarray | None = None,
+    eps_per_m: float = 0.0,
+    eps_max: float = np.inf,
+) -> np.ndarray:
+    """Cluster label per point (-1 for points in clusters smaller than ``min_points``).
+
+    Two points link when closer than ``min(eps + eps_per_m * range, eps_max)`` (the nearer point's range).
+    """
     n = len(points)
     if n == 0:
         return np.zeros(0, np.int64)
-    pairs = cKDTree(points).query_pairs(eps, output_type="ndarray")
+    if ranges is None or eps_per_m <= 0:
+        pairs = cKDTree(points).query_pairs(eps, output_type="ndarray")
+    else:
+        reach = np.minimum(eps + eps_per_m * ranges, max(eps, eps_max))
+        pairs = cKDTree(points).query_pairs(float(reach.max()), output_type="ndarray")
+        d = np.linalg.norm(points[pairs[:, 0]] - points[pairs[:, 1]], axis=1)
+        pairs = pairs[d <= np.minimum(reach[pairs[:, 0]], reach[pairs[:, 1]])]
     g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     _, labels = connected_components(g, directed=False)
     sizes = np.bincount(labels)
@@ -107,15 +125,20 @@ def detect_objects(
     t: float,
     cfg: MotionConfig,
     point_times: np.ndarray | None = None,
+    origin: np.ndarray | None = None,
 ) -> tuple[np.ndarray, list[Cluster]]:
     """Moving mask and the clusters of moving points of one reference frame.
 
     A cluster's time is the mean of its points' times when ``point_times`` (absolute, reference clock)
     are given (a sweep lasts 100 ms; the object was seen at its own instant), else the frame time ``t``.
+    ``origin`` (the sensor position) makes the clustering distance grow with range.
     """
     moving = moving_mask(points_map, basemap)
     idx = np.flatnonzero(moving)
-    labels = euclidean_clusters(points_map[idx], cfg.cluster_eps, cfg.min_cluster_points)
+    ranges = None if origin is None else np.linalg.norm(points_map[idx] - origin, axis=1)
+    labels = euclidean_clusters(
+        points_map[idx], cfg.cluster_eps, cfg.min_cluster_points, ranges, cfg.cluster_eps_per_m, cfg.cluster_eps_max
+    )
     keep = labels >= 0
     if cfg.grow_radius > 0 and keep.any():
         idx, labels = _grow(points_map, idx[keep], labels[keep], moving, basemap, cfg)

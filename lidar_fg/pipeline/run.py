@@ -113,7 +113,7 @@ def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, pro
     for k, (p, t) in enumerate(_progress(zip(frames, times, strict=True), len(frames), "reference: motion", progress)):
         with timings.timer("locate.motion"):
             point_t = t + p.t if p.t is not None else None
-            mv, cl = detect_objects(p.points, basemap, k, t, cfg.motion, point_times=point_t)
+            mv, cl = detect_objects(p.points, basemap, k, t, cfg.motion, point_times=point_t, origin=origin)
             tracker.update(cl, t)
         moving.append(mv)
         clusters.append(cl)
