@@ -119,13 +119,16 @@ def test_clusters_and_tracks():
     for k in range(20):
         builder.add(_static_scene(rng, 3000, 1500), 0.1 * k)
     bm = builder.build()
-    tracker = ObjectTracker(MotionConfig())
+    # the static scene is re-sampled at random each frame (not ray cast), which leaves a few unexplained points:
+    # a 10-point minimum keeps those out; the two 150-point people are what is tested
+    mcfg = MotionConfig(min_cluster_points=10)
+    tracker = ObjectTracker(mcfg)
     for k in range(15):
         t = 0.1 * k
         p = np.vstack(
             [_static_scene(rng, 3000, 1500), _person(rng, [-8 + 1.5 * t, 2, 0]), _person(rng, [5, 8 - 1.0 * t, 0])]
         )
-        _, clusters = detect_objects(p, bm, k, t, MotionConfig())
+        _, clusters = detect_objects(p, bm, k, t, mcfg)
         assert len(clusters) == 2
         tracker.update(clusters, t)
     assert len(tracker.tracks) == 2
