@@ -68,3 +68,32 @@ def _playground(ctx: BenchContext) -> dict:
 @benchmark("pipeline.street", "stages a-c on street (roadside reference, vehicle-mounted target)")
 def _street(ctx: BenchContext) -> dict:
     return run_stages(ctx, "street", 40 if ctx.quick else 300)
+
+
+@benchmark("pipeline.basemap_methods", "base map: per-voxel temporal statistics vs the paper's elevation grid")
+def _basemap_methods(ctx: BenchContext) -> dict:
+    """Moving-point precision/recall of both base-map models on all three scenarios (100 frames, seed 1)."""
+    from lidar_fg.pipeline.basemap import BaseMapConfig
+    from lidar_fg.sim import simulate
+
+    out = {}
+    for scenario in ("rooftop", "playground", "street"):
+        ds = load_dataset(
+            simulate(scenario, out=ctx.tmp / scenario, frames=30 if ctx.quick else 100, seed=1, progress=False)
+        )
+        for method in ("voxel_temporal", "elevation_grid"):
+            cfg = PipelineConfig(basemap=BaseMapConfig(method=method))
+            with ctx.timer(f"{scenario}.{method}.reference_model"):
+                ref = build_reference_model(ds.reference, cfg)
+            m = evaluate_motion(ds, ref)
+            out[f"{scenario}.{method}"] = {
+                k: m[k]
+                for k in (
+                    "precision",
+                    "recall",
+                    "recall_by_kind",
+                    "false_moving_points_per_frame",
+                    "false_clusters_per_frame",
+                )
+            }
+    return out
