@@ -151,7 +151,7 @@ def to_markdown(results: dict) -> str:
             lines.append(f"| {name} | {tname} | {s['n']} | {s['median_ms']:.2f} | {s['p95_ms']:.2f} |")
     lines += ["", "| benchmark | metric | value |", "|---|---|---|"]
     for name, e in results["benchmarks"].items():
-        for k, v in _flatten(e["metrics"]).items():
+        for k, v in _flatten({m: x for m, x in e["metrics"].items() if m != "config"}).items():  # config: JSON only
             lines.append(f"| {name} | {k} | {_fmt(v)} |")
     return "\n".join(lines) + "\n"
 
