@@ -1,0 +1,30 @@
+"""The notebooks run top to bottom (executed with nbclient on the project's kernel)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_runs(path):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(path, as_version=4)
+    from jupyter_client.kernelspec import KernelSpecManager
+
+    km = KernelSpecManager()
+    name = "python3" if "python3" in km.find_kernel_specs() else None
+    if name is None:
+        pytest.skip("no python3 kernel installed")
+    client = nbclient.NotebookClient(
+        nb, timeout=300, kernel_name=name, resources={"metadata": {"path": str(path.parent)}}
+    )
+    client.execute()
+    errors = [
+        o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.get("output_type") == "error"
+    ]
+    assert not errors, errors
