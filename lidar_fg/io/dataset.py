@@ -205,7 +205,10 @@ class DatasetWriter:
         meta: Mapping | None = None,
         frame_format: str = "npz",
         overwrite: bool = False,
+        compress: bool | None = None,
     ):
+        """``compress``: None uses each format's default (NPZ compressed, PCD/PLY not); see ``write_frame``."""
+        self.compress = compress
         self.root = Path(root)
         if self.root.exists() and any(self.root.iterdir()):
             if not overwrite:
@@ -240,7 +243,7 @@ class DatasetWriter:
             kind = "duplicate" if frame.stamp_ns == last else "decreasing"
             raise InputError(f"{kind} stamp {frame.stamp_ns} ns after {last} ns", self.root / scanner, frame.index)
         self._last_stamp[scanner] = frame.stamp_ns
-        return write_frame(self.root / scanner / "frames" / f"{frame.stamp_ns}{self.ext}", frame)
+        return write_frame(self.root / scanner / "frames" / f"{frame.stamp_ns}{self.ext}", frame, self.compress)
 
     def write_gnss(self, scanner: str, gnss: GnssSeries, latlon: bool = False) -> Path:
         if latlon and not self.crs:
