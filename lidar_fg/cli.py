@@ -98,10 +98,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from lidar_fg.bench import registry, run
+    from lidar_fg.bench import all_benchmarks, run
 
     if args.list:
-        for name, b in registry().items():
+        for name, b in all_benchmarks().items():
             print(f"{name:32s} {b.description}")
         return 0
     run(args.names or None, out=Path(args.out), quick=args.quick)

@@ -52,7 +52,7 @@ def benchmark(name: str, description: str = "") -> Callable:
     return deco
 
 
-def registry() -> dict[str, Benchmark]:
+def all_benchmarks() -> dict[str, Benchmark]:
     """All benchmarks, importing the modules that define them."""
     from lidar_fg.bench import entries  # noqa: F401  (registers on import)
 
@@ -94,7 +94,7 @@ def run(
     patterns: list[str] | None = None, out: Path | None = None, quick: bool = False, echo: Callable[[str], None] = print
 ) -> dict:
     """Run the benchmarks whose names match any glob in ``patterns``; write ``bench.json`` and ``bench.md``."""
-    benches = registry()
+    benches = all_benchmarks()
     chosen = [b for n, b in benches.items() if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
     if not chosen:
         raise ValueError(f"no benchmark matches {patterns}; known: {', '.join(benches)}")
