@@ -1,0 +1,158 @@
+"""Kalman-tracked clock: a filterpy ``KalmanFilter`` on [bias (s), drift (s/s)] fed by time matches.
+
+It predicts the offset of the next frame (and so the search window of the similarity stage) and gates
+time matches by their normalised innovation squared (NIS) against a chi-square threshold. The factor
+graph is the estimator of record (DESIGN.md section 9); this filter serves prediction and gating.
+
+Model (the same as the graph's, :mod:`lidar_fg.estimation.factors`): the bias follows an integrated
+random walk; a match measures the frame offset ``bias + jitter`` with variance ``sigma^2 + jitter^2``.
+
+NTP steps and wrong locks. A step (or an initial lock on a wrong match) makes every following match
+fail the gate. Rule: keep the rejected matches of the current run of consecutive rejections (an
+accepted match ends the run; uninformative frames neither extend nor end it). When the last
+``reinit_after`` rejected matches agree with each other (chi-square of their spread about their weighted
+mean, drift-corrected, below the ``consistency_p`` quantile), the filter is re-initialised at that mean
+with covariance ``reinit_inflation`` x the mean's variance (+ jitter) on the bias and the drift
+variance kept, and :meth:`gate` reports ``step=True`` so the graph loosens its clock link. While matches
+are being rejected or missing, the search window widens (x ``window_growth`` per such frame) so that
+the similarity stage can find the new peak after a step.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+from scipy.stats import chi2
+
+from lidar_fg.config import Config
+from lidar_fg.estimation.factors import clock_process_covariance
+
+
+@dataclass
+class ClockConfig(Config):
+    """Kalman clock tracker; noise values default to those of :class:`FactorConfig`."""
+
+    clock_bias_rw: float = 1e-4  # s/sqrt(s)
+    clock_drift_rw: float = 1e-7  # (s/s)/sqrt(s)
+    jitter_sigma: float = 2e-3  # s
+    prior_offset: float = 0.0  # s: before the first match
+    prior_offset_sigma: float = 0.5  # s
+    prior_drift_sigma: float = 5e-5  # s/s
+    gate_p: float = 0.997  # NIS gate: chi2(1) quantile (0.997 ~ 3 sigma)
+    window_sigmas: float = 4.0  # search window half-width in predicted sigmas
+    window_min_half_width: float = 0.01  # s
+    window_max_half_width: float = 0.6  # s
+    window_growth: float = 2.0  # half-width factor per frame without an accepted match (after a rejection)
+    reinit_after: int = 3  # consistent rejected matches that re-initialise the filter
+    consistency_p: float = 0.99
+    reinit_inflation: float = 4.0
+
+
+@dataclass
+class ClockPrediction:
+    """Predicted frame offset at a stamp, its sigma (bias + jitter) and the search window (offsets, s)."""
+
+    stamp: float
+    offset: float
+    sigma: float
+    window: tuple[float, float]
+
+
+@dataclass
+class GateResult:
+    """Verdict on one time match: accepted, NIS (NaN when not tested), whether the filter re-initialised."""
+
+    accepted: bool
+    nis: float
+    threshold: float
+    step: bool = False
+
+
+class ClockTracker:
+    """Predict / gate / update on [bias, drift]; see the module docstring for the NTP-step rule."""
+
+    def __init__(self, cfg: ClockConfig | None = None):
+        self.cfg = c = cfg or ClockConfig()
+        self.kf = KalmanFilter(dim_x=2, dim_z=1)
+        self.kf.x = np.array([[c.prior_offset], [0.0]])
+        self.kf.P = np.diag([c.prior_offset_sigma**2, c.prior_drift_sigma**2])
+        self.kf.H = np.array([[1.0, 0.0]])
+        self.stamp: float | None = None
+        self.threshold = float(chi2.ppf(c.gate_p, 1))
+        self.n_matches = 0
+        self._rejected: deque[tuple[float, float, float]] = deque(maxlen=max(c.reinit_after, 1))
+        self._misses = 0  # frames since the last accepted match (when at least one was rejected)
+        self.n_steps = 0
+
+    @property
+    def bias(self) -> float:
+        return float(self.kf.x[0, 0])
+
+    @property
+    def drift(self) -> float:
+        return float(self.kf.x[1, 0])
+
+    def predict(self, stamp: float) -> ClockPrediction:
+        """Propagate to ``stamp`` (no-op for the same stamp) and return the predicted frame offset."""
+        c = self.cfg
+        if self.stamp is not None and stamp > self.stamp:
+            dt = stamp - self.stamp
+            self.kf.F = np.array([[1.0, dt], [0.0, 1.0]])
+            self.kf.Q = clock_process_covariance(dt, c.clock_bias_rw**2, c.clock_drift_rw**2)
+            self.kf.predict()
+        self.stamp = stamp if self.stamp is None else max(self.stamp, stamp)
+        sigma = float(np.sqrt(self.kf.P[0, 0] + c.jitter_sigma**2))
+        half = max(c.window_min_half_width, c.window_sigmas * sigma)
+        if self._misses:
+            half *= c.window_growth ** min(self._misses, 30)
+        half = min(half, c.window_max_half_width)
+        return ClockPrediction(stamp, self.bias, sigma, (self.bias - half, self.bias + half))
+
+    def nis(self, peak: float, sigma: float) -> float:
+        """NIS of a match against the current prediction (without updating)."""
+        S = self.kf.P[0, 0] + sigma**2 + self.cfg.jitter_sigma**2
+        return float((peak - self.bias) ** 2 / S)
+
+    def gate(self, peak: float, sigma: float) -> GateResult:
+        """Gate the match (peak, sigma) at the current stamp; update the filter when it is accepted."""
+        c = self.cfg
+        R = np.array([[sigma**2 + c.jitter_sigma**2]])
+        x0, P0 = self.kf.x.copy(), self.kf.P.copy()
+        self.kf.update(np.array([[peak]]), R=R)
+        nis = (self.kf.y.T @ self.kf.SI @ self.kf.y).item()
+        if self.n_matches == 0 or nis <= self.threshold:
+            self.n_matches += 1
+            self._rejected.clear()
+            self._misses = 0
+            return GateResult(True, nis, self.threshold)
+        self.kf.x, self.kf.P = x0, P0
+        self._misses += 1
+        self._rejected.append((float(self.stamp), float(peak), float(sigma)))
+        if len(self._rejected) >= c.reinit_after and self._reinit():
+            return GateResult(True, nis, self.threshold, step=True)
+        return GateResult(False, nis, self.threshold)
+
+    def miss(self) -> None:
+        """A frame without an informative match (widens the window only after a rejection)."""
+        if self._misses:
+            self._misses += 1
+
+    def _reinit(self) -> bool:
+        c = self.cfg
+        s = np.array([r[0] for r in self._rejected])
+        z = np.array([r[1] for r in self._rejected]) + self.drift * (self.stamp - s)  # to the current stamp
+        w = 1.0 / (np.array([r[2] for r in self._rejected]) ** 2 + c.jitter_sigma**2)
+        mean = float(np.sum(w * z) / np.sum(w))
+        spread = float(np.sum(w * (z - mean) ** 2))
+        if spread > chi2.ppf(c.consistency_p, len(z) - 1):
+            return False
+        var = 1.0 / np.sum(w) + c.jitter_sigma**2
+        self.kf.x = np.array([[mean], [self.drift]])
+        self.kf.P = np.diag([c.reinit_inflation * var, max(self.kf.P[1, 1], c.prior_drift_sigma**2 / 4)])
+        self._rejected.clear()
+        self._misses = 0
+        self.n_steps += 1
+        return True

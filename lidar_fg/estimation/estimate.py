@@ -1,0 +1,73 @@
+"""The per-frame result of both modes and the status rule.
+
+Status (``sync.csv``, DESIGN.md section 6), decided on the evidence that entered the frame:
+
+* ``ok``: the frame is tied to the trusted reference by an accepted time match or a rig observation;
+* ``rejected``: the frame's time match was rejected as an outlier (NIS gate) and nothing else from the
+  reference tied it; its estimate comes from the clock model and the other factors;
+* ``unverifiable``: no reference evidence at all (an outage, an uninformative match). GNSS alone does
+  not make a frame ``ok``: it is the untrusted target's own sensor.
+
+Every frame gets an estimate (offset, pose and their sigmas), whatever its status.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lidar_fg.geometry import xyz_quat_from_T
+from lidar_fg.io.outputs import SyncRow
+from lidar_fg.types import FrameStatus
+
+
+def frame_status(used: dict, had_match: bool) -> FrameStatus:
+    if used.get("time_match") or used.get("rig", 0) > 0:
+        return FrameStatus.OK
+    return FrameStatus.REJECTED if had_match else FrameStatus.UNVERIFIABLE
+
+
+@dataclass
+class FrameEstimate:
+    """Estimate for one target frame: offset (s) and sigma, ``T_map_sensor`` and its 6x6 covariance
+    ([rot, trans], right perturbation), status, the time-match NIS and which factors were used."""
+
+    frame: int
+    stamp: float
+    offset: float
+    offset_sigma: float
+    T_map_sensor: np.ndarray
+    pose_covariance: np.ndarray | None
+    status: FrameStatus
+    nis: float = float("nan")
+    used: dict = field(default_factory=dict)
+
+    @property
+    def t_est(self) -> float:
+        return self.stamp + self.offset
+
+    @property
+    def position_sigma(self) -> np.ndarray:
+        if self.pose_covariance is None:
+            return np.full(3, np.nan)
+        return np.sqrt(np.diag(self.pose_covariance)[3:])
+
+    def to_sync_row(self, origin_world: np.ndarray | None = None, ref_times: np.ndarray | None = None,
+                    similarity: float = float("nan")) -> SyncRow:
+        """The ``sync.csv`` row; poses go back to the world frame (``origin_world`` = map origin)."""
+        xyz, q = xyz_quat_from_T(self.T_map_sensor)
+        if origin_world is not None:
+            xyz = xyz + np.asarray(origin_world, dtype=np.float64).reshape(3)
+        ref_frame = -1
+        if ref_times is not None and len(ref_times) and np.isfinite(self.t_est):
+            ref_frame = int(np.argmin(np.abs(np.asarray(ref_times) - self.t_est)))
+        return SyncRow(frame=self.frame, stamp=self.stamp, t_est=self.t_est, offset=self.offset,
+                       offset_sigma=self.offset_sigma, ref_frame=ref_frame, similarity=similarity,
+                       x=xyz[0], y=xyz[1], z=xyz[2], qx=q[0], qy=q[1], qz=q[2], qw=q[3], status=self.status.value)
+
+    def __repr__(self) -> str:
+        s = self.position_sigma
+        return (f"FrameEstimate(frame={self.frame}, offset={self.offset * 1e3:.2f}+-{self.offset_sigma * 1e3:.2f} ms, "
+                f"xyz={np.round(self.T_map_sensor[:3, 3], 3).tolist()}, sigma_xyz={np.round(s, 4).tolist()}, "
+                f"status={self.status.value})")

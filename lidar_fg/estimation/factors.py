@@ -1,0 +1,386 @@
+"""Every factor of the estimation model (DESIGN.md section 4), built in one place for both modes.
+
+Variables per target frame ``k`` (``gtsam.symbol_shorthand`` keys):
+
+* ``X(k)``  Pose3 ``T_map_sensor`` at the instant the stamp marks;
+* ``O(k)``  the frame's clock offset (s): true time ``t_k = s_k + O(k)``;
+* ``B(k)``  the smooth clock bias (s) and ``D(k)`` its drift (s/s). The simulator's and real NTP clocks
+  stamp with white jitter: ``O(k) = B(k) + e_k``, ``e_k ~ N(0, jitter^2)``, so the frame offset is tied
+  to the bias by a jitter factor and the bias follows an integrated random walk
+  ``B(k) = B(k-1) + D(k-1) dt + w_b``, ``D(k) = D(k-1) + w_d`` (the same model as the Kalman filter of
+  :mod:`lidar_fg.estimation.clock`). Without drift (``estimate_drift=False``) ``B`` is a plain random walk.
+
+Factors (the custom ones have analytic Jacobians, checked numerically in tests/test_estimation_factors.py):
+
+* map registration: ``PriorFactorPose3`` on ``X(k)`` with the registration information;
+* odometry: ``BetweenFactorPose3(X(k-1), X(k))``; without odometry a loose motion prior takes its place;
+* clock: the process factor above (custom, 2-D, exact discrete covariance) and the jitter factor;
+  across a detected NTP step the bias process noise is inflated by ``step_sigma``;
+* time match: ``PriorFactorDouble`` on ``O(k)`` with a Huber or Cauchy kernel (a wrong match is an outlier);
+* GNSS pose-time coupling (custom, ``X(k), O(k)``): ``p + R lever - g(s_k + O)``, with ``g`` the GNSS
+  track interpolated at the candidate time and its segment velocity the derivative w.r.t. ``O``;
+* rig observation (custom, ``X(k), O(k)`` [, ``L(0)``]): the reference sees the rig centroid ``c`` at its
+  time ``t_c``; horizontally ``c ~ p + R b + v (t_c - s_k - O)``, ``v`` the sensor velocity (from the GNSS
+  track at ``t_c``, else from neighbouring frame estimates, frozen when the factor is built). ``b`` is the
+  constant body offset of the centroid in the sensor frame: either a configured constant whose
+  uncertainty ``rig_offset_sigma`` is added to the factor's sigma, or (``estimate_rig_offset``) the
+  variable ``L(0)`` with a prior, estimated jointly;
+* AHRS: ``PoseRotationPrior3D`` on ``X(k)`` whose covariance is the roll/pitch/yaw covariance mapped into
+  the body-frame rotation tangent (:func:`rpy_to_body_jacobian`);
+* initial priors: bias and drift at the first frame, a (loose) pose prior.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, D, L, O, X
+
+from lidar_fg.config import Config
+from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
+from lidar_fg.geometry import T_from_rpy
+
+__all__ = ["B", "D", "L", "O", "X", "FactorBuilder", "FactorConfig", "FrameFactors", "rpy_to_body_jacobian"]
+
+KERNELS = ("none", "huber", "cauchy")
+
+
+@dataclass
+class FactorConfig(Config):
+    """Noise and robustness parameters of the factors (defaults: the simulator's sensors, DESIGN.md 7)."""
+
+    estimate_drift: bool = True
+    clock_bias_rw: float = 1e-4  # s/sqrt(s): random walk of the clock bias (without drift, raise it)
+    clock_drift_rw: float = 1e-7  # (s/s)/sqrt(s): random walk of the drift
+    jitter_sigma: float = 2e-3  # s: white stamping jitter, O(k) - B(k)
+    step_sigma: float = 0.1  # s: bias change allowed across a detected NTP step
+    prior_offset_sigma: float = 0.5  # s: first-frame bias prior (offsets are within +/- 0.5 s)
+    prior_drift_sigma: float = 5e-5  # s/s: first-frame drift prior (+/- 50 ppm)
+    time_match_kernel: str = "huber"
+    time_match_kernel_k: float = 1.345  # in sigmas
+    gnss_sigma_vertical_ratio: float = 2.0  # vertical sigma = ratio * the series' (horizontal) sigma
+    gnss_sigma_inflation: float = 1.0  # multiplies the GNSS sigmas (time-correlated errors)
+    gnss_kernel: str = "huber"
+    gnss_kernel_k: float = 3.0
+    gnss_max_gap: float = 0.5  # s: no GNSS factor across a longer gap between fixes
+    rig_offset_sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rig centroid in the sensor frame (m)
+    rig_offset_sigma: float = 0.1  # m: horizontal uncertainty of that constant (when not estimated)
+    estimate_rig_offset: bool = False  # estimate it as L(0) (batch smoother; online keeps the constant)
+    rig_kernel: str = "huber"
+    rig_kernel_k: float = 2.0
+    ahrs_sigma_roll_pitch_deg: float | None = 0.3  # None: the series' sigma
+    ahrs_sigma_yaw_deg: float | None = None  # None: the series' sigma
+    ahrs_use_yaw: bool = True
+    ahrs_max_gap: float = 0.2  # s
+    motion_sigma_trans: float = 1.0  # m/sqrt(s): loose motion prior used when a frame has no odometry
+    motion_sigma_rot_deg: float = 20.0  # deg/sqrt(s)
+    initial_pose_sigma_trans: float = 100.0  # m: pose prior on the first frame (the initial alignment)
+    initial_pose_sigma_rot_deg: float = 90.0
+
+    def __post_init__(self) -> None:
+        for name in ("time_match_kernel", "gnss_kernel", "rig_kernel"):
+            if getattr(self, name) not in KERNELS:
+                raise ValueError(f"FactorConfig.{name} must be one of {KERNELS}, got {getattr(self, name)!r}")
+
+
+def _robust(kind: str, k: float, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+    if kind == "none":
+        return base
+    m = gtsam.noiseModel.mEstimator
+    est = m.Huber.Create(k) if kind == "huber" else m.Cauchy.Create(k)
+    return gtsam.noiseModel.Robust.Create(est, base)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def information_model(information: np.ndarray) -> gtsam.noiseModel.Base:
+    """A Gaussian noise model from a 6x6 (or n x n) information matrix (symmetrised)."""
+    info = np.asarray(information, dtype=np.float64)
+    return gtsam.noiseModel.Gaussian.Information(0.5 * (info + info.T))
+
+
+def rpy_to_body_jacobian(rpy: np.ndarray) -> np.ndarray:
+    """J with ``delta_theta_body = J @ delta_rpy`` for R = Rz(yaw) Ry(pitch) Rx(roll) (right perturbation)."""
+    r, p, _ = rpy
+    sr, cr, sp, cp = np.sin(r), np.cos(r), np.sin(p), np.cos(p)
+    return np.array([[1.0, 0.0, -sp], [0.0, cr, sr * cp], [0.0, -sr, cr * cp]])
+
+
+def clock_process_covariance(dt: float, q_bias: float, q_drift: float) -> np.ndarray:
+    """Discrete covariance of [bias, drift] over ``dt`` for the integrated random walk (q = rw^2)."""
+    return np.array(
+        [[q_bias * dt + q_drift * dt**3 / 3.0, q_drift * dt**2 / 2.0], [q_drift * dt**2 / 2.0, q_drift * dt]]
+    )
+
+
+# --- custom factor error functions (closures over constant data) -------------------------------------------
+
+
+def clock_process_error(dt: float):
+    """r = [B_k - B_{k-1} - D_{k-1} dt, D_k - D_{k-1}] over keys (B_{k-1}, D_{k-1}, B_k, D_k)."""
+    J = [np.array([[-1.0], [0.0]]), np.array([[-dt], [-1.0]]), np.array([[1.0], [0.0]]), np.array([[0.0], [1.0]])]
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        k = this.keys()
+        b0, d0, b1, d1 = v.atDouble(k[0]), v.atDouble(k[1]), v.atDouble(k[2]), v.atDouble(k[3])
+        if H is not None:
+            for i in range(4):
+                H[i] = J[i]
+        return np.array([b1 - b0 - d0 * dt, d1 - d0])
+
+    return error
+
+
+def gnss_error(stamp: float, nav: Navigation):
+    """r = p + R lever - g(stamp + O) over keys (X(k), O(k)), 3-D, map frame."""
+    track, lever = nav.track, nav.lever_arm_sensor
+    lever_skew = _skew(lever)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        k = this.keys()
+        pose = v.atPose3(k[0])
+        t = stamp + v.atDouble(k[1])
+        R = pose.rotation().matrix()
+        if H is not None:
+            H[0] = np.hstack([-R @ lever_skew, R])
+            H[1] = -track.velocity(t).reshape(3, 1)
+        return pose.translation() + R @ lever - track.position(t)
+
+    return error
+
+
+def rig_error(stamp: float, t_c: float, centroid: np.ndarray, velocity: np.ndarray, offset_sensor: np.ndarray | None):
+    """Horizontal r = (p + R b + v (t_c - stamp - O) - c)[:2] over keys (X(k), O(k)[, L(0)]).
+
+    ``offset_sensor`` is the constant body offset b; None means b is the third key (Point3 ``L(0)``).
+    """
+    c = np.asarray(centroid, dtype=np.float64).reshape(3)
+    vel = np.asarray(velocity, dtype=np.float64).reshape(3)
+    JO = -vel[:2].reshape(2, 1)
+    b_const = None if offset_sensor is None else np.asarray(offset_sensor, dtype=np.float64).reshape(3)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        k = this.keys()
+        pose = v.atPose3(k[0])
+        O_k = v.atDouble(k[1])
+        b = b_const if b_const is not None else v.atPoint3(k[2])
+        R = pose.rotation().matrix()
+        if H is not None:
+            H[0] = np.hstack([-R @ _skew(b), R])[:2]
+            H[1] = JO
+            if b_const is None:
+                H[2] = R[:2].copy()
+        return (pose.translation() + R @ b + vel * (t_c - stamp - O_k) - c)[:2]
+
+    return error
+
+
+@dataclass
+class FrameFactors:
+    """The factors and initial values for one target frame, with what went into them."""
+
+    graph: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    used: dict  # flags: map, odometry, motion_prior, time_match, gnss, rig (count), ahrs, step
+
+
+class FactorBuilder:
+    """Builds the factors of one frame; the smoother and the online synchroniser both call :meth:`frame`."""
+
+    def __init__(self, cfg: FactorConfig | None = None, nav: Navigation | None = None):
+        self.cfg = cfg or FactorConfig()
+        self.nav = nav or Navigation()
+        c = self.cfg
+        # noise models built once and named
+        self.jitter_noise = gtsam.noiseModel.Isotropic.Sigma(1, c.jitter_sigma)
+        self.prior_bias_noise = gtsam.noiseModel.Isotropic.Sigma(1, c.prior_offset_sigma)
+        self.prior_drift_noise = gtsam.noiseModel.Isotropic.Sigma(1, c.prior_drift_sigma)
+        self.initial_pose_noise = gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, np.radians(c.initial_pose_sigma_rot_deg)), np.full(3, c.initial_pose_sigma_trans)]
+        )
+        self.rig_offset_noise = gtsam.noiseModel.Diagonal.Sigmas(np.full(3, max(c.rig_offset_sigma, 1e-3)))
+        self.rig_offset_sensor = np.asarray(c.rig_offset_sensor, dtype=np.float64)
+
+    # --- single factors -----------------------------------------------------------------------------------
+
+    def map_prior(self, k: int, T_map_sensor: np.ndarray, information: np.ndarray) -> gtsam.NonlinearFactor:
+        return gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_map_sensor), information_model(information))
+
+    def odometry(self, k: int, T_prev_curr: np.ndarray, information: np.ndarray) -> gtsam.NonlinearFactor:
+        return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(T_prev_curr), information_model(information))
+
+    def motion_prior(self, k: int, T_prev_curr_guess: np.ndarray, dt: float) -> gtsam.NonlinearFactor:
+        """Loose stand-in for missing odometry (keeps every pose constrained, sigma growing with dt)."""
+        c, sdt = self.cfg, np.sqrt(max(dt, 1e-3))
+        sig = np.r_[np.full(3, np.radians(c.motion_sigma_rot_deg) * sdt), np.full(3, c.motion_sigma_trans * sdt)]
+        return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(T_prev_curr_guess),
+                                        gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+    def initial_pose_prior(self, k: int, T_map_sensor: np.ndarray) -> gtsam.NonlinearFactor:
+        return gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_map_sensor), self.initial_pose_noise)
+
+    def clock_priors(self, k: int, bias: float, drift: float = 0.0) -> list[gtsam.NonlinearFactor]:
+        out = [gtsam.PriorFactorDouble(B(k), bias, self.prior_bias_noise)]
+        if self.cfg.estimate_drift:
+            out.append(gtsam.PriorFactorDouble(D(k), drift, self.prior_drift_noise))
+        return out
+
+    def clock_process(self, k: int, dt: float, step: bool = False) -> gtsam.NonlinearFactor:
+        """Bias (and drift) process between frames k-1 and k; ``step``: an NTP step happened in between."""
+        c = self.cfg
+        q_b = c.clock_bias_rw**2 + (c.step_sigma**2 / max(dt, 1e-6) if step else 0.0)
+        if not c.estimate_drift:
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, np.sqrt(q_b * dt))
+            return gtsam.BetweenFactorDouble(B(k - 1), B(k), 0.0, noise)
+        cov = clock_process_covariance(dt, q_b, c.clock_drift_rw**2)
+        return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov), [B(k - 1), D(k - 1), B(k), D(k)],
+                                  clock_process_error(dt))
+
+    def jitter(self, k: int) -> gtsam.NonlinearFactor:
+        return gtsam.BetweenFactorDouble(B(k), O(k), 0.0, self.jitter_noise)
+
+    def time_match(self, k: int, peak: float, sigma: float) -> gtsam.NonlinearFactor:
+        c = self.cfg
+        noise = _robust(c.time_match_kernel, c.time_match_kernel_k, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+        return gtsam.PriorFactorDouble(O(k), float(peak), noise)
+
+    def gnss(self, k: int, stamp: float, offset_guess: float) -> gtsam.NonlinearFactor | None:
+        """GNSS pose-time factor, or None when the GNSS track does not cover ``stamp + offset_guess``."""
+        nav, c = self.nav, self.cfg
+        if nav.track is None:
+            return None
+        t = stamp + offset_guess
+        if not nav.track.covers(t, c.gnss_max_gap):
+            return None
+        s = nav.track.sigma_at(t) * c.gnss_sigma_inflation
+        base = gtsam.noiseModel.Diagonal.Sigmas(np.array([s, s, s * c.gnss_sigma_vertical_ratio]))
+        return gtsam.CustomFactor(_robust(c.gnss_kernel, c.gnss_kernel_k, base), [X(k), O(k)], gnss_error(stamp, nav))
+
+    def rig(self, k: int, stamp: float, t_c: float, centroid: np.ndarray, sigma: float,
+            velocity: np.ndarray) -> gtsam.NonlinearFactor:
+        c = self.cfg
+        if c.estimate_rig_offset:
+            keys, b, s = [X(k), O(k), L(0)], None, sigma
+        else:
+            keys, b, s = [X(k), O(k)], self.rig_offset_sensor, float(np.hypot(sigma, c.rig_offset_sigma))
+        noise = _robust(c.rig_kernel, c.rig_kernel_k, gtsam.noiseModel.Isotropic.Sigma(2, s))
+        return gtsam.CustomFactor(noise, keys, rig_error(stamp, t_c, centroid, velocity, b))
+
+    def rig_offset_prior(self) -> gtsam.NonlinearFactor:
+        return gtsam.PriorFactorPoint3(L(0), self.rig_offset_sensor, self.rig_offset_noise)
+
+    def ahrs(self, k: int, stamp: float) -> gtsam.NonlinearFactor | None:
+        """Attitude prior from the AHRS sample interpolated at the (target-clock) stamp, or None."""
+        c = self.cfg
+        got = self.nav.ahrs_at(stamp, c.ahrs_max_gap)
+        if got is None:
+            return None
+        rpy, sigma = got
+        s_rp = np.radians(c.ahrs_sigma_roll_pitch_deg) if c.ahrs_sigma_roll_pitch_deg is not None else sigma
+        s_y = np.radians(c.ahrs_sigma_yaw_deg) if c.ahrs_sigma_yaw_deg is not None else sigma
+        if not c.ahrs_use_yaw:
+            s_y = np.pi
+        J = rpy_to_body_jacobian(rpy)
+        cov = J @ np.diag([s_rp**2, s_rp**2, s_y**2]) @ J.T
+        R = gtsam.Rot3(T_from_rpy(*rpy)[:3, :3])
+        return gtsam.PoseRotationPrior3D(X(k), R, gtsam.noiseModel.Gaussian.Covariance(cov))
+
+    # --- one frame ----------------------------------------------------------------------------------------
+
+    def frame(
+        self,
+        m: FrameMeasurements,
+        *,
+        first: bool,
+        dt: float,
+        offset_guess: float,
+        drift_guess: float,
+        T_guess: np.ndarray,
+        T_prev_curr_guess: np.ndarray | None,
+        accept_match: bool,
+        step: bool = False,
+        rig_velocity: callable | None = None,
+        initial_pose: np.ndarray | None = None,
+        restart_priors: tuple[float, float, np.ndarray] | None = None,
+    ) -> FrameFactors:
+        """Factors and initial values of frame ``m.frame``.
+
+        ``first``: no previous frame in the graph (priors instead of process factors); ``dt``: stamp
+        difference to the previous frame; ``offset_guess``/``drift_guess``/``T_guess``: linearisation
+        point; ``T_prev_curr_guess``: motion used by the loose motion prior when there is no odometry;
+        ``accept_match``: the clock gate's verdict on the time match; ``step``: an NTP step was detected
+        before this frame; ``rig_velocity(t_c)``: sensor velocity (map frame) for rig observations;
+        ``initial_pose``: the initial alignment for the first frame's pose prior (else ``T_guess``);
+        ``restart_priors``: (bias sigma, drift sigma, 6x6 pose covariance) replacing the first-frame priors
+        when the online estimator re-roots its graph at this frame.
+        """
+        k, g, vals = m.frame, gtsam.NonlinearFactorGraph(), gtsam.Values()
+        used = {"map": False, "odometry": False, "motion_prior": False, "time_match": False, "gnss": False,
+                "rig": 0, "ahrs": False, "step": bool(step)}
+        vals.insert(X(k), gtsam.Pose3(T_guess))
+        vals.insert(O(k), float(offset_guess))
+        vals.insert(B(k), float(offset_guess))
+        if self.cfg.estimate_drift:
+            vals.insert(D(k), float(drift_guess))
+        if first and restart_priors is not None:
+            s_b, s_d, pose_cov = restart_priors
+            g.add(gtsam.PriorFactorDouble(B(k), offset_guess, gtsam.noiseModel.Isotropic.Sigma(1, s_b)))
+            if self.cfg.estimate_drift:
+                g.add(gtsam.PriorFactorDouble(D(k), drift_guess, gtsam.noiseModel.Isotropic.Sigma(1, s_d)))
+            g.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_guess), gtsam.noiseModel.Gaussian.Covariance(pose_cov)))
+        elif first:
+            for f in self.clock_priors(k, offset_guess, drift_guess):
+                g.add(f)
+            g.add(self.initial_pose_prior(k, T_guess if initial_pose is None else initial_pose))
+        else:
+            g.add(self.clock_process(k, dt, step))
+            if m.has_odometry:
+                g.add(self.odometry(k, m.T_prev_curr, m.odom_information))
+                used["odometry"] = True
+            else:
+                g.add(self.motion_prior(k, np.eye(4) if T_prev_curr_guess is None else T_prev_curr_guess, dt))
+                used["motion_prior"] = True
+        g.add(self.jitter(k))
+        if m.has_map:
+            g.add(self.map_prior(k, m.T_map_sensor, m.map_information))
+            used["map"] = True
+        if m.has_time_match and accept_match:
+            g.add(self.time_match(k, m.offset_peak, m.offset_sigma))
+            used["time_match"] = True
+        f = self.gnss(k, m.stamp, offset_guess)
+        if f is not None:
+            g.add(f)
+            used["gnss"] = True
+        for t_c, xyz, sigma in m.rig_observations:
+            vel = np.zeros(3) if rig_velocity is None else rig_velocity(t_c)
+            g.add(self.rig(k, m.stamp, t_c, xyz, sigma, vel))
+            used["rig"] += 1
+        f = self.ahrs(k, m.stamp)
+        if f is not None:
+            g.add(f)
+            used["ahrs"] = True
+        return FrameFactors(g, vals, used)
+
+
+def pose_guess(m: FrameMeasurements, nav: Navigation, offset_guess: float, T_prev: np.ndarray | None,
+               motion_prev: np.ndarray | None) -> np.ndarray:
+    """Linearisation point of ``X(k)``: map registration, else odometry from the previous estimate, else
+    GNSS position (with AHRS or previous rotation), else constant-velocity extrapolation, else identity."""
+    if m.has_map:
+        return np.asarray(m.T_map_sensor, dtype=np.float64)
+    if T_prev is not None and m.has_odometry:
+        return T_prev @ m.T_prev_curr
+    T = np.eye(4) if T_prev is None else T_prev @ (np.eye(4) if motion_prev is None else motion_prev)
+    att = nav.ahrs_at(m.stamp)
+    if att is not None:
+        T = T.copy()
+        T[:3, :3] = T_from_rpy(*att[0])[:3, :3]
+    t = m.stamp + offset_guess
+    if nav.track is not None and nav.track.covers(t):
+        T = T.copy()
+        T[:3, 3] = nav.track.position(t) - T[:3, :3] @ nav.lever_arm_sensor
+    return T

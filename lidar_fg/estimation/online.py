@@ -1,0 +1,216 @@
+"""Online synchronisation: one iSAM2 update per target frame with bounded memory.
+
+``OnlineSynchronizer.push_target(m)`` returns exactly one :class:`FrameEstimate` per pushed frame:
+
+1. the Kalman clock tracker predicts the frame offset (``predict`` also gives the similarity stage its
+   search window, :meth:`OnlineSynchronizer.predict`) and gates the frame's time match by NIS;
+2. the frame's factors come from :class:`FactorBuilder` (the code path shared with the batch smoother),
+   with reference rig observations buffered by :meth:`push_reference` attached when they fall in the frame;
+3. ``gtsam.IncrementalFixedLagSmoother`` (iSAM2 inside; present in the GTSAM 4.3 wheel) adds them and
+   marginalises every variable older than ``lag`` seconds into a prior, so the number of variables and
+   factors stays bounded over streams of hours (``findUnusedFactorSlots`` reuses freed factor slots);
+4. the estimate and marginal covariances of ``X(k)`` and ``O(k)`` give the row.
+
+Robustness: a frame with no measurements still gets the clock process, jitter and motion-prior factors,
+so its row carries the prediction with a growing sigma (status ``unverifiable``). Should iSAM2 throw
+(an indeterminate system), the synchroniser re-roots: a fresh smoother starts at the current frame with
+priors from the last estimate and covariances (``n_restarts`` counts them); a frame is never skipped.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from lidar_fg.config import Config
+from lidar_fg.estimation.clock import ClockConfig, ClockPrediction, ClockTracker
+from lidar_fg.estimation.estimate import FrameEstimate, frame_status
+from lidar_fg.estimation.factors import B, D, FactorBuilder, FactorConfig, O, X, pose_guess
+from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
+from lidar_fg.geometry import invert
+from lidar_fg.timing import Timings
+
+
+@dataclass
+class OnlineConfig(Config):
+    factors: FactorConfig = field(default_factory=FactorConfig)
+    clock: ClockConfig = field(default_factory=ClockConfig)
+    lag: float = 2.0  # s of frames kept in the fixed-lag window (older ones are marginalised)
+    relinearize_threshold: float = 1e-3
+    relinearize_skip: int = 1
+    pose_covariance: bool = True  # 6x6 marginal of X(k) per frame (~0.1 ms)
+    rig_max_dt: float = 0.15  # s: a buffered reference observation attaches to a frame within this of t_k
+    rig_buffer: int = 256  # buffered reference observations at most
+
+
+class OnlineSynchronizer:
+    """Push target frames (and optionally reference rig observations); get one estimate per frame."""
+
+    def __init__(self, cfg: OnlineConfig | None = None, nav: Navigation | None = None,
+                 initial_pose: np.ndarray | None = None):
+        self.cfg = cfg or OnlineConfig()
+        if self.cfg.factors.estimate_rig_offset:  # a global variable would never leave the window
+            self.cfg = self.cfg.replace(factors=self.cfg.factors.replace(estimate_rig_offset=False))
+        self.nav = nav or Navigation()
+        self.builder = FactorBuilder(self.cfg.factors, self.nav)
+        self.tracker = ClockTracker(self.cfg.clock)
+        self.initial_pose = initial_pose
+        self.timings = Timings()
+        self.n_restarts = 0
+        self._smoother = self._new_smoother()
+        self._rig_buffer: deque[tuple[float, np.ndarray, float]] = deque(maxlen=self.cfg.rig_buffer)
+        self._last: FrameEstimate | None = None
+        self._prev_T: np.ndarray | None = None  # T_map_sensor of frame k-2 (for the motion guess)
+        self._prev_stamp = float("nan")
+        self._bias = self._drift = 0.0
+        self._bias_sigma = self.cfg.factors.prior_offset_sigma
+        self._in_graph = False
+
+    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        p.relinearizeSkip = self.cfg.relinearize_skip
+        p.findUnusedFactorSlots = True
+        return gtsam.IncrementalFixedLagSmoother(self.cfg.lag, p)
+
+    # --- inputs -------------------------------------------------------------------------------------------
+
+    def predict(self, stamp: float) -> ClockPrediction:
+        """Predicted offset, sigma and search window for a frame stamped ``stamp`` (before pushing it)."""
+        return self.tracker.predict(stamp)
+
+    def push_reference(self, t_ref: float, centroid_map: np.ndarray, sigma: float) -> None:
+        """The reference saw the target rig at reference time ``t_ref`` (centroid in the map frame, sigma m).
+
+        Buffered and attached to the target frame whose estimated time is within ``rig_max_dt``; the same
+        observation may instead arrive in ``FrameMeasurements.rig_observations``.
+        """
+        self._rig_buffer.append((float(t_ref), np.asarray(centroid_map, dtype=np.float64).reshape(3), float(sigma)))
+
+    def push_target(self, m: FrameMeasurements) -> FrameEstimate:
+        """Add target frame ``m`` and return its estimate (exactly one per call, frames in stamp order)."""
+        t0 = time.perf_counter()
+        cfg, last = self.cfg, self._last
+        if last is not None and m.stamp <= last.stamp:
+            raise ValueError(f"frame {m.frame}: stamp {m.stamp} does not increase (previous {last.stamp})")
+        self.tracker.predict(m.stamp)
+        gate = None
+        if m.has_time_match:
+            gate = self.tracker.gate(m.offset_peak, m.offset_sigma)
+        else:
+            self.tracker.miss()
+        accepted = gate is not None and gate.accepted
+        dt = 0.0 if last is None else m.stamp - last.stamp
+        if accepted or last is None or self.tracker.n_matches == 0 and not self._in_graph:
+            offset_guess = self.tracker.bias
+        else:
+            offset_guess = self._bias + self._drift * dt
+        drift_guess = self.tracker.drift if last is None or (gate is not None and gate.step) else self._drift
+        T_prev = None if last is None else last.T_map_sensor
+        motion = None if self._prev_T is None or T_prev is None else invert(self._prev_T) @ T_prev
+        T_guess = pose_guess(m, self.nav, offset_guess, T_prev, motion)
+
+        t_k = m.stamp + offset_guess
+        while self._rig_buffer and self._rig_buffer[0][0] < t_k - cfg.rig_max_dt:
+            self._rig_buffer.popleft()
+        attach = [o for o in self._rig_buffer if abs(o[0] - t_k) <= cfg.rig_max_dt]
+        for o in attach:
+            self._rig_buffer.remove(o)
+        if attach:
+            m = FrameMeasurements(**{**m.__dict__, "rig_observations": [*m.rig_observations, *attach]})
+
+        def rig_velocity(t_c: float) -> np.ndarray:
+            if self.nav.track is not None and self.nav.track.covers(t_c):
+                return self.nav.track.velocity(t_c)
+            if self._prev_T is not None and T_prev is not None and last.stamp > self._prev_stamp:
+                return (T_prev[:3, 3] - self._prev_T[:3, 3]) / (last.stamp - self._prev_stamp)
+            return np.zeros(3)
+
+        first = not self._in_graph
+        restart_priors = None
+        if first and last is not None:  # re-rooting after a failure
+            restart_priors = (max(self._bias_sigma, 1e-4), cfg.factors.prior_drift_sigma,
+                              last.pose_covariance if last.pose_covariance is not None else np.diag([1.0] * 6))
+        ff = self.builder.frame(m, first=first, dt=dt, offset_guess=offset_guess, drift_guess=drift_guess,
+                                T_guess=T_guess, T_prev_curr_guess=motion, accept_match=accepted,
+                                step=gate is not None and gate.step, rig_velocity=rig_velocity,
+                                initial_pose=self.initial_pose, restart_priors=restart_priors)
+        keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if cfg.factors.estimate_drift else [])
+        stamps = {k: m.stamp for k in keys}
+        t1 = time.perf_counter()
+        try:
+            self._smoother.update(ff.graph, ff.values, stamps)
+            self._in_graph = True
+            est = self._estimate(m, ff.used, gate)
+        except RuntimeError:
+            est = self._restart(m, ff, gate, T_guess, offset_guess, drift_guess)
+        t2 = time.perf_counter()
+        self.timings.add("online.factors", t1 - t0)
+        self.timings.add("online.isam2_and_marginals", t2 - t1)
+        self.timings.add("online.frame", t2 - t0)
+        self._prev_T = None if last is None else last.T_map_sensor
+        self._prev_stamp = float("nan") if last is None else last.stamp
+        self._last = est
+        return est
+
+    # --- outputs ------------------------------------------------------------------------------------------
+
+    def _estimate(self, m: FrameMeasurements, used: dict, gate) -> FrameEstimate:
+        s, k = self._smoother, m.frame
+        pose = s.calculateEstimatePose3(X(k)).matrix()
+        offset = s.calculateEstimateDouble(O(k))
+        self._bias = s.calculateEstimateDouble(B(k))
+        if self.cfg.factors.estimate_drift:
+            self._drift = s.calculateEstimateDouble(D(k))
+        off_var = float(s.marginalCovariance(O(k))[0, 0])
+        self._bias_sigma = float(np.sqrt(max(off_var - self.cfg.factors.jitter_sigma**2, 0.0)))
+        cov = s.marginalCovariance(X(k)) if self.cfg.pose_covariance else None
+        return FrameEstimate(m.frame, m.stamp, offset, float(np.sqrt(off_var)), pose, cov,
+                             frame_status(used, m.has_time_match), nis=float("nan") if gate is None else gate.nis,
+                             used=used)
+
+    def _restart(self, m: FrameMeasurements, ff, gate, T_guess: np.ndarray, offset_guess: float,
+                 drift_guess: float) -> FrameEstimate:
+        """Re-root on a fresh smoother at this frame, priors from the last estimate; else the prediction."""
+        self.n_restarts += 1
+        self._smoother = self._new_smoother()
+        self._in_graph = False
+        last = self._last
+        cov = last.pose_covariance if last is not None and last.pose_covariance is not None else np.eye(6)
+        priors = (max(self._bias_sigma, 1e-4), self.cfg.factors.prior_drift_sigma, cov)
+        ff2 = self.builder.frame(m, first=True, dt=0.0, offset_guess=offset_guess, drift_guess=drift_guess,
+                                 T_guess=T_guess, T_prev_curr_guess=None,
+                                 accept_match=gate is not None and gate.accepted, restart_priors=priors)
+        keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if self.cfg.factors.estimate_drift else [])
+        try:
+            self._smoother.update(ff2.graph, ff2.values, {k: m.stamp for k in keys})
+            self._in_graph = True
+            return self._estimate(m, ff2.used, gate)
+        except RuntimeError:
+            self._smoother = self._new_smoother()
+            sigma = float(np.hypot(self._bias_sigma, self.cfg.factors.jitter_sigma))
+            return FrameEstimate(m.frame, m.stamp, offset_guess, sigma, T_guess, cov,
+                                 frame_status({}, m.has_time_match), used={})
+
+    # --- introspection ------------------------------------------------------------------------------------
+
+    @property
+    def n_variables(self) -> int:
+        return int(self._smoother.getLinearizationPoint().size())
+
+    @property
+    def n_factors(self) -> int:
+        return int(self._smoother.getFactors().nrFactors())
+
+    @property
+    def n_factor_slots(self) -> int:
+        return int(self._smoother.getFactors().size())
+
+    def __repr__(self) -> str:
+        f = "-" if self._last is None else self._last.frame
+        return (f"OnlineSynchronizer(last_frame={f}, variables={self.n_variables}, factors={self.n_factors}, "
+                f"lag={self.cfg.lag} s, restarts={self.n_restarts}, clock_steps={self.tracker.n_steps})")

@@ -1,0 +1,154 @@
+"""Offline estimation: batch Levenberg-Marquardt over a whole sequence, with marginal covariances.
+
+The loop reads like the algorithm:
+
+1. a forward pass of the Kalman clock tracker gates the time matches and finds NTP steps (the same
+   decisions the online synchroniser makes), and gives the linearisation point of the offsets;
+2. pose guesses: map registration, odometry, GNSS + AHRS, constant velocity (:func:`pose_guess`);
+3. every frame's factors from :class:`FactorBuilder` (the one code path shared with online mode);
+4. Levenberg-Marquardt, then ``gtsam.Marginals`` for the offset sigma and the 6x6 pose covariance.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from lidar_fg.config import Config
+from lidar_fg.estimation.clock import ClockConfig, ClockTracker
+from lidar_fg.estimation.estimate import FrameEstimate, frame_status
+from lidar_fg.estimation.factors import B, D, FactorBuilder, FactorConfig, L, O, X, pose_guess
+from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
+from lidar_fg.geometry import invert
+
+
+@dataclass
+class SmootherConfig(Config):
+    factors: FactorConfig = field(default_factory=FactorConfig)
+    clock: ClockConfig = field(default_factory=ClockConfig)
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-7
+    covariances: bool = True  # marginal covariances (offset sigma, pose covariance) per frame
+
+
+@dataclass
+class SmootherResult:
+    frames: list[FrameEstimate]
+    rig_offset_sensor: np.ndarray | None  # estimated L(0) when FactorConfig.estimate_rig_offset
+    iterations: int
+    error_initial: float
+    error_final: float
+    seconds: dict[str, float]
+    n_steps: int  # NTP steps detected by the clock pass
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return np.array([f.offset for f in self.frames])
+
+    @property
+    def offset_sigmas(self) -> np.ndarray:
+        return np.array([f.offset_sigma for f in self.frames])
+
+    @property
+    def poses(self) -> np.ndarray:
+        return np.array([f.T_map_sensor for f in self.frames])
+
+    def __repr__(self) -> str:
+        st = [f.status.value for f in self.frames]
+        return (f"SmootherResult(frames={len(self.frames)}, ok={st.count('ok')}, iterations={self.iterations}, "
+                f"error {self.error_initial:.4g} -> {self.error_final:.4g}, steps={self.n_steps}, "
+                f"seconds={ {k: round(v, 3) for k, v in self.seconds.items()} })")
+
+
+class Smoother:
+    """Batch smoother over a sequence of :class:`FrameMeasurements` (frames in stamp order)."""
+
+    def __init__(self, cfg: SmootherConfig | None = None, nav: Navigation | None = None,
+                 initial_pose: np.ndarray | None = None):
+        self.cfg = cfg or SmootherConfig()
+        self.nav = nav or Navigation()
+        self.builder = FactorBuilder(self.cfg.factors, self.nav)
+        self.initial_pose = initial_pose
+
+    def run(self, frames: Sequence[FrameMeasurements]) -> SmootherResult:
+        frames = list(frames)
+        if not frames:
+            raise ValueError("Smoother.run: no frames")
+        if any(f.frame != i for i, f in enumerate(frames)):
+            raise ValueError("Smoother.run: frames must be numbered 0..N-1 in order")
+        cfg, nav, t0 = self.cfg, self.nav, time.perf_counter()
+
+        # 1. clock pass: gate matches, detect steps, offset linearisation point
+        tracker = ClockTracker(cfg.clock)
+        accept, step, off_guess, drift_guess = [], [], [], []
+        for m in frames:
+            tracker.predict(m.stamp)
+            if m.has_time_match:
+                g = tracker.gate(m.offset_peak, m.offset_sigma)
+                accept.append(g.accepted)
+                step.append(g.step)
+            else:
+                tracker.miss()
+                accept.append(False)
+                step.append(False)
+            off_guess.append(tracker.bias)
+            drift_guess.append(tracker.drift)
+        # a step found at frame k moves the offsets of the frames before it in the run: use the later guess
+        # only from the step on (the graph, with the loosened link, sorts out the rest)
+
+        # 2. pose guesses
+        T_guess: list[np.ndarray] = []
+        for k, m in enumerate(frames):
+            T_prev = T_guess[-1] if T_guess else None
+            motion = invert(T_guess[-2]) @ T_guess[-1] if len(T_guess) >= 2 else None
+            T_guess.append(pose_guess(m, nav, off_guess[k], T_prev, motion))
+        t_guess = np.array([m.stamp for m in frames]) + np.array(off_guess)
+        p_guess = np.array([T[:3, 3] for T in T_guess])
+        v_guess = np.gradient(p_guess, t_guess, axis=0) if len(frames) > 1 else np.zeros((1, 3))
+
+        def rig_velocity(t_c: float) -> np.ndarray:
+            if nav.track is not None and nav.track.covers(t_c):
+                return nav.track.velocity(t_c)
+            return np.array([np.interp(t_c, t_guess, v_guess[:, i]) for i in range(3)])
+
+        # 3. factors
+        graph, values, used = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+        for k, m in enumerate(frames):
+            dt = m.stamp - frames[k - 1].stamp if k else 0.0
+            motion = invert(T_guess[k - 1]) @ T_guess[k] if k else None
+            ff = self.builder.frame(m, first=k == 0, dt=dt, offset_guess=off_guess[k], drift_guess=drift_guess[k],
+                                    T_guess=T_guess[k], T_prev_curr_guess=motion, accept_match=accept[k],
+                                    step=step[k], rig_velocity=rig_velocity, initial_pose=self.initial_pose)
+            graph.push_back(ff.graph)
+            values.insert(ff.values)
+            used.append(ff.used)
+        if cfg.factors.estimate_rig_offset and any(u["rig"] for u in used):
+            graph.add(self.builder.rig_offset_prior())
+            values.insertPoint3(L(0), self.builder.rig_offset_sensor)
+        t1 = time.perf_counter()
+
+        # 4. optimise
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(cfg.max_iterations)
+        params.setRelativeErrorTol(cfg.relative_error_tol)
+        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        err0 = graph.error(values)
+        result = opt.optimize()
+        t2 = time.perf_counter()
+        marg = gtsam.Marginals(graph, result) if cfg.covariances else None
+        out = []
+        for k, m in enumerate(frames):
+            off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
+            cov = marg.marginalCovariance(X(k)) if marg else None
+            out.append(FrameEstimate(m.frame, m.stamp, result.atDouble(O(k)), off_sigma,
+                                     result.atPose3(X(k)).matrix(), cov,
+                                     frame_status(used[k], m.has_time_match), used=used[k]))
+        t3 = time.perf_counter()
+        rig_offset = result.atPoint3(L(0)) if result.exists(L(0)) else None
+        _ = (B, D)  # keys documented in factors; bias/drift estimates are in result when needed
+        return SmootherResult(out, rig_offset, opt.iterations(), err0, graph.error(result),
+                              {"build": t1 - t0, "optimise": t2 - t1, "marginals": t3 - t2}, tracker.n_steps)
