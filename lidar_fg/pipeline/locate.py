@@ -21,7 +21,8 @@ from lidar_fg.types import AhrsSeries, GnssSeries
 
 @dataclass
 class LocateConfig(Config):
-    match_radius: float = 1.0  # m, 2D distance between a cluster centroid and the GNSS antenna
+    match_radius: float = 1.0  # m, 2D distance between a cluster centroid and the GNSS antenna, plus half the
+    # cluster's horizontal extent (a car's visible side is metres from its roof antenna)
     min_matches: int = 3  # a track needs this many matched clusters to be the rig
     fpfh_voxel: float = 0.5
     ransac_distance: float = 1.0
@@ -53,7 +54,8 @@ def identify_rig(tracks: list[Track], gnss_map: GnssSeries, cfg: LocateConfig) -
     for tr in tracks:
         pos = gnss_map.position_at(tr.times)
         d = np.linalg.norm(tr.centroids[:, :2] - pos[:, :2], axis=1)
-        near = np.isfinite(d) & (d <= cfg.match_radius)
+        half = np.array([0.5 * np.max((c.bbox_max - c.bbox_min)[:2]) for c in tr.clusters])
+        near = np.isfinite(d) & (d <= cfg.match_radius + half)
         if near.sum() >= min(cfg.min_matches, len(tr.clusters)) and near.mean() >= 0.5:
             chosen += [c for c, ok in zip(tr.clusters, near, strict=True) if ok]
             ids.append(tr.id)
