@@ -7,8 +7,11 @@ graph is the estimator of record (DESIGN.md section 9); this filter serves predi
 Model (the same as the graph's, :mod:`lidar_fg.estimation.factors`): the bias follows an integrated
 random walk; a match measures the frame offset ``bias + jitter`` with variance ``sigma^2 + jitter^2``.
 
-NTP steps and wrong locks. A step (or an initial lock on a wrong match) makes every following match
-fail the gate. Rule: keep the rejected matches of the current run of consecutive rejections (an
+Acquisition: the first lock needs ``reinit_after`` mutually consistent matches (so that one wrong match
+cannot capture the filter); until then matches are reported as not accepted.
+
+NTP steps and wrong locks. A step makes every following match fail the gate. Rule: keep the rejected
+matches of the current run of consecutive rejections (an
 accepted match ends the run; uninformative frames neither extend nor end it). When the last
 ``reinit_after`` rejected matches agree with each other (chi-square of their spread about their weighted
 mean, drift-corrected, below the ``consistency_p`` quantile), the filter is re-initialised at that mean
@@ -123,7 +126,7 @@ class ClockTracker:
         x0, P0 = self.kf.x.copy(), self.kf.P.copy()
         self.kf.update(np.array([[peak]]), R=R)
         nis = (self.kf.y.T @ self.kf.SI @ self.kf.y).item()
-        if self.n_matches == 0 or nis <= self.threshold:
+        if self.n_matches > 0 and nis <= self.threshold:
             self.n_matches += 1
             self._rejected.clear()
             self._misses = 0
@@ -131,8 +134,12 @@ class ClockTracker:
         self.kf.x, self.kf.P = x0, P0
         self._misses += 1
         self._rejected.append((float(self.stamp), float(peak), float(sigma)))
-        if len(self._rejected) >= c.reinit_after and self._reinit():
-            return GateResult(True, nis, self.threshold, step=True)
+        if len(self._rejected) >= c.reinit_after:
+            acquiring = self.n_matches == 0
+            if self._reinit():
+                self.n_matches += 1
+                self.n_steps += 0 if acquiring else 1
+                return GateResult(True, nis, self.threshold, step=not acquiring)
         return GateResult(False, nis, self.threshold)
 
     def miss(self) -> None:
@@ -154,5 +161,4 @@ class ClockTracker:
         self.kf.P = np.diag([c.reinit_inflation * var, max(self.kf.P[1, 1], c.prior_drift_sigma**2 / 4)])
         self._rejected.clear()
         self._misses = 0
-        self.n_steps += 1
         return True

@@ -4,7 +4,8 @@ Variables per target frame ``k`` (``gtsam.symbol_shorthand`` keys):
 
 * ``X(k)``  Pose3 ``T_map_sensor`` at the instant the stamp marks;
 * ``O(k)``  the frame's clock offset (s): true time ``t_k = s_k + O(k)``;
-* ``B(k)``  the smooth clock bias (s) and ``D(k)`` its drift (s/s). The simulator's and real NTP clocks
+* ``B(k)``  the smooth clock bias (s) and ``D(k)`` its drift, in ppm (1e-6 s/s, which keeps the system
+  well conditioned: in s/s its process sigma is ~1e-8 next to pose sigmas of ~1e-2). The simulator's and real NTP clocks
   stamp with white jitter: ``O(k) = B(k) + e_k``, ``e_k ~ N(0, jitter^2)``, so the frame offset is tied
   to the bias by a jitter factor and the bias follows an integrated random walk
   ``B(k) = B(k-1) + D(k-1) dt + w_b``, ``D(k) = D(k-1) + w_d`` (the same model as the Kalman filter of
@@ -45,6 +46,7 @@ from lidar_fg.geometry import T_from_rpy
 __all__ = ["B", "D", "L", "O", "X", "FactorBuilder", "FactorConfig", "FrameFactors", "rpy_to_body_jacobian"]
 
 KERNELS = ("none", "huber", "cauchy")
+PPM = 1e-6  # unit of the drift variables D(k)
 
 
 @dataclass
@@ -121,8 +123,9 @@ def clock_process_covariance(dt: float, q_bias: float, q_drift: float) -> np.nda
 
 
 def clock_process_error(dt: float):
-    """r = [B_k - B_{k-1} - D_{k-1} dt, D_k - D_{k-1}] over keys (B_{k-1}, D_{k-1}, B_k, D_k)."""
-    J = [np.array([[-1.0], [0.0]]), np.array([[-dt], [-1.0]]), np.array([[1.0], [0.0]]), np.array([[0.0], [1.0]])]
+    """r = [B_k - B_{k-1} - D_{k-1} dt, D_k - D_{k-1}] over keys (B_{k-1}, D_{k-1}, B_k, D_k), D in ppm."""
+    a = dt * PPM
+    J = [np.array([[-1.0], [0.0]]), np.array([[-a], [-1.0]]), np.array([[1.0], [0.0]]), np.array([[0.0], [1.0]])]
 
     def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
         k = this.keys()
@@ -130,7 +133,7 @@ def clock_process_error(dt: float):
         if H is not None:
             for i in range(4):
                 H[i] = J[i]
-        return np.array([b1 - b0 - d0 * dt, d1 - d0])
+        return np.array([b1 - b0 - d0 * a, d1 - d0])
 
     return error
 
@@ -198,7 +201,7 @@ class FactorBuilder:
         # noise models built once and named
         self.jitter_noise = gtsam.noiseModel.Isotropic.Sigma(1, c.jitter_sigma)
         self.prior_bias_noise = gtsam.noiseModel.Isotropic.Sigma(1, c.prior_offset_sigma)
-        self.prior_drift_noise = gtsam.noiseModel.Isotropic.Sigma(1, c.prior_drift_sigma)
+        self.prior_drift_noise = gtsam.noiseModel.Isotropic.Sigma(1, c.prior_drift_sigma / PPM)
         self.initial_pose_noise = gtsam.noiseModel.Diagonal.Sigmas(
             np.r_[np.full(3, np.radians(c.initial_pose_sigma_rot_deg)), np.full(3, c.initial_pose_sigma_trans)]
         )
@@ -226,7 +229,7 @@ class FactorBuilder:
     def clock_priors(self, k: int, bias: float, drift: float = 0.0) -> list[gtsam.NonlinearFactor]:
         out = [gtsam.PriorFactorDouble(B(k), bias, self.prior_bias_noise)]
         if self.cfg.estimate_drift:
-            out.append(gtsam.PriorFactorDouble(D(k), drift, self.prior_drift_noise))
+            out.append(gtsam.PriorFactorDouble(D(k), drift / PPM, self.prior_drift_noise))
         return out
 
     def clock_process(self, k: int, dt: float, step: bool = False) -> gtsam.NonlinearFactor:
@@ -236,7 +239,8 @@ class FactorBuilder:
         if not c.estimate_drift:
             noise = gtsam.noiseModel.Isotropic.Sigma(1, np.sqrt(q_b * dt))
             return gtsam.BetweenFactorDouble(B(k - 1), B(k), 0.0, noise)
-        cov = clock_process_covariance(dt, q_b, c.clock_drift_rw**2)
+        S = np.diag([1.0, 1.0 / PPM])
+        cov = S @ clock_process_covariance(dt, q_b, c.clock_drift_rw**2) @ S
         return gtsam.CustomFactor(gtsam.noiseModel.Gaussian.Covariance(cov), [B(k - 1), D(k - 1), B(k), D(k)],
                                   clock_process_error(dt))
 
@@ -325,12 +329,12 @@ class FactorBuilder:
         vals.insert(O(k), float(offset_guess))
         vals.insert(B(k), float(offset_guess))
         if self.cfg.estimate_drift:
-            vals.insert(D(k), float(drift_guess))
+            vals.insert(D(k), float(drift_guess) / PPM)
         if first and restart_priors is not None:
             s_b, s_d, pose_cov = restart_priors
             g.add(gtsam.PriorFactorDouble(B(k), offset_guess, gtsam.noiseModel.Isotropic.Sigma(1, s_b)))
             if self.cfg.estimate_drift:
-                g.add(gtsam.PriorFactorDouble(D(k), drift_guess, gtsam.noiseModel.Isotropic.Sigma(1, s_d)))
+                g.add(gtsam.PriorFactorDouble(D(k), drift_guess / PPM, gtsam.noiseModel.Isotropic.Sigma(1, s_d / PPM)))
             g.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_guess), gtsam.noiseModel.Gaussian.Covariance(pose_cov)))
         elif first:
             for f in self.clock_priors(k, offset_guess, drift_guess):

@@ -76,13 +76,17 @@ class GnssTrack:
     ``position(t)`` interpolates linearly; ``velocity(t)`` is the slope of the same segment, so it is the
     exact derivative of ``position`` away from the knots (the pose-time factor's Jacobian relies on it).
     Outside the series both extrapolate the end segment; :meth:`covers` says whether ``t`` is inside.
+
+    ``smooth_s`` > 0 first smooths the fixes with a Savitzky-Golay filter (quadratic, that many seconds,
+    within runs of regular sampling): the slope of raw fixes is dominated by their noise for a slow or
+    fixed rig (2 cm at 10 Hz is 0.3 m/s), and that slope is the offset Jacobian.
     """
 
-    def __init__(self, gnss: GnssSeries):
+    def __init__(self, gnss: GnssSeries, smooth_s: float = 1.0):
         if len(gnss) < 2:
             raise ValueError("GnssTrack needs at least two fixes")
         self.t = gnss.t
-        self.xyz = gnss.xyz
+        self.xyz = _smooth(gnss.t, gnss.xyz, smooth_s) if smooth_s > 0 else gnss.xyz
         self.sigma = gnss.sigma
 
     def _segment(self, t: float) -> tuple[int, float]:
@@ -110,20 +114,37 @@ class GnssTrack:
         return float(self.sigma[i] if a < 0.5 else self.sigma[i + 1])
 
 
+def _smooth(t: np.ndarray, xyz: np.ndarray, window_s: float) -> np.ndarray:
+    from scipy.signal import savgol_filter
+
+    out = xyz.copy()
+    dt = np.diff(t)
+    step = float(np.median(dt))
+    breaks = np.flatnonzero(np.abs(dt - step) > 0.25 * step) + 1
+    for a, b in zip(np.r_[0, breaks], np.r_[breaks, len(t)], strict=True):
+        n = int(round(window_s / step)) | 1
+        n = min(n, (b - a) if (b - a) % 2 else (b - a) - 1)
+        if n >= 5:
+            out[a:b] = savgol_filter(xyz[a:b], n, 2, axis=0)
+    return out
+
+
 @dataclass
 class Navigation:
     """The target's navigation sensors: GNSS in the map frame (GNSS time) and AHRS (target-clock stamps).
 
-    ``lever_arm_sensor`` is the GNSS antenna position in the sensor frame (m).
+    ``lever_arm_sensor`` is the GNSS antenna position in the sensor frame (m); ``gnss_smooth_s`` see
+    :class:`GnssTrack`.
     """
 
     gnss: GnssSeries | None = None
     lever_arm_sensor: np.ndarray = field(default_factory=lambda: np.zeros(3))
     ahrs: AhrsSeries | None = None
+    gnss_smooth_s: float = 1.0
 
     def __post_init__(self) -> None:
         self.lever_arm_sensor = np.asarray(self.lever_arm_sensor, dtype=np.float64).reshape(3)
-        self.track = GnssTrack(self.gnss) if self.gnss is not None and len(self.gnss) >= 2 else None
+        self.track = GnssTrack(self.gnss, self.gnss_smooth_s) if self.gnss is not None and len(self.gnss) >= 2 else None
         if self.ahrs is not None and len(self.ahrs) >= 2:
             rpy = np.radians(self.ahrs.rpy_deg)
             self._ahrs_rpy = np.unwrap(rpy, axis=0)

@@ -29,7 +29,7 @@ import numpy as np
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockPrediction, ClockTracker
 from lidar_fg.estimation.estimate import FrameEstimate, frame_status
-from lidar_fg.estimation.factors import B, D, FactorBuilder, FactorConfig, O, X, pose_guess
+from lidar_fg.estimation.factors import PPM, B, D, FactorBuilder, FactorConfig, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
 from lidar_fg.timing import Timings
@@ -42,6 +42,7 @@ class OnlineConfig(Config):
     lag: float = 2.0  # s of frames kept in the fixed-lag window (older ones are marginalised)
     relinearize_threshold: float = 1e-3
     relinearize_skip: int = 1
+    factorization: str = "QR"  # "CHOLESKY" is ~2x faster but threw IndeterminateSystem on a fixed rig (probe)
     pose_covariance: bool = True  # 6x6 marginal of X(k) per frame (~0.1 ms)
     rig_max_dt: float = 0.15  # s: a buffered reference observation attaches to a frame within this of t_k
     rig_buffer: int = 256  # buffered reference observations at most
@@ -75,6 +76,7 @@ class OnlineSynchronizer:
         p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
         p.relinearizeSkip = self.cfg.relinearize_skip
         p.findUnusedFactorSlots = True
+        p.setFactorization(self.cfg.factorization)
         return gtsam.IncrementalFixedLagSmoother(self.cfg.lag, p)
 
     # --- inputs -------------------------------------------------------------------------------------------
@@ -165,7 +167,7 @@ class OnlineSynchronizer:
         offset = s.calculateEstimateDouble(O(k))
         self._bias = s.calculateEstimateDouble(B(k))
         if self.cfg.factors.estimate_drift:
-            self._drift = s.calculateEstimateDouble(D(k))
+            self._drift = s.calculateEstimateDouble(D(k)) * PPM
         off_var = float(s.marginalCovariance(O(k))[0, 0])
         self._bias_sigma = float(np.sqrt(max(off_var - self.cfg.factors.jitter_sigma**2, 0.0)))
         cov = s.marginalCovariance(X(k)) if self.cfg.pose_covariance else None

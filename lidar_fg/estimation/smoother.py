@@ -21,7 +21,7 @@ import numpy as np
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
 from lidar_fg.estimation.estimate import FrameEstimate, frame_status
-from lidar_fg.estimation.factors import B, D, FactorBuilder, FactorConfig, L, O, X, pose_guess
+from lidar_fg.estimation.factors import FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
 
@@ -62,6 +62,51 @@ class SmootherResult:
         return (f"SmootherResult(frames={len(self.frames)}, ok={st.count('ok')}, iterations={self.iterations}, "
                 f"error {self.error_initial:.4g} -> {self.error_final:.4g}, steps={self.n_steps}, "
                 f"seconds={ {k: round(v, 3) for k, v in self.seconds.items()} })")
+
+
+def _dim(key: int) -> int:
+    return {"x": 6, "l": 3}.get(chr(gtsam.Symbol(key).chr()).lower(), 1)
+
+
+def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int = 100,
+                        relative_error_tol: float = 1e-7, lam: float = 1e-5) -> tuple[gtsam.Values, int]:
+    """Levenberg-Marquardt driven from Python (damping ``lam * I`` as prior Jacobian factors).
+
+    Why not ``gtsam.LevenbergMarquardtOptimizer``: it hands its internal ``Values`` to every Python
+    ``CustomFactor`` call, and pybind11 copies a C++-owned ``Values`` on each call (measured ~100 us per call
+    at 1,200 variables, growing with the sequence); linearising from Python passes the Python-owned
+    object, which is not copied (~20 us per call). Same algorithm, 5-20x faster here.
+    """
+    ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    keys = list(values.keys())
+    eyes = {k: np.eye(_dim(k)) for k in keys}
+    err = graph.error(values)
+    it = 0
+    while it < max_iterations:
+        it += 1
+        lin = graph.linearize(values)
+        improved = False
+        while lam < 1e10:
+            damped = lin.clone()
+            sl = np.sqrt(lam)
+            for k in keys:
+                d = eyes[k]
+                damped.add(gtsam.JacobianFactor(k, sl * d, np.zeros(len(d)), gtsam.noiseModel.Unit.Create(len(d))))
+            delta = damped.optimize(ordering)
+            new = values.retract(delta)
+            new_err = graph.error(new)
+            if new_err <= err:
+                improved = True
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        rel = (err - new_err) / max(err, 1e-300)
+        values, err = new, new_err
+        lam = max(lam / 10.0, 1e-12)
+        if rel < relative_error_tol or err < 1e-12:
+            break
+    return values, it
 
 
 class Smoother:
@@ -132,12 +177,8 @@ class Smoother:
         t1 = time.perf_counter()
 
         # 4. optimise
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(cfg.max_iterations)
-        params.setRelativeErrorTol(cfg.relative_error_tol)
-        opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         err0 = graph.error(values)
-        result = opt.optimize()
+        result, iterations = levenberg_marquardt(graph, values, cfg.max_iterations, cfg.relative_error_tol)
         t2 = time.perf_counter()
         marg = gtsam.Marginals(graph, result) if cfg.covariances else None
         out = []
@@ -149,6 +190,5 @@ class Smoother:
                                      frame_status(used[k], m.has_time_match), used=used[k]))
         t3 = time.perf_counter()
         rig_offset = result.atPoint3(L(0)) if result.exists(L(0)) else None
-        _ = (B, D)  # keys documented in factors; bias/drift estimates are in result when needed
-        return SmootherResult(out, rig_offset, opt.iterations(), err0, graph.error(result),
+        return SmootherResult(out, rig_offset, iterations, err0, graph.error(result),
                               {"build": t1 - t0, "optimise": t2 - t1, "marginals": t3 - t2}, tracker.n_steps)
