@@ -72,6 +72,7 @@ class GateResult:
     nis: float
     threshold: float
     step: bool = False
+    run_start: float | None = None  # on a re-initialisation: stamp of the first match of the consistent run
 
 
 class ClockTracker:
@@ -136,10 +137,11 @@ class ClockTracker:
         self._rejected.append((float(self.stamp), float(peak), float(sigma)))
         if len(self._rejected) >= c.reinit_after:
             acquiring = self.n_matches == 0
+            run_start = self._rejected[0][0]
             if self._reinit():
                 self.n_matches += 1
                 self.n_steps += 0 if acquiring else 1
-                return GateResult(True, nis, self.threshold, step=not acquiring)
+                return GateResult(True, nis, self.threshold, step=not acquiring, run_start=run_start)
         return GateResult(False, nis, self.threshold)
 
     def miss(self) -> None:

@@ -130,20 +130,28 @@ class Smoother:
         # 1. clock pass: gate matches, detect steps, offset linearisation point
         tracker = ClockTracker(cfg.clock)
         accept, step, off_guess, drift_guess = [], [], [], []
-        for m in frames:
+        for k, m in enumerate(frames):
             tracker.predict(m.stamp)
             if m.has_time_match:
                 g = tracker.gate(m.offset_peak, m.offset_sigma)
                 accept.append(g.accepted)
                 step.append(g.step)
+                if g.run_start is not None:
+                    # offline the whole consistent run counts: accept its matches, step before its first frame
+                    j = k
+                    while j > 0 and frames[j - 1].stamp >= g.run_start:
+                        j -= 1
+                        if frames[j].has_time_match and not accept[j]:
+                            accept[j] = True
+                            off_guess[j] = tracker.bias - tracker.drift * (m.stamp - frames[j].stamp)
+                    if g.step and j < k:
+                        step[k], step[j] = False, True
             else:
                 tracker.miss()
                 accept.append(False)
                 step.append(False)
             off_guess.append(tracker.bias)
             drift_guess.append(tracker.drift)
-        # a step found at frame k moves the offsets of the frames before it in the run: use the later guess
-        # only from the step on (the graph, with the loosened link, sorts out the rest)
 
         # 2. pose guesses
         T_guess: list[np.ndarray] = []

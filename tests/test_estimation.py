@@ -1,0 +1,128 @@
+"""Smoother and online synchroniser against synthetic truth (lidar_fg.estimation.synthetic).
+
+Tolerances come from measured runs (3 seeds x walk/car/fixed, 300 frames, 2-5 ms matches, 2 ms jitter,
+3 cm / 0.1 deg map registration): offset RMSE 1.1-1.8 ms, position RMSE 1.1-1.6 cm, offset NEES 0.6-1.05,
+pose NEES per dof 0.83-1.02; the bounds below leave about 1.5-2x margin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lidar_fg.estimation import OnlineConfig, OnlineSynchronizer, Smoother
+from lidar_fg.estimation.synthetic import SyntheticConfig, evaluate, make_sequence
+from lidar_fg.io.outputs import SyncRow
+
+
+@pytest.fixture(scope="module", params=["walk", "car", "fixed"])
+def runs(request):
+    seq = make_sequence(SyntheticConfig(motion=request.param, n_frames=300, seed=11))
+    smoothed = Smoother(nav=seq.nav).run(seq.frames)
+    sync = OnlineSynchronizer(nav=seq.nav)
+    online = [sync.push_target(m) for m in seq.frames]
+    return seq, smoothed, online, sync
+
+
+@pytest.mark.parametrize("mode", ["offline", "online"])
+def test_recovers_offsets_and_poses(runs, mode: str) -> None:
+    seq, smoothed, online, _ = runs
+    est = smoothed.frames if mode == "offline" else online
+    assert [e.frame for e in est] == list(range(len(seq.frames)))
+    m = evaluate(est, seq, skip=10)
+    assert m["offset_rmse_ms"] < 3.0, m
+    assert m["offset_p95_ms"] < 6.0, m
+    assert m["position_rmse_m"] < 0.03, m
+    assert m["rotation_rmse_deg"] < 0.2, m
+
+
+@pytest.mark.parametrize("mode", ["offline", "online"])
+def test_sigmas_are_honest(runs, mode: str) -> None:
+    """NEES of the offset (1 dof) and of the pose (per dof) close to 1 with correct input covariances."""
+    seq, smoothed, online, _ = runs
+    m = evaluate(smoothed.frames if mode == "offline" else online, seq, skip=10)
+    assert 0.5 < m["offset_nees"] < 1.6, m
+    assert 0.5 < m["pose_nees_per_dof"] < 1.6, m
+
+
+def test_outlier_matches_rejected(runs) -> None:
+    seq, smoothed, online, _ = runs
+    err_peak = np.array([abs(f.offset_peak - o) if f.has_time_match else 0.0
+                         for f, o in zip(seq.frames, seq.offset_true, strict=True)])
+    gross = np.flatnonzero(seq.outlier & (err_peak > 0.03))
+    assert len(gross) >= 5
+    for est in (smoothed.frames, online):
+        assert all(est[i].status.value == "rejected" for i in gross if i >= 3)
+        err = np.abs([est[i].offset - seq.offset_true[i] for i in gross if i >= 3])
+        assert err.max() < 0.012  # the estimate follows the clock model, not the wrong match
+
+
+def test_rows_are_sync_rows(runs) -> None:
+    seq, _, online, _ = runs
+    origin = np.array([-12000.0, 34000.0, 50.0])
+    row = online[20].to_sync_row(origin, ref_times=seq.reference_times)
+    assert isinstance(row, SyncRow)
+    assert row.x == pytest.approx(online[20].T_map_sensor[0, 3] + origin[0])
+    assert row.t_est == pytest.approx(seq.t_true[20], abs=0.01)
+    assert abs(seq.reference_times[row.ref_frame] - row.t_est) <= 0.05 + 1e-9
+
+
+def test_outage_gives_unverifiable_rows_with_growing_sigma() -> None:
+    """No GNSS (no other time evidence), a 6 s outage of map registration and time matches."""
+    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=260, seed=5, gnss=False, outages=((100, 160),)))
+    for est in (Smoother(nav=seq.nav).run(seq.frames).frames, None):
+        if est is None:
+            sync = OnlineSynchronizer(nav=seq.nav)
+            est = [sync.push_target(m) for m in seq.frames]
+            sig = np.array([e.offset_sigma for e in est[100:160]])
+            assert np.all(np.diff(sig) > 0)  # online: grows monotonically through the outage
+        assert len(est) == len(seq.frames) and [e.frame for e in est] == list(range(len(seq.frames)))
+        assert all(e.status.value == "unverifiable" for e in est[100:160])
+        sig = np.array([e.offset_sigma for e in est])
+        # the frame's own jitter (2 ms) becomes unobservable and the clock bias random-walks: sigma rises
+        assert np.median(sig[100:160]) > 1.1 * np.median(sig[80:100])
+        assert sig[100:160].min() >= seq.cfg.jitter_sigma
+        assert np.all(np.isfinite([e.offset for e in est])) and np.all(np.isfinite([e.T_map_sensor for e in est]))
+        # honest through the outage: errors within 4 sigma, and recovery afterwards
+        err = np.array([e.offset for e in est]) - seq.offset_true
+        assert np.all(np.abs(err[100:160]) < 4 * sig[100:160])
+        assert np.sqrt(np.mean(err[170:] ** 2)) < 0.003
+
+
+def test_frame_without_any_measurement_never_crashes() -> None:
+    from lidar_fg.estimation import FrameMeasurements
+
+    sync = OnlineSynchronizer()
+    est = [sync.push_target(FrameMeasurements(frame=k, stamp=0.1 * k)) for k in range(30)]
+    assert [e.frame for e in est] == list(range(30))
+    assert all(e.status.value == "unverifiable" and np.isfinite(e.offset_sigma) for e in est)
+
+
+def test_ntp_step_handled() -> None:
+    seq = make_sequence(SyntheticConfig(motion="car", n_frames=300, seed=3, ntp_steps=((12.0, 0.06),)))
+    k_step = int(np.argmax(np.abs(np.diff(seq.offset_true)) > 0.03)) + 1
+    sm = Smoother(nav=seq.nav).run(seq.frames)
+    sync = OnlineSynchronizer(nav=seq.nav)
+    online = [sync.push_target(m) for m in seq.frames]
+    assert sync.tracker.n_steps == 1 and sm.n_steps == 1
+    for est, settle in ((sm.frames, 0), (online, 3)):  # online needs reinit_after=3 consistent matches
+        err = np.array([e.offset for e in est]) - seq.offset_true
+        assert np.sqrt(np.mean(err[k_step + settle:] ** 2)) < 0.003
+        assert np.sqrt(np.mean(err[10:k_step] ** 2)) < 0.003
+
+
+def test_bounded_memory_over_5000_frames() -> None:
+    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=5000, seed=2, gnss=False, ahrs=False,
+                                        outages=((2000, 2300),)))
+    sync = OnlineSynchronizer(OnlineConfig(pose_covariance=False), nav=seq.nav)
+    sizes = {}
+    for m in seq.frames:
+        e = sync.push_target(m)
+        if m.frame in (500, 2500, 4999):
+            sizes[m.frame] = (sync.n_variables, sync.n_factors, sync.n_factor_slots)
+    assert e.frame == 4999
+    lag_frames = int(sync.cfg.lag * seq.cfg.rate_hz) + 2
+    for n_vars, n_factors, n_slots in sizes.values():
+        assert n_vars <= 4 * lag_frames
+        assert n_factors <= 8 * lag_frames
+        assert n_slots <= 3 * sizes[500][2]  # freed factor slots are reused
