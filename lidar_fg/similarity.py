@@ -54,7 +54,7 @@ class PoseConfig(Config):
     preprocess: PreprocessConfig = field(default_factory=lambda: PreprocessConfig(voxel_size=0.1, max_range=80.0))
     deskew: bool = True  # move every point to the sweep start with a constant-velocity twist
     second_pass: bool = True  # re-register once when the first pass moved the pose by more than half a voxel
-    degenerate_ratio: float = 0.01  # > 0: keep the initial pose along information directions weaker than
+    degenerate_ratio: float = 1e-3  # > 0: keep the initial pose along information directions weaker than
     # this fraction of the strongest (solution remapping; flat decks leave x, y, yaw unobservable)
     lever_m: float = 10.0  # rotation -> displacement scale used to compare rotation and translation information
 
@@ -373,7 +373,9 @@ class TimeSimilarity:
                     np.vstack(v) if v else np.zeros((0, 3)),
                 )
             )
-        self.mid = np.array([np.mean(d.t_abs) if len(d.t_abs) else t + 0.05 for d, t in zip(self.dyn, ref.times)])
+        self.mid = np.array(
+            [np.mean(d.t_abs) if len(d.t_abs) else t + 0.05 for d, t in zip(self.dyn, ref.times, strict=True)]
+        )
 
     def _track_velocities(self) -> dict[tuple[int, int], np.ndarray]:
         """Velocity of each (track, frame) cluster: linear fit of the track's centroids in a time window."""
@@ -411,7 +413,9 @@ class TimeSimilarity:
         """Feed a frame's candidate dynamic points to the persistence filter (call for every frame first)."""
         cfg = self.cfg
         if self.persistence is None:
-            self.persistence = PersistenceFilter(cfg.persistence_voxel_m, cfg.persistence_frames, cfg.persistence_fraction)
+            self.persistence = PersistenceFilter(
+                cfg.persistence_voxel_m, cfg.persistence_frames, cfg.persistence_fraction
+            )
         self.persistence.add(pose.frame, pose.points_map[self._candidates(pose)])
 
     def target_dynamic(self, pose: TargetPose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -466,7 +470,9 @@ class TimeSimilarity:
         rp = np.minimum(dp, c) ** 2 / c**2
         return 0.5 * (float(rq.mean()) + float(rp.mean()))
 
-    def _cost_sliced(self, Q: np.ndarray, tq: np.ndarray, Q_tree: cKDTree, tau0: float, excl, view) -> tuple[float, int]:
+    def _cost_sliced(
+        self, Q: np.ndarray, tq: np.ndarray, Q_tree: cKDTree, tau0: float, excl: np.ndarray, view: Region
+    ) -> tuple[float, int]:
         """Continuous variant: Q->P per time slice (reference shifted to each slice's instant), P->Q with the
         reference at the mean target instant."""
         cfg = self.cfg
@@ -750,3 +756,33 @@ def evaluate_poses(result: SequenceResult, truth_frames: dict[str, np.ndarray], 
                 f"{name}_rmse": float(np.sqrt(np.mean(a**2)))}
 
     return stats(et, "t_err_m") | stats(er, "r_err_deg") | stats(rt, "rel_t_err_m") | stats(rr, "rel_r_err_deg")
+
+
+def figure15(
+    likelihoods: list[OffsetLikelihood],
+    truth_frames: dict[str, np.ndarray],
+    ref_times: np.ndarray,
+    strides: tuple[int, ...] = (1, 2, 3, 4, 5),
+) -> dict[int, float]:
+    """The paper's Figure 15 (accuracy vs skipped frames), read as: only every ``k``-th reference frame is a
+    candidate (``k - 1`` frames skipped), so neighbouring candidates differ more. A frame-level curve
+    (``frame`` or ``paper``) is re-decided among the remaining candidates; correct when the chosen
+    candidate is the one nearest to the true time among them. Returns {k: correct rate over all frames}."""
+    out = {}
+    for k in strides:
+        cand_idx = np.arange(0, len(ref_times), k)
+        cand_times = ref_times[cand_idx]
+        ok = []
+        for lk in likelihoods:
+            stamp = truth_frames["stamp"][lk.frame]
+            t_true = stamp + truth_frames["offset_true"][lk.frame]
+            fr = nearest_frame(ref_times, stamp + lk.offsets)
+            keep = np.isin(fr, cand_idx) & np.isfinite(lk.cost)
+            if not keep.any() or not lk.informative:
+                ok.append(False)
+                continue
+            chosen = stamp + lk.offsets[keep][np.argmin(lk.cost[keep])]
+            pick, right = nearest_frame(cand_times, np.array([chosen, t_true]))
+            ok.append(bool(pick == right))
+        out[k] = float(np.mean(ok)) if ok else float("nan")
+    return out
