@@ -97,6 +97,29 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sync(args: argparse.Namespace) -> int:
+    from lidar_fg.io.dataset import load_dataset
+    from lidar_fg.sync import SyncConfig, synchronise, write_outputs
+
+    cfg = SyncConfig.load(args.config) if args.config else SyncConfig()
+    run = synchronise(load_dataset(args.dataset), mode=args.mode, method=args.method, cfg=cfg, progress=not args.quiet)
+    paths = write_outputs(args.out, run)
+    s = run.summary()
+    print(f"{s['target_frames']} target frames: {s['status_counts']}")
+    for k, v in paths.items():
+        print(f"  {k:10s} {v}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from lidar_fg.evaluate import evaluate_run, format_eval
+
+    res = evaluate_run(args.dataset, args.out)
+    print(format_eval(res))
+    print(f"  wrote {Path(args.out) / 'eval.json'}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from lidar_fg.bench import all_benchmarks, run
 
@@ -136,8 +159,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--clock", default="ntp", choices=["gnss", "ntp", "free"])
     s.add_argument("--pattern", choices=["spinning", "non_repetitive"], help="default: inferred")
     s.add_argument("--rate-hz", type=float, help="default: from the median stamp spacing")
-    s.add_argument("--T-world-sensor", dest="T_world_sensor", metavar="FILE",
-                   help="text file with the 4x4 T_world_sensor (required for --role reference)")
+    s.add_argument(
+        "--T-world-sensor",
+        dest="T_world_sensor",
+        metavar="FILE",
+        help="text file with the 4x4 T_world_sensor (required for --role reference)",
+    )
     s.add_argument("--format", default="npz", choices=["npz", "pcd", "ply", "bin", "las", "laz"])
     s.add_argument(
         "--stamp-from",
@@ -160,6 +187,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("sync", help="synchronise the target against the reference: sync.csv, trajectory.tum, ...")
+    s.add_argument("dataset")
+    s.add_argument("--out", required=True)
+    s.add_argument("--mode", default="offline", choices=["offline", "online"])
+    s.add_argument("--method", default="fg", choices=["fg", "paper"], help="fg: factor graph; paper: the baseline")
+    s.add_argument("--config", help="SyncConfig JSON (as saved in OUT/config.json); default: built-in defaults")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(func=cmd_sync)
+
+    s = sub.add_parser("eval", help="compare sync outputs with the dataset's truth/")
+    s.add_argument("dataset")
+    s.add_argument("out")
+    s.set_defaults(func=cmd_eval)
 
     s = sub.add_parser("bench", help="run benchmarks; writes bench.json and bench.md")
     s.add_argument("names", nargs="*", help="benchmark names or globs (default: all)")

@@ -1,3 +1,10 @@
 """Imports every module that registers benchmarks (one module per pipeline stage)."""
 
-from lidar_fg.bench import estimation_bench, io_bench, pipeline_bench, sim_bench, similarity_bench  # noqa: F401
+from lidar_fg.bench import (  # noqa: F401  (registers on import)
+    estimation_bench,
+    io_bench,
+    pipeline_bench,
+    sim_bench,
+    similarity_bench,
+    sync_bench,
+)

@@ -1,0 +1,123 @@
+"""``lidar-fg eval DATASET OUT``: sync outputs against the simulator's truth (DESIGN.md section 8).
+
+Everything is recomputed from ``OUT/sync.csv`` (plus ``OUT/estimates.npz`` for pose NEES) and
+``DATASET/truth/``: offset RMSE / p95 after convergence, frames to converge, correct frame assignment,
+translation and rotation RMSE, NEES of offset and pose.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from lidar_fg.errors import InputError
+from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg
+from lidar_fg.io.dataset import load_dataset
+from lidar_fg.io.outputs import read_sync_csv, write_summary
+
+CONVERGED_MS = 10.0  # a frame is converged when its offset error stays below this from then on
+
+
+def _nearest(ref_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+    t = np.asarray(t, float)
+    i = np.clip(np.searchsorted(ref_t, t), 1, len(ref_t) - 1)
+    out = np.where(np.abs(t - ref_t[i - 1]) <= np.abs(ref_t[i] - t), i - 1, i)
+    return np.where(np.isfinite(t), out, -1)
+
+
+def _stats(a: np.ndarray) -> dict[str, float]:
+    a = a[np.isfinite(a)]
+    if not len(a):
+        return {"rmse": float("nan"), "median_abs": float("nan"), "p95_abs": float("nan"), "n": 0}
+    return {
+        "rmse": float(np.sqrt(np.mean(a**2))),
+        "median_abs": float(np.median(np.abs(a))),
+        "p95_abs": float(np.percentile(np.abs(a), 95)),
+        "n": int(len(a)),
+    }
+
+
+def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
+    """Metrics of one sync run against ground truth."""
+    ds = load_dataset(dataset)
+    truth = ds.truth()
+    if truth is None:
+        raise InputError("dataset has no truth/ folder (only simulated datasets can be evaluated)", ds.root)
+    out = Path(out)
+    rows = read_sync_csv(out / "sync.csv")
+    tf = truth.frames
+    n = len(tf["frame"])
+    if len(rows["frame"]) != n:
+        raise InputError(f"{len(rows['frame'])} rows for {n} target frames in the truth", out / "sync.csv")
+    err = rows["offset"] - tf["offset_true"]
+    sig = rows["offset_sigma"]
+    bad = ~np.isfinite(err) | (np.abs(err) * 1e3 >= CONVERGED_MS)
+    converge = int(np.flatnonzero(bad).max() + 1) if bad.any() else 0
+    conv = np.arange(n) >= converge
+    ref_t = truth.reference_frames()["t_true"]
+    assigned = _nearest(ref_t, rows["t_est"]) == _nearest(ref_t, tf["t_true"])
+    ok = np.array([s == "ok" for s in rows["status"]])
+    T_true = T_from_xyz_quat(
+        np.column_stack([tf["x"], tf["y"], tf["z"]]), np.column_stack([tf["qx"], tf["qy"], tf["qz"], tf["qw"]])
+    ).reshape(-1, 4, 4)
+    xyz = np.column_stack([rows["x"], rows["y"], rows["z"]])
+    q = np.column_stack([rows["qx"], rows["qy"], rows["qz"], rows["qw"]])
+    has_pose = np.isfinite(xyz).all(1) & np.isfinite(q).all(1)
+    et = np.full(n, np.nan)
+    er = np.full(n, np.nan)
+    nees_pose = np.full(n, np.nan)
+    if has_pose.any():
+        T_est = T_from_xyz_quat(xyz[has_pose], q[has_pose]).reshape(-1, 4, 4)
+        et[has_pose] = np.linalg.norm(T_est[:, :3, 3] - T_true[has_pose, :3, 3], axis=1)
+        E = invert(T_true[has_pose]) @ T_est
+        er[has_pose] = rotation_angle_deg(E[:, :3, :3])
+        cov_path = out / "estimates.npz"
+        if cov_path.is_file():
+            from scipy.spatial.transform import Rotation
+
+            with np.load(cov_path) as d:
+                cov = d["pose_covariance"][has_pose]
+            # error in the body tangent [rot, trans] of the estimate (right perturbation): T_true = T_est exp(xi)
+            D = invert(T_est) @ T_true[has_pose]
+            xi = np.column_stack([Rotation.from_matrix(D[:, :3, :3]).as_rotvec(), D[:, :3, 3]])
+            good = np.isfinite(cov).all(axis=(1, 2))
+            vals = np.full(len(xi), np.nan)
+            for i in np.flatnonzero(good):
+                vals[i] = xi[i] @ np.linalg.solve(cov[i], xi[i]) / 6.0
+            nees_pose[has_pose] = vals
+    nees_off = (err / sig) ** 2
+    res = {
+        "dataset": str(ds.root),
+        "out": str(out),
+        "frames": n,
+        "frames_to_converge": converge,
+        "offset_ms_after_convergence": {k: v * (1e3 if k != "n" else 1) for k, v in _stats(err[conv]).items()},
+        "offset_ms_all_frames": {k: v * (1e3 if k != "n" else 1) for k, v in _stats(err).items()},
+        "frame_assignment_rate": float(assigned.mean()),
+        "frame_assignment_rate_ok_frames": float(assigned[ok].mean()) if ok.any() else float("nan"),
+        "status_ok_fraction": float(ok.mean()),
+        "translation_m": _stats(et),
+        "rotation_deg": _stats(er),
+        "nees_offset_mean": float(np.nanmean(nees_off[conv])) if np.isfinite(nees_off[conv]).any() else float("nan"),
+        "nees_pose_per_dof_mean": float(np.nanmean(nees_pose)) if np.isfinite(nees_pose).any() else float("nan"),
+    }
+    write_summary(out / "eval.json", res)
+    return res
+
+
+def format_eval(res: dict) -> str:
+    o = res["offset_ms_after_convergence"]
+    return "\n".join(
+        [
+            f"frames {res['frames']}, converged after {res['frames_to_converge']} frames",
+            f"offset after convergence: RMSE {o['rmse']:.2f} ms, median |e| {o['median_abs']:.2f} ms, "
+            f"p95 {o['p95_abs']:.2f} ms (n={o['n']})",
+            f"frame assignment: {res['frame_assignment_rate']:.1%} of all frames "
+            f"({res['frame_assignment_rate_ok_frames']:.1%} of status-ok frames, {res['status_ok_fraction']:.0%} ok)",
+            f"position RMSE {res['translation_m']['rmse'] * 100:.2f} cm, "
+            f"rotation RMSE {res['rotation_deg']['rmse']:.3f} deg",
+            f"NEES: offset {res['nees_offset_mean']:.2f} (1 = honest), "
+            f"pose {res['nees_pose_per_dof_mean']:.2f} per dof",
+        ]
+    )

@@ -1,0 +1,312 @@
+"""``lidar-fg sync``: the whole pipeline over a dataset, offline (batch smoother) or online (iSAM2), with
+the factor-graph method (``fg``) or the paper's discrete assignment (``paper``) through the same outputs.
+
+    run = synchronise(load_dataset("ds"), mode="offline", method="fg")
+    write_outputs("out", run)            # sync.csv, trajectory.tum, summary.json, config.json
+
+Per target frame (the core loop of :func:`_online_fg`, which reads like the algorithm):
+predict the clock -> register against the base map -> register against the previous frame ->
+time similarity in the predicted window -> one iSAM2 update -> one output row.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lidar_fg.config import Config
+from lidar_fg.errors import InputError
+from lidar_fg.estimation import (
+    FrameEstimate,
+    FrameMeasurements,
+    Navigation,
+    OnlineConfig,
+    OnlineSynchronizer,
+    Smoother,
+    SmootherConfig,
+)
+from lidar_fg.geometry import invert, xyz_quat_from_T
+from lidar_fg.io.dataset import Dataset
+from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
+from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
+from lidar_fg.pipeline.run import PipelineConfig, build_reference_model, gnss_in_map, initialise_target
+from lidar_fg.similarity import (
+    OffsetLikelihood,
+    SimilarityConfig,
+    TargetPose,
+    TimeSimilarity,
+    prepare_map,
+    register_relative,
+    register_target_frame,
+    run_sequence,
+    twist_between,
+)
+from lidar_fg.timing import Timings
+from lidar_fg.types import FrameStatus
+
+MODES = ("offline", "online")
+METHODS = ("fg", "paper")
+FRAME_PERIOD = 0.1
+
+
+@dataclass
+class SyncConfig(Config):
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    similarity: SimilarityConfig = field(default_factory=SimilarityConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
+    variant: str = "continuous"  # time-similarity variant the fg method uses ("frame" | "continuous")
+    rig_sigma: float = 0.15  # m, horizontal sigma of a rig centroid seen by the reference
+
+
+@dataclass
+class SyncRun:
+    """Everything a sync run produced; ``rows`` has exactly one row per target frame."""
+
+    dataset: Dataset
+    mode: str
+    method: str
+    cfg: SyncConfig
+    rows: list[SyncRow]
+    origin_world: np.ndarray
+    timings: Timings
+    pose_covariance: np.ndarray  # (K, 6, 6) [rot, trans] per frame, NaN where not estimated
+    info: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        status = [r.status for r in self.rows]
+        per_frame = {k: v for k, v in self.timings.summary().items() if v["n"] >= len(self.rows) // 2}
+        return {
+            "dataset": str(self.dataset.root),
+            "mode": self.mode,
+            "method": self.method,
+            "target_frames": len(self.rows),
+            "status_counts": {s.value: status.count(s.value) for s in FrameStatus},
+            "timings_ms": self.timings.summary(),
+            "per_frame_stages_ms": per_frame,
+            **self.info,
+        }
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+def _navigation(ds: Dataset, T_map_world: np.ndarray) -> Navigation:
+    tgt = ds.target
+    lever = tgt.info.gnss_lever_arm if tgt.info.gnss_lever_arm is not None else np.zeros(3)
+    gnss = gnss_in_map(tgt.gnss, T_map_world) if tgt.gnss is not None and len(tgt.gnss) >= 2 else None
+    return Navigation(gnss=gnss, lever_arm_sensor=lever, ahrs=tgt.ahrs)
+
+
+def _rig_observations(init, sigma: float) -> list[tuple[float, np.ndarray, float]]:
+    if init.rig is None:
+        return []
+    return [(float(c.t), np.asarray(c.centroid, float), sigma) for c in init.rig.clusters]
+
+
+def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None) -> FrameMeasurements:
+    m = FrameMeasurements(frame=pose.frame, stamp=pose.stamp)
+    if pose.result.ok:
+        m.T_map_sensor, m.map_information = pose.T_map_sensor, pose.result.information
+    if rel is not None and rel.ok:
+        m.T_prev_curr, m.odom_information = rel.T_target_source, rel.information
+    if lik is not None and np.isfinite(lik.offset):
+        m.offset_peak, m.offset_sigma = float(lik.offset), float(lik.sigma)
+        m.offset_informative = bool(lik.informative)
+    return m
+
+
+def _row(
+    k: int,
+    stamp: float,
+    T_map_sensor: np.ndarray | None,
+    offset: float,
+    sigma: float,
+    status: FrameStatus,
+    origin_world: np.ndarray,
+    ref_times: np.ndarray,
+    similarity: float = float("nan"),
+) -> SyncRow:
+    if T_map_sensor is None or not np.all(np.isfinite(T_map_sensor)):
+        xyz, q = np.full(3, np.nan), np.full(4, np.nan)
+    else:
+        xyz, q = xyz_quat_from_T(T_map_sensor)
+        xyz = xyz + origin_world
+    t_est = stamp + offset
+    ref_frame = int(np.argmin(np.abs(ref_times - t_est))) if np.isfinite(t_est) and len(ref_times) else -1
+    return SyncRow(k, stamp, t_est, offset, sigma, ref_frame, similarity, *xyz, *q, status.value)
+
+
+# ------------------------------------------------------------------------------------------------ methods
+def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
+    tgt = ds.target
+    with timings.timer("offline.stage_d"):
+        seq = run_sequence(
+            ref,
+            tgt,
+            init.T_map_sensor,
+            cfg.similarity,
+            modes=(cfg.variant,),
+            rig_track_ids=init.rig.track_ids if init.rig else None,
+        )
+    liks = seq.likelihoods[cfg.variant]
+    meas = [_measurements(p, r, lk) for p, r, lk in zip(seq.poses, seq.relative, liks, strict=True)]
+    # attach each rig sighting to the frame nearest in time, using the time matches' consensus offset
+    informative = [lk.offset for lk in liks if lk.informative and np.isfinite(lk.offset)]
+    coarse = float(np.median(informative)) if informative else 0.0
+    stamps = tgt.stamps
+    for t_c, c, s in _rig_observations(init, cfg.rig_sigma):
+        k = int(np.argmin(np.abs(stamps + coarse - t_c)))
+        if abs(stamps[k] + coarse - t_c) <= FRAME_PERIOD:
+            meas[k].rig_observations.append((t_c, c, s))
+    with timings.timer("offline.smoother"):
+        res = Smoother(cfg.smoother, nav, initial_pose=init.T_map_sensor[0]).run(meas)
+    for k, name in [
+        ("registration", "registration"),
+        ("relative", "relative"),
+        (f"similarity.{cfg.variant}", "similarity"),
+    ]:
+        for s in seq.timings.get(k, []):
+            timings.add(f"frame.{name}", s)
+    return res.frames, {"similarity": [lk.contrast for lk in liks], "ntp_steps_detected": res.n_steps}
+
+
+def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
+    tgt = ds.target
+    sync = OnlineSynchronizer(cfg.online, nav, initial_pose=init.T_map_sensor[0])
+    map_cloud = prepare_map(ref, cfg.similarity.pose)
+    sim = TimeSimilarity(ref, cfg.similarity.time, init.rig.track_ids if init.rig else None)
+    rig_obs = sorted(_rig_observations(init, cfg.rig_sigma), key=lambda o: o[0])
+    estimates: list[FrameEstimate] = []
+    contrast: list[float] = []
+    prev_pose: TargetPose | None = None
+    i_rig = 0
+    for frame in _progress(tgt, len(tgt), "sync (online)", progress):
+        t0 = time.perf_counter()
+        k = frame.index
+        pred = sync.predict(frame.stamp)
+        while i_rig < len(rig_obs) and rig_obs[i_rig][0] <= frame.stamp + pred.offset + FRAME_PERIOD:
+            sync.push_reference(*rig_obs[i_rig])  # what the reference has seen up to this frame's time
+            i_rig += 1
+        T_init, twist = _predicted_pose(k, frame.stamp, pred.offset, estimates, init, nav)
+        with timings.timer("frame.registration"):
+            pose = register_target_frame(map_cloud, frame, T_init, cfg.similarity.pose, twist)
+        rel = None
+        if prev_pose is not None and cfg.similarity.relative:
+            with timings.timer("frame.relative"):
+                rel = register_relative(prev_pose, pose, cfg.similarity.pose)
+        with timings.timer("frame.similarity"):
+            sim.observe(pose)  # online the persistence filter sees only past frames
+            lik = sim.curve(pose, cfg.variant, window=pred.window)
+        with timings.timer("frame.update"):
+            est = sync.push_target(_measurements(pose, rel, lik))
+        estimates.append(est)
+        contrast.append(lik.contrast)
+        prev_pose = pose
+        timings.add("frame.total", time.perf_counter() - t0)
+    return estimates, {"similarity": contrast, "online_restarts": getattr(sync, "n_restarts", 0)}
+
+
+def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray, np.ndarray | None]:
+    """Initial pose for frame k: GNSS/AHRS at the predicted true time when the target has GNSS, else the
+    previous estimate moved by the last motion; plus the body twist for deskewing."""
+    twist = None
+    if len(estimates) >= 2:
+        a, b = estimates[-2], estimates[-1]
+        twist = twist_between(a.T_map_sensor, b.T_map_sensor, max(b.stamp - a.stamp, 1e-3))
+    if nav.gnss is not None and init.method == "gnss_ahrs":
+        return pose_from_gnss_ahrs(stamp, offset, nav.gnss, nav.ahrs, nav.lever_arm_sensor), twist
+    if len(estimates) >= 2:
+        a, b = estimates[-2], estimates[-1]
+        return b.T_map_sensor @ (invert(a.T_map_sensor) @ b.T_map_sensor), twist
+    if estimates:
+        return estimates[-1].T_map_sensor, twist
+    return init.T_map_sensor[k], twist
+
+
+def _paper(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
+    """The paper's method: each frame's pose from G-ICP against the map, its time from the reference frame
+    with the smallest G-ICP RMSE (discrete; sigma = a frame period / sqrt(12), the quantisation)."""
+    seq = run_sequence(ref, ds.target, init.T_map_sensor, cfg.similarity, modes=("paper",), rig_track_ids=None)
+    for k in ("registration", "similarity.paper"):
+        for s in seq.timings.get(k, []):
+            timings.add(f"frame.{k.split('.')[0] if k == 'registration' else 'similarity'}", s)
+    out = []
+    for p, lk in zip(seq.poses, seq.likelihoods["paper"], strict=True):
+        ok = bool(lk.informative) and np.isfinite(lk.offset)
+        out.append(
+            FrameEstimate(
+                p.frame,
+                p.stamp,
+                float(lk.offset) if ok else float("nan"),
+                FRAME_PERIOD / np.sqrt(12) if ok else float("nan"),
+                p.T_map_sensor,
+                None,
+                FrameStatus.OK if ok else FrameStatus.UNVERIFIABLE,
+            )
+        )
+    return out, {"similarity": [lk.contrast for lk in seq.likelihoods["paper"]]}
+
+
+def _progress(it, total: int, desc: str, enabled: bool):
+    if not enabled:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, total=total, desc=desc, unit="frame")
+
+
+# ------------------------------------------------------------------------------------------------ driver
+def synchronise(
+    ds: Dataset, mode: str = "offline", method: str = "fg", cfg: SyncConfig | None = None, progress: bool = False
+) -> SyncRun:
+    """Synchronise the dataset's (first) target against its (first) reference; one row per target frame."""
+    if mode not in MODES:
+        raise InputError(f"mode must be one of {MODES}, got {mode!r}")
+    if method not in METHODS:
+        raise InputError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "paper" and mode == "online":
+        raise InputError("the paper's method is a batch assignment; use --mode offline with --method paper")
+    cfg = cfg or SyncConfig()
+    timings = Timings()
+    tgt = ds.target
+    with timings.timer("stages_a_c.reference"):
+        ref = build_reference_model(ds.reference, cfg.pipeline, progress=progress)
+    with timings.timer("stages_a_c.target"):
+        init = initialise_target(ref, tgt, cfg.pipeline)
+    nav = _navigation(ds, ref.T_map_world)
+    runner = {"fg": {"offline": _offline_fg, "online": _online_fg}, "paper": {"offline": _paper}}[method][mode]
+    estimates, extra = runner(ds, ref, init, nav, cfg, timings, progress)
+    origin_world = invert(ref.T_map_world)[:3, 3]
+    sim = extra.pop("similarity", [float("nan")] * len(estimates))
+    rows = [
+        _row(e.frame, e.stamp, e.T_map_sensor, e.offset, e.offset_sigma, e.status, origin_world, ref.times, s)
+        for e, s in zip(estimates, sim, strict=True)
+    ]
+    if len(rows) != len(tgt):
+        raise RuntimeError(f"internal error: {len(rows)} rows for {len(tgt)} target frames")
+    cov = np.stack([e.pose_covariance if e.pose_covariance is not None else np.full((6, 6), np.nan) for e in estimates])
+    info = {
+        "initial_pose_method": init.method,
+        "rig_sightings": 0 if init.rig is None else len(init.rig.clusters),
+        "basemap": repr(ref.basemap),
+        **extra,
+    }
+    return SyncRun(ds, mode, method, cfg, rows, origin_world, timings, cov, info)
+
+
+def write_outputs(out: str | Path, run: SyncRun) -> dict[str, Path]:
+    """``sync.csv``, ``trajectory.tum``, ``summary.json``, ``config.json`` and ``estimates.npz`` (per-frame
+    6x6 pose covariances in the map frame, [rot, trans], for NEES)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {
+        "sync": write_sync_csv(out / "sync.csv", run.rows, n_frames=len(run.dataset.target)),
+        "trajectory": write_trajectory_tum(out / "trajectory.tum", run.rows),
+        "config": run.cfg.save(out / "config.json"),
+    }
+    np.savez_compressed(out / "estimates.npz", pose_covariance=run.pose_covariance)
+    paths["estimates"] = out / "estimates.npz"
+    paths["summary"] = write_summary(out / "summary.json", run.summary())
+    return paths
