@@ -9,13 +9,14 @@ point-to-plane ICP.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.geometry import T_from_rpy, make_T
 from lidar_fg.pipeline.motion import Cluster, Track
+from lidar_fg.pipeline.preprocess import voxel_downsample
 from lidar_fg.types import AhrsSeries, GnssSeries
 
 
@@ -24,6 +25,25 @@ class LocateConfig(Config):
     match_radius: float = 1.0  # m, 2D distance between a cluster centroid and the GNSS antenna, plus half the
     # cluster's horizontal extent (a car's visible side is metres from its roof antenna)
     min_matches: int = 3  # a track needs this many matched clusters to be the rig
+    # global registration of a fixed target with no pose data (levelled source vs gravity-aligned map)
+    method: str = "bev"  # "bev": exhaustive yaw + bird's-eye correlation, G-ICP re-scoring; "fpfh_ransac": Open3D
+    yaw_step_deg: float = 2.0  # exhaustive yaw search step
+    bev_cell: float = 0.5  # m, bird's-eye occupancy cell
+    bev_dilate: int = 1  # cells the map occupancy is dilated by (tolerance for yaw steps and levelling)
+    ground_cell: float = 2.0  # m, cells whose lowest point is the local ground (structure and height offset)
+    structure_min: float = 0.3  # m above the local ground: the structure used in the search
+    structure_max: float = 4.0
+    peaks_per_yaw: int = 3
+    hypotheses: int = 6  # distinct (yaw, x, y) hypotheses refined by G-ICP and re-scored
+    distinct_distance: float = 3.0  # m, hypotheses closer than this and distinct_yaw_deg are one
+    distinct_yaw_deg: float = 10.0
+    hypothesis_voxel: float = 0.8  # m, G-ICP downsampling when refining and re-scoring the hypotheses
+    hypothesis_distances: tuple[float, ...] = (3.0, 1.0)  # their G-ICP max correspondence distances
+    refine_voxel: float = 0.3  # the winner's final G-ICP refinement
+    refine_distances: tuple[float, ...] = (1.0, 0.5)
+    score_distance: float = 0.5  # m, re-scoring: share of source structure points with a map point this close
+    ambiguity_ratio: float = 0.85  # second-best / best score at or above this: ambiguous (playground: 0.31-0.73)
+    workers: int = 2
     fpfh_voxel: float = 0.5
     ransac_distance: float = 1.0
     ransac_iterations: int = 200_000
@@ -85,10 +105,193 @@ def pose_from_gnss_ahrs(
     return make_T(R, p_ant - R @ arm)
 
 
-def global_registration(
+@dataclass
+class GlobalRegistration:
+    """Result of :func:`global_registration`. Unpacks as ``T, fitness = global_registration(...)``.
+
+    ``ambiguous`` flags an unreliable result: the best and the second-best *distinct* refined hypotheses
+    (more than ``distinct_distance`` m or ``distinct_yaw_deg`` apart) score alike (``score_ratio`` =
+    second / best >= ``LocateConfig.ambiguity_ratio``), as in a near-symmetric scene.
+    """
+
+    T_map_level: np.ndarray
+    fitness: float  # share of the (0.3 m downsampled) source points within ``score_distance`` of the map
+    score: float  # the same share over the source's above-ground structure only: what hypotheses are ranked by
+    ambiguous: bool
+    score_ratio: float  # second-best distinct hypothesis' score / best (0 when there is none)
+    hypotheses: list[tuple[float, np.ndarray]] = field(default_factory=list, repr=False)  # (score, T), best first
+    method: str = "bev"
+    seconds: float = 0.0
+
+    def __iter__(self):
+        return iter((self.T_map_level, self.fitness))
+
+
+def _structure(points: np.ndarray, cfg: LocateConfig) -> np.ndarray:
+    """Points standing ``structure_min``..``structure_max`` m above the local ground (lowest point of each
+    ``ground_cell``): poles, trunks, walls, furniture. Both clouds are levelled, so this is the same set in both."""
+    keys = np.floor(points[:, :2] / cfg.ground_cell).astype(np.int64)
+    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    ground = np.full(inv.max() + 1, np.inf)
+    np.minimum.at(ground, inv, points[:, 2])
+    h = points[:, 2] - ground[inv]
+    return points[(h > cfg.structure_min) & (h < cfg.structure_max)]
+
+
+def _occupancy(xy: np.ndarray, lo: np.ndarray, cell: float, shape: tuple[int, int]) -> np.ndarray:
+    ij = np.floor((xy - lo) / cell).astype(np.int64)
+    ok = (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1])
+    G = np.zeros(shape, np.float32)
+    G[ij[ok, 0], ij[ok, 1]] = 1.0
+    return G
+
+
+def _rot_z(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _distinct(T: np.ndarray, others: list[np.ndarray], dist: float, yaw_deg: float) -> bool:
+    for U in others:
+        dyaw = np.degrees(abs(np.angle(np.exp(1j * (np.arctan2(T[1, 0], T[0, 0]) - np.arctan2(U[1, 0], U[0, 0]))))))
+        if np.linalg.norm(T[:2, 3] - U[:2, 3]) <= dist and dyaw <= yaw_deg:
+            return False
+    return True
+
+
+def bev_hypotheses(
     source_level: np.ndarray, target_map: np.ndarray, cfg: LocateConfig
-) -> tuple[np.ndarray, float]:
-    """Coarse ``T_map_level`` by FPFH + RANSAC (Open3D) refined with point-to-plane ICP; returns (T, fitness)."""
+) -> list[tuple[float, float, np.ndarray]]:
+    """4-DoF (yaw, x, y) hypotheses by exhaustive yaw search: for every ``yaw_step_deg`` the bird's-eye
+    occupancy of the source's above-ground structure is cross-correlated (FFT) with the map's (dilated by
+    ``bev_dilate`` cells). Returns ``(score, yaw, xy)``, score = share of source cells landing on map
+    structure, best first, distinct (non-maximum suppressed over ``distinct_distance`` / ``distinct_yaw_deg``)."""
+    from scipy import fft, ndimage
+
+    src = _structure(source_level, cfg)[:, :2]
+    dst = _structure(target_map, cfg)[:, :2]
+    if len(src) < 10 or len(dst) < 10:
+        return []
+    cell = cfg.bev_cell
+    r = float(np.linalg.norm(src, axis=1).max()) + cell
+    lo, hi = dst.min(axis=0), dst.max(axis=0)
+    shape = tuple(fft.next_fast_len(int(np.ceil(x / cell)) + 2, real=True) for x in hi - lo + 2 * r)
+    origin = lo - r  # map grid origin; the source grid is centred on the source origin at (-r, -r)
+    M = _occupancy(dst, origin, cell, shape)
+    if cfg.bev_dilate > 0:
+        M = ndimage.binary_dilation(M, iterations=cfg.bev_dilate).astype(np.float32)
+    FM = fft.rfft2(M, workers=cfg.workers)
+    raw: list[tuple[float, float, np.ndarray]] = []
+    nms = max(1, int(round(cfg.distinct_distance / cell)))
+    for yaw in np.radians(np.arange(0.0, 360.0, cfg.yaw_step_deg)):
+        xy = src @ _rot_z(yaw)[:2, :2].T
+        S = _occupancy(xy, np.array([-r, -r]), cell, shape)
+        n = float(S.sum())
+        C = fft.irfft2(FM * np.conj(fft.rfft2(S, workers=cfg.workers)), s=shape, workers=cfg.workers)
+        # C[u, v] = sum_ij M[i + u, j + v] S[i, j]: a source cell at (-r + i cell) lands on map cell i + u
+        flat = np.argpartition(C.ravel(), -cfg.peaks_per_yaw * 16)[-cfg.peaks_per_yaw * 16 :]
+        picked: list[np.ndarray] = []
+        for f in flat[np.argsort(-C.ravel()[flat])]:  # greedy non-maximum suppression over the shift
+            uv = np.array(np.unravel_index(f, shape))
+            if any(np.abs(uv - q).max() <= nms for q in picked):
+                continue
+            picked.append(uv)
+            raw.append((float(C.flat[f]) / n, float(yaw), origin + uv * cell + r))
+            if len(picked) >= cfg.peaks_per_yaw:
+                break
+    raw.sort(key=lambda h: -h[0])
+    out: list[tuple[float, float, np.ndarray]] = []
+    kept: list[np.ndarray] = []
+    for score, yaw, t in raw:
+        T = make_T(_rot_z(yaw), [t[0], t[1], 0.0])
+        if _distinct(T, kept, cfg.distinct_distance, cfg.distinct_yaw_deg):
+            out.append((score, yaw, t))
+            kept.append(T)
+    return out
+
+
+def _ground_z(source_level: np.ndarray, target_map: np.ndarray, T: np.ndarray, cfg: LocateConfig) -> float:
+    """Height offset at a (yaw, x, y) hypothesis: median difference of the lowest points of the cells both see."""
+
+    def lowest(p):
+        keys = np.floor(p[:, :2] / cfg.ground_cell).astype(np.int64)
+        order = np.lexsort((p[:, 2], keys[:, 1], keys[:, 0]))
+        k = keys[order]
+        first = np.r_[True, np.any(k[1:] != k[:-1], axis=1)]
+        return {tuple(a): z for a, z in zip(k[first].tolist(), p[order][first, 2], strict=True)}
+
+    a = lowest(source_level @ T[:3, :3].T + T[:3, 3])
+    b = lowest(target_map)
+    d = [b[k] - z for k, z in a.items() if k in b]
+    return float(np.median(d)) if d else 0.0
+
+
+def global_registration(source_level: np.ndarray, target_map: np.ndarray, cfg: LocateConfig) -> GlobalRegistration:
+    """Coarse-to-fine ``T_map_level`` of a levelled source against a gravity-aligned map.
+
+    ``cfg.method == "bev"`` (default): both clouds are levelled, so the search is over yaw and translation.
+    :func:`bev_hypotheses` gives the best ``hypotheses`` distinct (yaw, x, y), the height comes from the
+    ground, each is refined by 6-DoF G-ICP (``refine_distances``, coarse to fine) and re-scored by the share
+    of source points within ``score_distance`` of the map; the best wins, and the result is ``ambiguous``
+    when a distinct runner-up scores alike. ``"fpfh_ransac"``: Open3D FPFH + RANSAC refined by
+    point-to-plane ICP (6-DoF, one hypothesis; flips ~180 deg in the near-symmetric playground).
+    """
+    import time
+
+    t0 = time.perf_counter()
+    if cfg.method == "fpfh_ransac":
+        T, fit = _fpfh_ransac(source_level, target_map, cfg)
+        return GlobalRegistration(T, fit, fit, False, 0.0, [(fit, T)], "fpfh_ransac", time.perf_counter() - t0)
+    if cfg.method != "bev":
+        raise ValueError(f"LocateConfig.method must be bev or fpfh_ransac, got {cfg.method!r}")
+    from scipy.spatial import cKDTree
+
+    from lidar_fg.registration import RegistrationConfig, prepare, register
+
+    coarse = RegistrationConfig(voxel_size=cfg.hypothesis_voxel, num_threads=cfg.workers)
+    fine = coarse.replace(voxel_size=cfg.refine_voxel)
+    dst_c, src_c = prepare(target_map, coarse), prepare(source_level, coarse)
+    tree = cKDTree(target_map)
+    probe = _structure(source_level, cfg)  # re-scoring on structure: ground fits anywhere in a flat park
+    probe = probe[voxel_downsample(probe, cfg.refine_voxel)] if len(probe) >= 10 else src_c.points
+
+    def score(T: np.ndarray) -> float:
+        d, _ = tree.query(probe @ T[:3, :3].T + T[:3, 3], distance_upper_bound=cfg.score_distance)
+        return float(np.isfinite(d).mean())
+
+    refined: list[tuple[float, np.ndarray]] = []
+    for _, yaw, xy in bev_hypotheses(source_level, target_map, cfg)[: cfg.hypotheses]:
+        T = make_T(_rot_z(yaw), [xy[0], xy[1], 0.0])
+        T[2, 3] = _ground_z(src_c.points, dst_c.points, T, cfg)
+        for dist in cfg.hypothesis_distances:
+            T = register(dst_c, src_c, T, coarse.replace(max_correspondence_distance=dist)).T_target_source
+        refined.append((score(T), T))
+    if not refined:
+        T, fit = _fpfh_ransac(source_level, target_map, cfg)
+        return GlobalRegistration(T, fit, fit, True, 1.0, [(fit, T)], "fpfh_ransac", time.perf_counter() - t0)
+    refined.sort(key=lambda h: -h[0])
+    best_fit, best_T = refined[0]
+    rivals = [f for f, T in refined[1:] if _distinct(T, [best_T], cfg.distinct_distance, cfg.distinct_yaw_deg)]
+    ratio = rivals[0] / best_fit if rivals and best_fit > 0 else 0.0
+    dst, src = prepare(target_map, fine), prepare(source_level, fine)
+    for dist in cfg.refine_distances:
+        best_T = register(dst, src, best_T, fine.replace(max_correspondence_distance=dist)).T_target_source
+    d, _ = tree.query(src.points @ best_T[:3, :3].T + best_T[:3, 3], distance_upper_bound=cfg.score_distance)
+    return GlobalRegistration(
+        best_T,
+        float(np.isfinite(d).mean()),
+        score(best_T),
+        bool(ratio >= cfg.ambiguity_ratio),
+        float(ratio),
+        refined,
+        "bev",
+        time.perf_counter() - t0,
+    )
+
+
+def _fpfh_ransac(source_level: np.ndarray, target_map: np.ndarray, cfg: LocateConfig) -> tuple[np.ndarray, float]:
+    """Open3D FPFH + RANSAC refined with point-to-plane ICP; returns (T, fitness)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration

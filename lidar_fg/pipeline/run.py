@@ -158,9 +158,16 @@ def initialise_target(
                         first.T_out_sensor, f.points[preprocess_target(f, cfg.preprocess, level=False).index]
                     )
                 )
-            T_map_level, fitness = global_registration(np.vstack(acc), ref.map_points, cfg.locate)
-        T = T_map_level @ first.T_out_sensor
-        init = TargetInit(np.tile(T, (K, 1, 1)), "global_registration", fitness=fitness, timings=timings)
+            reg = global_registration(np.vstack(acc), ref.map_points, cfg.locate)
+        T = reg.T_map_level @ first.T_out_sensor
+        init = TargetInit(np.tile(T, (K, 1, 1)), "global_registration", fitness=reg.fitness, timings=timings)
+        init.global_registration = reg  # .ambiguous: a distinct runner-up scored alike (unreliable pose)
+        if reg.ambiguous:
+            import logging
+
+            logging.getLogger(__name__).warning(
+                "global registration of '%s' is ambiguous: runner-up scores %.2f of the best", tgt.name, reg.score_ratio
+            )
     with timings.timer("clean.region"):
         f0 = tgt[0]
         init.region = common_region(ref.basemap.points, transform_points(init.T_map_sensor[0], f0.points), cfg.clean)
