@@ -60,6 +60,16 @@ class SyncConfig(Config):
     online: OnlineConfig = field(default_factory=OnlineConfig)
     variant: str = "continuous"  # time-similarity variant the fg method uses ("frame" | "continuous")
     rig_sigma: float = 0.15  # m, horizontal sigma of a rig centroid seen by the reference
+    # G-ICP information divided by these before it enters the graph (RegistrationConfig.inflation stays 1: its
+    # Hessian assumes independent point residuals; the real map/odometry errors are systematic: deck slope,
+    # unmapped structure, deskew, and the map errors are correlated over frames). Calibrated on rooftop seed 1,
+    # 40 frames (`python scripts/calibrate_sync.py DATASET`, docs/sync.md): inflation = mean NEES per dof of the
+    # raw registration against truth x its integrated autocorrelation time in frames: map 929 x 5.3 = 4900,
+    # odometry 413 x 1.4 = 570. Offline fg on that seed, before -> after (with sigma_scale and GNSS inflation):
+    # pose NEES per dof 4873 -> 5.4, offset NEES 6.97 -> 0.41, position RMSE 11.8 -> 3.4 cm. Validation seeds in
+    # docs/sync.md (the raw NEES ranges 50-16,000 across scenarios: one scalar cannot be honest everywhere).
+    map_inflation: float = 4900.0
+    odom_inflation: float = 570.0
 
 
 @dataclass
@@ -105,12 +115,12 @@ def _rig_observations(init, sigma: float) -> list[tuple[float, np.ndarray, float
     return [(float(c.t), np.asarray(c.centroid, float), sigma) for c in init.rig.clusters]
 
 
-def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None) -> FrameMeasurements:
+def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: SyncConfig) -> FrameMeasurements:
     m = FrameMeasurements(frame=pose.frame, stamp=pose.stamp)
     if pose.result.ok:
-        m.T_map_sensor, m.map_information = pose.T_map_sensor, pose.result.information
+        m.T_map_sensor, m.map_information = pose.T_map_sensor, pose.result.information / cfg.map_inflation
     if rel is not None and rel.ok:
-        m.T_prev_curr, m.odom_information = rel.T_target_source, rel.information
+        m.T_prev_curr, m.odom_information = rel.T_target_source, rel.information / cfg.odom_inflation
     if lik is not None and np.isfinite(lik.offset):
         m.offset_peak, m.offset_sigma = float(lik.offset), float(lik.sigma)
         m.offset_informative = bool(lik.informative)
@@ -139,6 +149,20 @@ def _row(
 
 
 # ------------------------------------------------------------------------------------------------ methods
+def smooth_sequence(seq, stamps: np.ndarray, init, nav: Navigation, cfg: SyncConfig):
+    """The batch smoother over stage d's output (``run_sequence``); also used by scripts/calibrate_sync.py."""
+    liks = seq.likelihoods[cfg.variant]
+    meas = [_measurements(p, r, lk, cfg) for p, r, lk in zip(seq.poses, seq.relative, liks, strict=True)]
+    # attach each rig sighting to the frame nearest in time, using the time matches' consensus offset
+    informative = [lk.offset for lk in liks if lk.informative and np.isfinite(lk.offset)]
+    coarse = float(np.median(informative)) if informative else 0.0
+    for t_c, c, s in _rig_observations(init, cfg.rig_sigma):
+        k = int(np.argmin(np.abs(stamps + coarse - t_c)))
+        if abs(stamps[k] + coarse - t_c) <= FRAME_PERIOD:
+            meas[k].rig_observations.append((t_c, c, s))
+    return Smoother(cfg.smoother, nav, initial_pose=init.T_map_sensor[0]).run(meas)
+
+
 def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
     tgt = ds.target
     with timings.timer("offline.stage_d"):
@@ -150,18 +174,9 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
             modes=(cfg.variant,),
             rig_track_ids=init.rig.track_ids if init.rig else None,
         )
-    liks = seq.likelihoods[cfg.variant]
-    meas = [_measurements(p, r, lk) for p, r, lk in zip(seq.poses, seq.relative, liks, strict=True)]
-    # attach each rig sighting to the frame nearest in time, using the time matches' consensus offset
-    informative = [lk.offset for lk in liks if lk.informative and np.isfinite(lk.offset)]
-    coarse = float(np.median(informative)) if informative else 0.0
-    stamps = tgt.stamps
-    for t_c, c, s in _rig_observations(init, cfg.rig_sigma):
-        k = int(np.argmin(np.abs(stamps + coarse - t_c)))
-        if abs(stamps[k] + coarse - t_c) <= FRAME_PERIOD:
-            meas[k].rig_observations.append((t_c, c, s))
     with timings.timer("offline.smoother"):
-        res = Smoother(cfg.smoother, nav, initial_pose=init.T_map_sensor[0]).run(meas)
+        res = smooth_sequence(seq, tgt.stamps, init, nav, cfg)
+    liks = seq.likelihoods[cfg.variant]
     for k, name in [
         ("registration", "registration"),
         ("relative", "relative"),
@@ -200,7 +215,7 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
             sim.observe(pose)  # online the persistence filter sees only past frames
             lik = sim.curve(pose, cfg.variant, window=pred.window)
         with timings.timer("frame.update"):
-            est = sync.push_target(_measurements(pose, rel, lik))
+            est = sync.push_target(_measurements(pose, rel, lik, cfg))
         estimates.append(est)
         contrast.append(lik.contrast)
         prev_pose = pose
