@@ -201,3 +201,70 @@ def test_global_registration_of_a_levelled_fixed_target():
     err_t = np.linalg.norm(T[:3, 3] - T_map_level[:3, 3])
     err_r = np.degrees(Rotation.from_matrix(T[:3, :3].T @ T_map_level[:3, :3]).magnitude())
     assert err_t < 0.2 and err_r < 1.0 and fitness > 0.5
+
+
+def _pole(rng, x, y, n=300, r=0.15, h=3.0):
+    a = rng.uniform(0, 2 * np.pi, n)
+    return np.column_stack([x + r * np.cos(a), y + r * np.sin(a), rng.uniform(0, h, n)])
+
+
+def _symmetric_yard(rng, asymmetric: bool):
+    """A walled yard, poles and boxes symmetric under a 180 deg turn about the origin (the playground's trap),
+    optionally with a few objects that break the symmetry."""
+    n = 20000
+    parts = [np.column_stack([rng.uniform(-25, 25, n), rng.uniform(-20, 20, n), rng.normal(0, 0.01, n)])]
+    for s in (1, -1):
+        parts += [
+            np.column_stack([rng.uniform(-22, 22, 3000), np.full(3000, 18.0 * s), rng.uniform(0, 3, 3000)]),
+            np.column_stack([np.full(3000, 22.0 * s), rng.uniform(-18, 18, 3000), rng.uniform(0, 3, 3000)]),
+            rng.uniform([s * 5 - 1, -s * 10 - 0.5, 0], [s * 5 + 1, -s * 10 + 0.5, 1.2], (600, 3)),
+        ]
+        parts += [_pole(rng, s * x, s * y) for x, y in [(8, 6), (-8, 6), (14, 0), (3, 12), (-12, -9)]]
+    if asymmetric:
+        parts += [rng.uniform([9, 9, 0], [11, 10.5, 1.0], (600, 3)), rng.uniform([4.5, 13, 0], [6, 14, 2], (600, 3))]
+        parts += [_pole(rng, x, y) for x, y in [(6, 6), (7, 3), (10, 4)]]
+    return np.vstack(parts)
+
+
+def _cone_view(scene, T_map_level, half_fov_deg=35.0, max_range=30.0):
+    """What a forward-looking (Avia-like) target at ``T_map_level`` sees of ``scene``, in its level frame."""
+    p = transform_points(invert(T_map_level), scene)
+    az = np.degrees(np.arctan2(p[:, 1], p[:, 0]))
+    r = np.linalg.norm(p[:, :2], axis=1)
+    return p[(np.abs(az) < half_fov_deg) & (r < max_range) & (r > 1.0)]
+
+
+@pytest.mark.parametrize("asymmetric", [True, False])
+def test_global_registration_rejects_the_flip_of_a_near_symmetric_scene(asymmetric):
+    rng = np.random.default_rng(6)
+    scene = _symmetric_yard(rng, asymmetric)
+    T_map_level = make_T(Rotation.from_euler("z", 63, degrees=True).as_matrix(), [4.0, -3.0, 1.5])
+    T_flip = make_T(Rotation.from_euler("z", 63 + 180, degrees=True).as_matrix(), [-4.0, 3.0, 1.5])
+    res = global_registration(_cone_view(scene, T_map_level), scene, LocateConfig())
+    # the flipped pose is a refined hypothesis in both cases (what the search has to reject)
+    assert any(np.linalg.norm(T[:2, 3] - T_flip[:2, 3]) < 0.2 for _, T in res.hypotheses)
+    if asymmetric:  # measured: 0.001 m, 0.0 deg; the flip scores 0.78 of the truth
+        err_t = np.linalg.norm(res.T_map_level[:3, 3] - T_map_level[:3, 3])
+        err_r = np.degrees(Rotation.from_matrix(res.T_map_level[:3, :3].T @ T_map_level[:3, :3]).magnitude())
+        assert err_t < 0.1 and err_r < 0.5 and res.score > 0.9
+        assert not res.ambiguous and res.score_ratio < 0.85
+    else:  # the truth and the flip explain the view equally (ratio 1.0): flagged as unreliable
+        assert res.ambiguous and res.score_ratio > 0.95
+
+
+def test_global_registration_on_a_simulated_playground(tmp_path):
+    """The fixed target of a small simulated playground (8 frames, seed 1: FPFH + RANSAC gave 15.6 m / 21.9 deg
+    on 40 frames) located against the reference's map, checked against the simulator's truth."""
+    from lidar_fg.io import load_dataset
+    from lidar_fg.pipeline.evaluate import evaluate_initial_pose
+    from lidar_fg.pipeline.run import build_reference_model, initialise_target
+    from lidar_fg.sim import simulate
+
+    ds = load_dataset(simulate("playground", tmp_path / "pg", frames=8, seed=1, progress=False))
+    ref = build_reference_model(ds.reference)
+    init = initialise_target(ref, ds.target)
+    e = evaluate_initial_pose(ds, ref, init)
+    # measured: 0.016 m, 0.019 deg, score 0.73, runner-up ratio 0.31 (seed 0: 0.071 m, 0.15 deg, ratio 0.40)
+    assert init.method == "global_registration"
+    assert e["init_t_error_median_m"] < 0.3 and e["init_r_error_median_deg"] < 1.0
+    assert not init.global_registration.ambiguous and init.global_registration.score_ratio < 0.6
