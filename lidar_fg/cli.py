@@ -212,7 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo", help="run the main job on an embedded default scenario")
     s.add_argument("--out", default="demo_out")
     s.add_argument("--frames", type=int, default=60)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=1,
+                   help="scenario seed (default 1; seed 0 is a known failure case, see docs/similarity.md)")
     s.set_defaults(func=cmd_demo)
     return p
 

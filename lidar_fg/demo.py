@@ -1,7 +1,8 @@
 """The demo: the main job on an embedded default (a simulated rooftop scenario).
 
-It runs every stage that exists so far and prints where each output is. Stages are added here as
-they land (simulate -> stages a-c -> sync -> detect -> report -> eval).
+It runs every stage that exists so far and prints where each output is: simulate -> stages a-c ->
+sync (factor graph, and the paper's method for comparison) -> eval against the truth. detect and report
+are added when they land.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def _plot_stages(ref, init, path: Path) -> Path:
     return path
 
 
-def run_demo(out: Path, frames: int = 60, seed: int = 0, echo=print) -> dict[str, Path]:
+def run_demo(out: Path, frames: int = 60, seed: int = 1, echo=print) -> dict[str, Path]:
     """Simulate the default scenario into ``out/dataset`` and run the available stages on it."""
     from lidar_fg.cli import describe_dataset
     from lidar_fg.pipeline.evaluate import evaluate_initial_pose, evaluate_motion, evaluate_rig
@@ -83,7 +84,16 @@ def run_demo(out: Path, frames: int = 60, seed: int = 0, echo=print) -> dict[str
         f"xy error median {r.get('rig_xy_error_median_m', float('nan')):.3f} m; "
         f"initial target position error median {r['init_t_error_median_m']:.2f} m"
     )
-    echo("[demo] synchronisation (sync/detect/report) is not implemented yet: issues 5-7")
+    from lidar_fg.evaluate import evaluate_run, format_eval
+    from lidar_fg.sync import synchronise, write_outputs
+
+    for method in ("fg", "paper"):
+        echo(f"[demo] lidar-fg sync --mode offline --method {method}")
+        run = synchronise(ds, mode="offline", method=method)
+        paths = write_outputs(out / f"sync_{method}", run)
+        outputs[f"sync_{method}"] = paths["sync"]
+        echo(format_eval(evaluate_run(ds_path, out / f"sync_{method}")))
+    echo("[demo] spoof detection and reports (detect/report) are not implemented yet: issue 7")
     write_summary(out / "outputs.json", {k: str(v) for k, v in outputs.items()})
     echo("[demo] outputs:")
     for k, v in outputs.items():
