@@ -43,7 +43,7 @@ class LocateConfig(Config):
     refine_distances: tuple[float, ...] = (1.0, 0.5)
     score_distance: float = 0.5  # m, re-scoring: share of source structure points with a map point this close
     ambiguity_ratio: float = 0.85  # second-best / best score at or above this: ambiguous (playground: 0.31-0.73)
-    workers: int = 2
+    workers: int = 1  # FFT and G-ICP threads; 1 is faster here (small problems; 2 threads: 4.4 s vs 1.9 s under load)
     fpfh_voxel: float = 0.5
     ransac_distance: float = 1.0
     ransac_iterations: int = 200_000
