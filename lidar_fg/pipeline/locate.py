@@ -2,9 +2,10 @@
 clusters with the target's GNSS fixes, and give the target an initial global pose.
 
 A mobile target with GNSS/AHRS gets ``T_world_sensor`` from the antenna position (minus the lever arm
-rotated by the AHRS attitude). A fixed target with no position data gets it from coarse global
-registration of its levelled frames against the base map (FPFH features + RANSAC, Open3D), refined by
-point-to-plane ICP.
+rotated by the AHRS attitude). A fixed target with no position data gets it from global registration of its
+levelled frames against the gravity-aligned base map: a 4-DoF search (exhaustive yaw, bird's-eye correlation
+of above-ground structure for x, y; height from the ground), the best distinct hypotheses refined by G-ICP and
+re-scored on structure, with an ambiguity flag (docs/pipeline.md has the measured numbers).
 """
 
 from __future__ import annotations
