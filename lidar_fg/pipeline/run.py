@@ -7,6 +7,7 @@ and the target's initial poses.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,6 +18,7 @@ from lidar_fg.geometry import invert, transform_points
 from lidar_fg.pipeline.basemap import BaseMap, BaseMapBuilder, BaseMapConfig
 from lidar_fg.pipeline.clean import CleanConfig, Plane, Region, common_region, fill_ground, fit_planes
 from lidar_fg.pipeline.locate import (
+    GlobalRegistration,
     LocateConfig,
     RigObservation,
     global_registration,
@@ -33,6 +35,8 @@ from lidar_fg.pipeline.preprocess import (
 )
 from lidar_fg.timing import Timings
 from lidar_fg.types import GnssSeries, Recording
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -78,6 +82,7 @@ class TargetInit:
     fitness: float = float("nan")
     region: Region | None = None
     timings: Timings = field(default_factory=Timings)
+    global_registration: GlobalRegistration | None = None  # fixed targets: hypotheses, score, ambiguity
 
 
 def _progress(it, total: int, desc: str, enabled: bool):
@@ -160,12 +165,11 @@ def initialise_target(
                 )
             reg = global_registration(np.vstack(acc), ref.map_points, cfg.locate)
         T = reg.T_map_level @ first.T_out_sensor
-        init = TargetInit(np.tile(T, (K, 1, 1)), "global_registration", fitness=reg.fitness, timings=timings)
-        init.global_registration = reg  # .ambiguous: a distinct runner-up scored alike (unreliable pose)
-        if reg.ambiguous:
-            import logging
-
-            logging.getLogger(__name__).warning(
+        init = TargetInit(
+            np.tile(T, (K, 1, 1)), "global_registration", fitness=reg.fitness, timings=timings, global_registration=reg
+        )
+        if reg.ambiguous:  # a distinct runner-up scored alike: the pose is unreliable
+            log.warning(
                 "global registration of '%s' is ambiguous: runner-up scores %.2f of the best", tgt.name, reg.score_ratio
             )
     with timings.timer("clean.region"):
