@@ -47,6 +47,7 @@ import numpy as np
 from lidar_fg.errors import InputError
 from lidar_fg.io.dataset import DatasetWriter
 from lidar_fg.io.frames import FRAME_EXTENSIONS, _split_fields, read_frame
+from lidar_fg.progress import progress as progress_bar
 from lidar_fg.types import Frame, ScannerInfo
 
 log = logging.getLogger(__name__)
@@ -276,14 +277,6 @@ def _preflight(out: Path, overwrite: bool, frame_format: str, info: dict) -> Non
     ScannerInfo(**{**info, "pattern": info["pattern"] or "spinning", "rate_hz": rate})
 
 
-def _progress(it: Iterable, total: int, desc: str, enabled: bool) -> Iterable:
-    if not enabled:
-        return it
-    from tqdm import tqdm
-
-    return tqdm(it, total=total, desc=desc, unit="frame")
-
-
 def import_bag(
     bag: Path,
     out: Path,
@@ -319,7 +312,7 @@ def import_bag(
         first: dict[int, int] = {}
         field_names: set[str] = set()
         frame_id = ""
-        for i, msg in _progress(_bag_messages(reader, bag, topic), total, "stamps", progress):
+        for i, msg in progress_bar(_bag_messages(reader, bag, topic), total, "stamps", progress):
             s = _stamp_ns(msg)
             if s in first:
                 raise InputError(
@@ -359,7 +352,7 @@ def import_bag(
             order = sorted(stamps)
             k = 0
             pending: dict[int, Frame] = {}  # out-of-order frames waiting for earlier stamps
-            for i, msg in _progress(_bag_messages(reader, bag, topic), total, f"import {topic}", progress):
+            for i, msg in progress_bar(_bag_messages(reader, bag, topic), total, f"import {topic}", progress):
                 s = _stamp_ns(msg)
                 try:
                     xyz, fields = decode_pointcloud2(msg)
@@ -505,7 +498,7 @@ def import_pcd_folder(
     held = 0
     stamped: list[tuple[int, Path]] = []
     field_names: set[str] = set()
-    for p in _progress(files, len(files), "stamps", progress and stamp_from != "name"):
+    for p in progress_bar(files, len(files), "stamps", progress and stamp_from != "name"):
         frame = None if stamp_from == "name" else read_frame(p, 0)
         stamped.append((_pcd_stamp(p, frame, stamp_from), p))
         if frame is not None:
@@ -531,7 +524,7 @@ def import_pcd_folder(
     writer = DatasetWriter(out, name=out.name, meta=meta, frame_format=frame_format, overwrite=overwrite)
     try:
         writer.add_scanner(info)
-        for k, (s, p) in enumerate(_progress(stamped, len(stamped), f"import {folder.name}", progress)):
+        for k, (s, p) in enumerate(progress_bar(stamped, len(stamped), f"import {folder.name}", progress)):
             raw = cache.pop(p, None) or read_frame(p, 0)
             frame = _restamp(p, raw, s)
             frame.index = k

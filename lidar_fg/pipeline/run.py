@@ -33,6 +33,7 @@ from lidar_fg.pipeline.preprocess import (
     preprocess_reference,
     preprocess_target,
 )
+from lidar_fg.progress import progress as progress_bar
 from lidar_fg.timing import Timings
 from lidar_fg.types import GnssSeries, Recording
 
@@ -85,14 +86,6 @@ class TargetInit:
     global_registration: GlobalRegistration | None = None  # fixed targets: hypotheses, score, ambiguity
 
 
-def _progress(it, total: int, desc: str, enabled: bool):
-    if not enabled:
-        return it
-    from tqdm import tqdm
-
-    return tqdm(it, total=total, desc=desc, unit="frame", leave=False)
-
-
 def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, progress: bool = False) -> ReferenceModel:
     """Stages a-c on the reference: preprocess every frame, build the base map, detect and track moving
     objects, fit ground and wall planes and fill ground gaps."""
@@ -104,7 +97,7 @@ def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, pro
     T_map_sensor = T_map_world @ ref.info.T_world_sensor
     origin = T_map_sensor[:3, 3]
     frames, times = [], ref.stamps.copy()  # reference clock = GNSS time: stamps are true times
-    for frame in _progress(ref, len(ref), "reference: preprocess", progress):
+    for frame in progress_bar(ref, len(ref), "reference: preprocess", progress, leave=False):
         with timings.timer("preprocess.reference"):
             frames.append(preprocess_reference(frame, T_map_sensor, cfg.preprocess))
     n_map = len(frames) if cfg.basemap_max_frames <= 0 else min(cfg.basemap_max_frames, len(frames))
@@ -115,7 +108,9 @@ def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, pro
         basemap = builder.build()
     tracker = ObjectTracker(cfg.motion)
     moving, clusters = [], []
-    for k, (p, t) in enumerate(_progress(zip(frames, times, strict=True), len(frames), "reference: motion", progress)):
+    for k, (p, t) in enumerate(
+        progress_bar(zip(frames, times, strict=True), len(frames), "reference: motion", progress, leave=False)
+    ):
         with timings.timer("locate.motion"):
             point_t = t + p.t if p.t is not None else None
             mv, cl = detect_objects(p.points, basemap, k, t, cfg.motion, point_times=point_t, origin=origin)
