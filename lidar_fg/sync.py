@@ -127,6 +127,14 @@ def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: Sync
     return m
 
 
+def _orthonormal(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected onto SO(3) (SVD)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return out
+
+
 def _row(
     k: int,
     stamp: float,
@@ -141,7 +149,7 @@ def _row(
     if T_map_sensor is None or not np.all(np.isfinite(T_map_sensor)):
         xyz, q = np.full(3, np.nan), np.full(4, np.nan)
     else:
-        xyz, q = xyz_quat_from_T(T_map_sensor)
+        xyz, q = xyz_quat_from_T(_orthonormal(T_map_sensor))
         xyz = xyz + origin_world
     t_est = stamp + offset
     ref_frame = int(np.argmin(np.abs(ref_times - t_est))) if np.isfinite(t_est) and len(ref_times) else -1
@@ -234,7 +242,10 @@ def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray,
         return pose_from_gnss_ahrs(stamp, offset, nav.gnss, nav.ahrs, nav.lever_arm_sensor), twist
     if len(estimates) >= 2:
         a, b = estimates[-2], estimates[-1]
-        return b.T_map_sensor @ (invert(a.T_map_sensor) @ b.T_map_sensor), twist
+        # re-orthonormalised: the registration composes its result onto this guess, and the scale error of
+        # b a^-1 b (invert() transposes) grows x2.4 per frame; on the fixed playground target det(R) reached 0.94
+        # by frame 38 and the online run diverged (poses ~1e29, the 300-frame benchmark crashed)
+        return _orthonormal(b.T_map_sensor @ (invert(a.T_map_sensor) @ b.T_map_sensor)), twist
     if estimates:
         return estimates[-1].T_map_sensor, twist
     return init.T_map_sensor[k], twist
