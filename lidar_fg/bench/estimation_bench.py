@@ -25,8 +25,8 @@ def run_sequence(ctx: BenchContext, cfg: SyntheticConfig, skip: int = 10) -> dic
         "frames": len(seq.frames),
         "outliers": int(seq.outlier.sum()),
         "offline": evaluate(smoothed.frames, seq, skip) | {"seconds": smoothed.seconds, "steps": smoothed.n_steps},
-        "online": evaluate(online, seq, skip) | {"steps": sync.tracker.n_steps, "restarts": sync.n_restarts,
-                                                 "variables_at_end": sync.n_variables},
+        "online": evaluate(online, seq, skip)
+        | {"steps": sync.tracker.n_steps, "restarts": sync.n_restarts, "variables_at_end": sync.n_variables},
     }
 
 
@@ -39,6 +39,11 @@ def _synthetic_300(ctx: BenchContext) -> dict:
 @benchmark("estimation.synthetic_3000", "smoother + online synchroniser, 3,000-frame car, an NTP step and an outage")
 def _synthetic_3000(ctx: BenchContext) -> dict:
     n = 300 if ctx.quick else 3000
-    cfg = SyntheticConfig(motion="car", n_frames=n, seed=1, ntp_steps=((0.4 * n / 10.0, 0.05),),
-                          outages=((int(0.6 * n), int(0.6 * n) + 50),))
+    cfg = SyntheticConfig(
+        motion="car",
+        n_frames=n,
+        seed=1,
+        ntp_steps=((0.4 * n / 10.0, 0.05),),
+        outages=((int(0.6 * n), int(0.6 * n) + 50),),
+    )
     return {"car": run_sequence(ctx, cfg)}
