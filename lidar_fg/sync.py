@@ -33,6 +33,7 @@ from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
 from lidar_fg.pipeline.run import PipelineConfig, build_reference_model, gnss_in_map, initialise_target
+from lidar_fg.progress import progress as progress_bar
 from lidar_fg.similarity import (
     OffsetLikelihood,
     SimilarityConfig,
@@ -205,7 +206,7 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
     contrast: list[float] = []
     prev_pose: TargetPose | None = None
     i_rig = 0
-    for frame in _progress(tgt, len(tgt), "sync (online)", progress):
+    for frame in progress_bar(tgt, len(tgt), "sync (online)", progress):
         t0 = time.perf_counter()
         k = frame.index
         pred = sync.predict(frame.stamp)
@@ -273,14 +274,6 @@ def _paper(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool
             )
         )
     return out, {"similarity": [lk.contrast for lk in seq.likelihoods["paper"]]}
-
-
-def _progress(it, total: int, desc: str, enabled: bool):
-    if not enabled:
-        return it
-    from tqdm import tqdm
-
-    return tqdm(it, total=total, desc=desc, unit="frame")
 
 
 # ------------------------------------------------------------------------------------------------ driver
