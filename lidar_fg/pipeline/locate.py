@@ -16,7 +16,7 @@ import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.geometry import T_from_rpy, make_T
-from lidar_fg.pipeline.motion import Cluster, Track
+from lidar_fg.pipeline.motion import Cluster, ClusterSeries, Track
 from lidar_fg.pipeline.preprocess import voxel_downsample
 from lidar_fg.types import AhrsSeries, GnssSeries
 
@@ -54,19 +54,11 @@ class LocateConfig(Config):
 
 
 @dataclass
-class RigObservation:
+class RigObservation(ClusterSeries):
     """The rig as the reference sees it: matched clusters with their reference-clock times."""
 
     clusters: list[Cluster]
     track_ids: list[int]
-
-    @property
-    def times(self) -> np.ndarray:
-        return np.array([c.t for c in self.clusters])
-
-    @property
-    def centroids(self) -> np.ndarray:
-        return np.array([c.centroid for c in self.clusters]).reshape(-1, 3)
 
 
 def identify_rig(tracks: list[Track], gnss_map: GnssSeries, cfg: LocateConfig) -> RigObservation | None:

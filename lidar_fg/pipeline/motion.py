@@ -51,10 +51,10 @@ class Cluster:
         return float(np.max(self.bbox_max - self.bbox_min))
 
 
-@dataclass
-class Track:
-    id: int
-    clusters: list[Cluster] = field(default_factory=list)
+class ClusterSeries:
+    """Mixin for objects holding ``clusters`` in time order: their times and centroids."""
+
+    clusters: list[Cluster]
 
     @property
     def times(self) -> np.ndarray:
@@ -63,6 +63,12 @@ class Track:
     @property
     def centroids(self) -> np.ndarray:
         return np.array([c.centroid for c in self.clusters]).reshape(-1, 3)
+
+
+@dataclass
+class Track(ClusterSeries):
+    id: int
+    clusters: list[Cluster] = field(default_factory=list)
 
     def velocity(self) -> np.ndarray:
         if len(self.clusters) < 2:
