@@ -144,6 +144,15 @@ class ClockTracker:
                 return GateResult(True, nis, self.threshold, step=not acquiring, run_start=run_start)
         return GateResult(False, nis, self.threshold)
 
+    def seed(self, bias: float, sigma: float, drift: float) -> None:
+        """Acquire from an outside estimate (the factor graph's offset from GNSS / rig sightings) instead of
+        waiting for three consistent time matches: from now on matches are gated against it."""
+        self.kf.x = np.array([[bias], [drift]])
+        self.kf.P = np.diag([sigma**2, max(self.kf.P[1, 1], self.cfg.prior_drift_sigma**2 / 4)])
+        self.n_matches = max(self.n_matches, 1)
+        self._rejected.clear()
+        self._misses = 0
+
     def miss(self) -> None:
         """A frame without an informative match (widens the window only after a rejection)."""
         if self._misses:

@@ -45,6 +45,10 @@ class OnlineConfig(Config):
     factorization: str = "QR"  # "CHOLESKY" is ~2x faster but threw IndeterminateSystem on a fixed rig (probe)
     pose_covariance: bool = True  # 6x6 marginal of X(k) per frame (~0.1 ms)
     rig_max_dt: float = 0.15  # s: a buffered reference observation attaches to a frame within this of t_k
+    seed_clock_sigma: float = 0.02  # s: while the tracker has not locked, seed it from the graph's offset once
+    # the graph (GNSS pose-time coupling, rig sightings) knows the offset this well; 0 disables. Measured,
+    # online street 300 frames seed 1: assignment 24 % -> 76 %, offset RMSE 95.6 -> 80.7 ms (median 10 ms);
+    # rooftop / playground unchanged (13.9 / 31.6 ms). `lidar-fg sync /tmp/st --mode online` + `lidar-fg eval`
     rig_buffer: int = 256  # buffered reference observations at most
 
 
@@ -150,6 +154,8 @@ class OnlineSynchronizer:
             est = self._estimate(m, ff.used, gate)
         except RuntimeError:
             est = self._restart(m, ff, gate, T_guess, offset_guess, drift_guess)
+        if self.tracker.n_matches == 0 and 0 < self._bias_sigma < cfg.seed_clock_sigma:
+            self.tracker.seed(self._bias, self._bias_sigma, self._drift)
         t2 = time.perf_counter()
         self.timings.add("online.factors", t1 - t0)
         self.timings.add("online.isam2_and_marginals", t2 - t1)
