@@ -126,3 +126,18 @@ def test_bounded_memory_over_5000_frames() -> None:
         assert n_vars <= 4 * lag_frames
         assert n_factors <= 8 * lag_frames
         assert n_slots <= 3 * sizes[500][2]  # freed factor slots are reused
+
+
+def test_seeded_tracker_gates_a_wrong_first_match():
+    """Seeded from the graph (offset 0.120 s +- 5 ms), the tracker rejects a wrong match 200 ms off and
+    accepts a right one at once, instead of waiting for three consistent matches."""
+    from lidar_fg.estimation.clock import ClockTracker
+
+    tr = ClockTracker()
+    tr.predict(100.0)
+    assert not tr.gate(0.320, 0.004).accepted  # unseeded: acquisition needs consistent matches
+    tr.seed(0.120, 0.005, 0.0)
+    tr.predict(100.1)
+    assert not tr.gate(0.320, 0.004).accepted
+    g = tr.gate(0.122, 0.004)
+    assert g.accepted and abs(tr.bias - 0.121) < 0.003
