@@ -15,15 +15,9 @@ from lidar_fg.errors import InputError
 from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.io.outputs import read_sync_csv, write_summary
+from lidar_fg.similarity import nearest_frame
 
 CONVERGED_MS = 10.0  # a frame is converged when its offset error stays below this from then on
-
-
-def _nearest(ref_t: np.ndarray, t: np.ndarray) -> np.ndarray:
-    t = np.asarray(t, float)
-    i = np.clip(np.searchsorted(ref_t, t), 1, len(ref_t) - 1)
-    out = np.where(np.abs(t - ref_t[i - 1]) <= np.abs(ref_t[i] - t), i - 1, i)
-    return np.where(np.isfinite(t), out, -1)
 
 
 def _stats(a: np.ndarray) -> dict[str, float]:
@@ -56,7 +50,7 @@ def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
     converge = int(np.flatnonzero(bad).max() + 1) if bad.any() else 0
     conv = np.arange(n) >= converge
     ref_t = truth.reference_frames()["t_true"]
-    assigned = _nearest(ref_t, rows["t_est"]) == _nearest(ref_t, tf["t_true"])
+    assigned = nearest_frame(ref_t, rows["t_est"]) == nearest_frame(ref_t, tf["t_true"])
     ok = np.array([s == "ok" for s in rows["status"]])
     T_true = T_from_xyz_quat(
         np.column_stack([tf["x"], tf["y"], tf["z"]]), np.column_stack([tf["qx"], tf["qy"], tf["qz"], tf["qw"]])

@@ -74,3 +74,11 @@ def rotation_angle_deg(R: np.ndarray) -> float | np.ndarray:
     R = np.asarray(R)
     tr = np.trace(R, axis1=-2, axis2=-1)
     return np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def orthonormalised(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected onto SO(3) (SVD); composed estimates drift off it."""
+    U, _, Vt = np.linalg.svd(np.asarray(T)[:3, :3])
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return out

@@ -28,7 +28,7 @@ from lidar_fg.estimation import (
     Smoother,
     SmootherConfig,
 )
-from lidar_fg.geometry import invert, xyz_quat_from_T
+from lidar_fg.geometry import invert, orthonormalised
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
@@ -128,35 +128,6 @@ def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: Sync
     return m
 
 
-def _orthonormal(T: np.ndarray) -> np.ndarray:
-    """``T`` with its rotation projected onto SO(3) (SVD)."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = np.array(T, dtype=np.float64, copy=True)
-    out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    return out
-
-
-def _row(
-    k: int,
-    stamp: float,
-    T_map_sensor: np.ndarray | None,
-    offset: float,
-    sigma: float,
-    status: FrameStatus,
-    origin_world: np.ndarray,
-    ref_times: np.ndarray,
-    similarity: float = float("nan"),
-) -> SyncRow:
-    if T_map_sensor is None or not np.all(np.isfinite(T_map_sensor)):
-        xyz, q = np.full(3, np.nan), np.full(4, np.nan)
-    else:
-        xyz, q = xyz_quat_from_T(_orthonormal(T_map_sensor))
-        xyz = xyz + origin_world
-    t_est = stamp + offset
-    ref_frame = int(np.argmin(np.abs(ref_times - t_est))) if np.isfinite(t_est) and len(ref_times) else -1
-    return SyncRow(k, stamp, t_est, offset, sigma, ref_frame, similarity, *xyz, *q, status.value)
-
-
 # ------------------------------------------------------------------------------------------------ methods
 def smooth_sequence(seq, stamps: np.ndarray, init, nav: Navigation, cfg: SyncConfig):
     """The batch smoother over stage d's output (``run_sequence``); also used by scripts/calibrate_sync.py."""
@@ -246,7 +217,7 @@ def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray,
         # re-orthonormalised: the registration composes its result onto this guess, and the scale error of
         # b a^-1 b (invert() transposes) grows x2.4 per frame; on the fixed playground target det(R) reached 0.94
         # by frame 38 and the online run diverged (poses ~1e29, the 300-frame benchmark crashed)
-        return _orthonormal(b.T_map_sensor @ (invert(a.T_map_sensor) @ b.T_map_sensor)), twist
+        return orthonormalised(b.T_map_sensor @ (invert(a.T_map_sensor) @ b.T_map_sensor)), twist
     if estimates:
         return estimates[-1].T_map_sensor, twist
     return init.T_map_sensor[k], twist
@@ -300,7 +271,7 @@ def synchronise(
     origin_world = invert(ref.T_map_world)[:3, 3]
     sim = extra.pop("similarity", [float("nan")] * len(estimates))
     rows = [
-        _row(e.frame, e.stamp, e.T_map_sensor, e.offset, e.offset_sigma, e.status, origin_world, ref.times, s)
+        e.to_sync_row(origin_world, ref.times, s)
         for e, s in zip(estimates, sim, strict=True)
     ]
     if len(rows) != len(tgt):

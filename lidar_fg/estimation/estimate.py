@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lidar_fg.geometry import xyz_quat_from_T
+from lidar_fg.geometry import orthonormalised, xyz_quat_from_T
 from lidar_fg.io.outputs import SyncRow
 from lidar_fg.types import FrameStatus
 
@@ -56,9 +56,13 @@ class FrameEstimate:
     def to_sync_row(self, origin_world: np.ndarray | None = None, ref_times: np.ndarray | None = None,
                     similarity: float = float("nan")) -> SyncRow:
         """The ``sync.csv`` row; poses go back to the world frame (``origin_world`` = map origin)."""
-        xyz, q = xyz_quat_from_T(self.T_map_sensor)
-        if origin_world is not None:
-            xyz = xyz + np.asarray(origin_world, dtype=np.float64).reshape(3)
+        T = self.T_map_sensor
+        if T is None or not np.all(np.isfinite(T)):
+            xyz, q = np.full(3, np.nan), np.full(4, np.nan)
+        else:
+            xyz, q = xyz_quat_from_T(orthonormalised(T))
+            if origin_world is not None:
+                xyz = xyz + np.asarray(origin_world, dtype=np.float64).reshape(3)
         ref_frame = -1
         if ref_times is not None and len(ref_times) and np.isfinite(self.t_est):
             ref_frame = int(np.argmin(np.abs(np.asarray(ref_times) - self.t_est)))

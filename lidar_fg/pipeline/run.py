@@ -14,7 +14,7 @@ import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.errors import InputError
-from lidar_fg.geometry import invert, transform_points
+from lidar_fg.geometry import transform_points
 from lidar_fg.pipeline.basemap import BaseMap, BaseMapBuilder, BaseMapConfig
 from lidar_fg.pipeline.clean import CleanConfig, Plane, Region, common_region, fill_ground, fit_planes
 from lidar_fg.pipeline.locate import (
@@ -171,7 +171,3 @@ def initialise_target(
         f0 = tgt[0]
         init.region = common_region(ref.basemap.points, transform_points(init.T_map_sensor[0], f0.points), cfg.clean)
     return init
-
-
-def T_world_map(ref: ReferenceModel) -> np.ndarray:
-    return invert(ref.T_map_world)
