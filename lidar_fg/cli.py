@@ -94,7 +94,31 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     print(f"wrote dataset {out}" + (f" and {out / 'preview.png'}" if args.preview else ""))
+    if args.attack:
+        _print_attacks(out)
     return 0
+
+
+def cmd_attack(args: argparse.Namespace) -> int:
+    from lidar_fg.sim.attacks import attack_dataset
+
+    out = attack_dataset(args.source, Path(args.out), args.attack, seed=args.seed, overwrite=args.overwrite,
+                         progress=not args.quiet)
+    print(f"wrote dataset {out}")
+    _print_attacks(out)
+    return 0
+
+
+def _print_attacks(out: Path) -> None:
+    from lidar_fg.io.dataset import read_truth
+
+    af = read_truth(out / "truth").attack_frames()
+    n = len(af["frame"])
+    attacked = [a for a in af["attack"] if a != "none"]
+    print(f"  {len(attacked)} of {n} target frames attacked (truth in {out / 'truth'})")
+    for a in sorted(set(attacked)):
+        ks = [int(f) for f, x in zip(af["frame"], af["attack"], strict=True) if x == a]
+        print(f"  {a:24s} frames {ks[0]}..{ks[-1]} ({len(ks)})")
 
 
 def cmd_sync(args: argparse.Namespace) -> int:
@@ -187,6 +211,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("attack", help="copy a dataset folder and inject attacks into its target (truth in truth/)")
+    s.add_argument("source", help="dataset folder (simulated or a real recording)")
+    s.add_argument("--out", required=True, help="attacked copy to write")
+    s.add_argument("--attack", action="append", required=True, metavar="KIND[:key=value,...]",
+                   help="tree, fake_object, removal, replay, delay, freeze, drift, relocate (repeatable, applied "
+                        "in order; see docs/attacks.md)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_attack)
 
     s = sub.add_parser("sync", help="synchronise the target against the reference: sync.csv, trajectory.tum, ...")
     s.add_argument("dataset")

@@ -7,6 +7,7 @@ DATASET/
   <scanner>/frames/<stamp_ns>.<pcd|ply|npz|bin|las|laz>
   <scanner>/gnss.csv, <scanner>/ahrs.csv   optional
   truth/frames.csv, truth/attacks.json     simulator only
+  truth/attack_frames.csv, truth/attack_labels/<scanner>/<stamp_ns>.npz   attack injectors (docs/attacks.md)
 ```
 """
 
@@ -28,6 +29,8 @@ from lidar_fg.io.tables import read_table, write_table
 from lidar_fg.types import AhrsSeries, Frame, GnssSeries, Recording, ScannerInfo
 
 TRUTH_COLUMNS = ("frame", "stamp", "t_true", "offset_true", "x", "y", "z", "qx", "qy", "qz", "qw", "attack")
+#: truth/attack_frames.csv (written by lidar_fg.sim.attacks; see docs/attacks.md)
+ATTACK_FRAME_COLUMNS = ("frame", "stamp", "attack", "n_injected", "n_removed", "time_shift")
 
 
 def _read_json(path: Path) -> dict:
@@ -83,6 +86,29 @@ class Truth:
         path = self._path("labels", scanner, f"{stamp_ns}.npz")
         with np.load(path) as d:
             return d["label"]
+
+    def attack_frames(self) -> dict[str, np.ndarray]:
+        """Per target frame: ``frame, stamp, attack`` ('+'-joined kinds or 'none'), ``n_injected, n_removed,
+        time_shift`` (s) from ``truth/attack_frames.csv``; without that file, from ``frames.csv`` (zeros)."""
+        if self.root is not None and (self.root / "attack_frames.csv").is_file():
+            return read_table(self.root / "attack_frames.csv", ATTACK_FRAME_COLUMNS[:2] + ATTACK_FRAME_COLUMNS[3:],
+                              text_columns=["attack"])
+        n = len(self)
+        attack = self.frames.get("attack", np.asarray(["none"] * n, dtype=object))
+        return {"frame": self.frames["frame"], "stamp": self.frames["stamp"], "attack": attack,
+                "n_injected": np.zeros(n, np.int64), "n_removed": np.zeros(n, np.int64), "time_shift": np.zeros(n)}
+
+    def attack_labels(self, scanner: str, stamp_ns: int, n_points: int | None = None) -> dict[str, np.ndarray] | None:
+        """``injected`` (bool per point of the frame file) and ``removed`` ((M, 3) sensor frame) of an attacked
+        frame (``truth/attack_labels/<scanner>/<stamp_ns>.npz``). For a frame without that file (not attacked):
+        None, or all-False / empty when ``n_points`` is given."""
+        p = None if self.root is None else self.root / "attack_labels" / scanner / f"{stamp_ns}.npz"
+        if p is None or not p.is_file():
+            if n_points is None:
+                return None
+            return {"injected": np.zeros(int(n_points), bool), "removed": np.zeros((0, 3))}
+        with np.load(p) as d:
+            return {"injected": d["injected"].astype(bool), "removed": d["removed"].reshape(-1, 3)}
 
     def actors(self) -> dict[str, np.ndarray]:
         """Actor tracks: ``times`` (reference clock), ``ids``, ``kind``, ``positions`` (A, T, 3), ``yaw``,
@@ -182,8 +208,13 @@ def load_dataset(root: str | Path) -> Dataset:
 
 
 def read_truth(truth_dir: str | Path) -> Truth:
+    """``truth/``; a folder with only ``attack_frames.csv`` (an attacked real recording) gives its columns."""
     truth_dir = Path(truth_dir)
-    cols = read_table(truth_dir / "frames.csv", TRUTH_COLUMNS[:-1], text_columns=["attack"])
+    if not (truth_dir / "frames.csv").is_file() and (truth_dir / "attack_frames.csv").is_file():
+        cols = read_table(truth_dir / "attack_frames.csv", ATTACK_FRAME_COLUMNS[:2] + ATTACK_FRAME_COLUMNS[3:],
+                          text_columns=["attack"])
+    else:
+        cols = read_table(truth_dir / "frames.csv", TRUTH_COLUMNS[:-1], text_columns=["attack"])
     attacks_path = truth_dir / "attacks.json"
     attacks = _read_json(attacks_path).get("attacks", []) if attacks_path.is_file() else []
     return Truth(cols, attacks, truth_dir)

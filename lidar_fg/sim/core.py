@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lidar_fg.errors import ConfigError, LidarFgError
+from lidar_fg.errors import ConfigError
 from lidar_fg.geometry import make_T, xyz_quat_from_T
 from lidar_fg.io.dataset import DatasetWriter
 from lidar_fg.io.tables import write_table
-from lidar_fg.sim.attacks import parse_attack_spec
+from lidar_fg.sim.attacks import AttackSpec, apply_attacks, check_attacks
 from lidar_fg.sim.clocks import TargetClock, sweep_times, to_ns
 from lidar_fg.sim.meshes import rot_z
 from lidar_fg.sim.navigation import simulate_ahrs, simulate_gnss
@@ -115,11 +115,10 @@ def build_world(scenario: str, frames: int, seed: int, config: ScenarioConfig | 
     return World(cfg, tl, T_world_local, scn, ref_model, tgt_model, rngs)
 
 
-def _check_attacks(attacks) -> list[dict]:
-    specs = [parse_attack_spec(a) for a in attacks]
-    for s in specs:
-        raise LidarFgError(f"attack injection is not implemented yet (issue 7): {s['kind']}")
-    return specs
+def _check_attacks(attacks, frames: int) -> list[AttackSpec]:
+    """Kinds, keys, values and frame ranges, checked before anything is simulated (the rest is checked
+    against the written dataset by :func:`apply_attacks` before it changes a file)."""
+    return check_attacks(attacks, frames)
 
 
 def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, attacks=(), preview: bool = False,
@@ -135,7 +134,7 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
         raise ConfigError(f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})")
     if int(frames) < 1:
         raise ConfigError(f"frames must be >= 1, got {frames}")
-    _check_attacks(attacks)
+    specs = _check_attacks(attacks, int(frames))
     w = build_world(scenario, int(frames), int(seed), config)
     cfg, tl, T_world_local, scn = w.cfg, w.timeline, w.T_world_local, w.scenario
     ref_model, tgt_model = w.reference_model, w.target_model
@@ -150,7 +149,7 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
     out = Path(out)
     meta = {"simulation": cfg.to_dict(),
             "simulation_run": {"scenario": scenario, "seed": int(seed), "frames": int(frames),
-                               "attacks": [], "stamp_meaning": "start of sweep (first ray)"}}
+                               "attacks": [s.to_dict() for s in specs], "stamp_meaning": "start of sweep (first ray)"}}
     writer = DatasetWriter(out, name=f"sim-{scenario}-s{seed}", crs=cfg.crs, meta=meta,
                            frame_format=cfg.frame_format, overwrite=overwrite)
     ref_info = ScannerInfo(REFERENCE, "reference", MODEL_NAMES[cfg.reference.model], ref_model.pattern,
@@ -225,6 +224,8 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
     }
     (tdir / "scene.json").write_text(json.dumps(scene_info, indent=2) + "\n")
     writer.close()
+    # attacks on the written clean dataset (also writes truth/attack_frames.csv when there are none)
+    apply_attacks(out, specs, seed=int(seed), progress=progress)
     if preview:
         from lidar_fg.sim.preview import save_preview
 
