@@ -118,8 +118,12 @@ def _truth_attack() -> list[str]:
     return a
 
 
-def make_run(root: Path, *, truth=True, suspects=True, ref_map=True, tests=True, summary=True, seed=0) -> dict:
-    """A synthetic ``detect`` output folder (and dataset with truth); returns the rows it wrote."""
+def make_run(
+    root: Path, *, truth=True, suspects=True, ref_map=True, tests=True, summary=True, vary=False, seed=0
+) -> dict:
+    """A synthetic ``detect`` output folder (and dataset with truth); returns the rows it wrote.
+
+    ``vary``: global_chi2's dof and every test's alpha change from frame to frame (as alpha / tests run)."""
     rng = np.random.default_rng(seed)
     out, ds = root / "out", root / "ds"
     attack = _truth_attack()
@@ -154,9 +158,10 @@ def make_run(root: Path, *, truth=True, suspects=True, ref_map=True, tests=True,
     trows = []
     if tests:
         for j, name in enumerate(TESTS):
-            dof = 120.0 if name == "global_chi2" else 1.0
-            thr = float(chi2.isf(ALPHA, dof))
             for i in range(N):
+                dof = (120.0 + (i % 7 if vary else 0)) if name == "global_chi2" else 1.0
+                alpha = ALPHA / (5 + i % 2) if vary else ALPHA
+                thr = float(chi2.isf(alpha, dof))
                 if name == "duplicate":
                     stat = pv = float("nan")
                 elif name == "time_nis" and i < 3:
@@ -168,8 +173,8 @@ def make_run(root: Path, *, truth=True, suspects=True, ref_map=True, tests=True,
                     ):
                         stat *= 40.0 + 20 * j
                     pv = float(chi2.sf(stat, dof))
-                rej = int(np.isfinite(pv) and pv <= ALPHA)
-                trows.append((i, name, stat, dof, pv, ALPHA, thr, rej, 1000 + i))
+                rej = int(np.isfinite(pv) and pv <= alpha)
+                trows.append((i, name, stat, dof, pv, alpha, thr, rej, 1000 + i))
         write_table(out / "tests.csv", report.TESTS_COLUMNS, trows)
 
     sus = []
@@ -318,11 +323,15 @@ def test_report_renders_without_optional_inputs(tmp_path):
 
 
 def test_report_with_explicit_dataset_and_no_suspect_map(tmp_path):
-    run = make_run(tmp_path, ref_map=False, summary=False)
+    run = make_run(tmp_path, ref_map=False, summary=False, vary=True)
     page = report.write_report(run["out"], dataset=run["ds"]).read_text()
     assert page.count("data:image/png;base64,") == 5  # bird's-eye with the suspects only
     assert "No reference_map.npz: map not drawn." in page
     assert _metric_kn(page, "frame.detect.inject") == (13, 15)
+    # alpha varying by frame is shown as its median and range; flagged counts follow the per-frame alpha
+    assert _metric(page, "test.free_space.alpha") == "0.00183 (median; 0.00167–0.002)"  # (0.01/6 + 0.01/5) / 2
+    rows = [r for r in run["tests"] if r[1] == "global_chi2"]
+    assert int(_metric(page, "test.global_chi2.flagged")) == sum(r[7] for r in rows)
 
 
 def test_missing_integrity_csv_is_an_input_error_naming_the_file(tmp_path):

@@ -171,8 +171,17 @@ class TestSeries:
 
     @property
     def nominal_alpha(self) -> float:
+        """The test's alpha (the median over frames when it varies, e.g. alpha / number of tests run)."""
         a = self.alpha[np.isfinite(self.alpha)]
         return float(np.median(a)) if a.size else math.nan
+
+    def alpha_text(self) -> str:
+        a = self.alpha[np.isfinite(self.alpha)]
+        if not a.size:
+            return "–"
+        if np.ptp(a) <= 1e-12 * a.max():
+            return f"{a[0]:g}"
+        return f"{np.median(a):.3g} (median; {a.min():.3g}–{a.max():.3g})"
 
 
 @dataclass
@@ -430,6 +439,7 @@ def compute_metrics(inp: ReportInputs) -> dict:
         ran = t.ran
         row = {
             "alpha": alpha,
+            "alpha_text": t.alpha_text() if np.isfinite(t.alpha).any() else _num(alpha, "g"),
             "n_run": int(ran.sum()),
             "n_flagged": int((t.rejected & ran).sum()),
             "false_alarm": rate_with_ci(int((t.rejected & ran & clean).sum()), int((ran & clean).sum())),
@@ -535,7 +545,7 @@ def fig_statistics(inp: ReportInputs, m: dict, path: Path) -> str:
         row = m["tests"].get(name, {})
         title = f"{name}: flagged {row.get('n_flagged', 0)} of {row.get('n_run', 0)} frames run"
         if math.isfinite(t.nominal_alpha):
-            title += f" (α = {t.nominal_alpha:g})"
+            title += f" (α = {t.alpha_text()})"
         if not ok.any():
             ax.text(
                 0.5,
@@ -549,7 +559,7 @@ def fig_statistics(inp: ReportInputs, m: dict, path: Path) -> str:
             ax.set_yticks([])
             title = f"{name}: did not run"
         else:
-            ax.plot(x[ok], t.statistic[ok], ".-", color=c, lw=0.7, ms=2.5)
+            ax.plot(x, np.where(ok, t.statistic, np.nan), ".-", color=c, lw=0.7, ms=2.5)  # gaps where it did not run
             th = t.threshold
             fin = np.isfinite(th)
             if fin.any():
@@ -791,8 +801,8 @@ def fig_birdseye(inp: ReportInputs, m: dict, path: Path) -> str:
         ax.plot(cen[0], cen[1], "o", color=c, ms=3, label=test if test not in seen else None)
         seen.add(test)
     ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel(f"x − {origin[0]:g} (m)" if origin[0] else "x (m)")
-    ax.set_ylabel(f"y − {origin[1]:g} (m)" if origin[1] else "y (m)")
+    ax.set_xlabel(_shifted("x", origin[0]))
+    ax.set_ylabel(_shifted("y", origin[1]))
     ax.set_title("Bird's-eye view: flagged clusters by test", fontsize=10)
     ax.grid(alpha=0.3, lw=0.5)
     leg = ax.legend(fontsize=7, loc="upper right", markerscale=2)
@@ -861,6 +871,12 @@ _FIGURE_TITLES = {
 }
 
 
+def _shifted(axis: str, origin: float) -> str:
+    if not origin:
+        return f"{axis} (m)"
+    return f"{axis} {'−' if origin > 0 else '+'} {abs(origin):g} (m)"
+
+
 def _xyz(v: object) -> np.ndarray | None:
     try:
         a = np.asarray(v, dtype=float).ravel()
@@ -887,6 +903,7 @@ th,td{border:1px solid #ccc;padding:.25em .6em;text-align:right}
 th{background:#f2f2f2}td.l,th.l{text-align:left}.meta{color:#555;font-size:.9em}
 .note{background:#fff8e1;border-left:4px solid #f0b400;padding:.4em .8em;margin:.4em 0;font-size:.9em}
 figure{margin:1em 0}figure img{max-width:100%;border:1px solid #ddd}figcaption{font-size:.9em;color:#444}
+details{margin:.6em 0}summary{cursor:pointer;color:#333}
 .clean{color:#1a7f37}.spoofed{color:#c62828}.unverifiable{color:#777}
 """
 
@@ -896,6 +913,10 @@ def _e(v: object) -> str:
 
 
 def _num(v: object, fmt: str = ".3g") -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, list | tuple):
+        return ", ".join(_num(x, fmt) for x in v)
     if isinstance(v, int | np.integer) and not isinstance(v, bool):
         return str(int(v))
     if isinstance(v, float | np.floating):
@@ -960,7 +981,7 @@ def _summary_html(inp: ReportInputs, m: dict) -> str:
         for name, t in m["tests"].items():
             r = (
                 f'<td class="l">{_e(name)}</td>'
-                + _td(t["alpha"], f"test.{name}.alpha", fmt="g")
+                + _td(t["alpha_text"], f"test.{name}.alpha")
                 + _td(t["n_run"], f"test.{name}.run")
                 + _td(t["n_flagged"], f"test.{name}.flagged")
             )
@@ -1009,10 +1030,11 @@ def _summary_html(inp: ReportInputs, m: dict) -> str:
             _table(["key", "value"], [f'<td class="l">{_e(k)}</td>{_td(v, fmt=".4g")}' for k, v in _flatten(cal)])
         )
     if extra:
-        parts.append("<h3>Other integrity settings (summary.json)</h3>")
+        parts.append("<details><summary>Other integrity entries of summary.json</summary>")
         parts.append(
             _table(["key", "value"], [f'<td class="l">{_e(k)}</td>{_td(v, fmt=".4g")}' for k, v in _flatten(extra)])
         )
+        parts.append("</details>")
     return "\n".join(parts)
 
 
