@@ -91,8 +91,9 @@ class Param:
 
 
 _RANGE = {
-    "start": Param(None, "int", 0, None, help="first attacked target frame (default N//3)"),
-    "end": Param(None, "int", 1, None, help="one past the last attacked target frame (default 2N//3)"),
+    "start": Param(None, "int", 0, None, help="first attacked target frame (default N//3; 0 if end <= N//3)"),
+    "end": Param(None, "int", 1, None,
+                 help="one past the last attacked target frame (default 2N//3; N if start >= 2N//3)"),
 }
 _GROUND = Param(1.6, "float", 0.0, 1000.0, help="fallback ground height below the sensor when no points are near (m)")
 _FRAME = Param("world", "choice", choices=("world", "sensor"),
@@ -233,8 +234,11 @@ class AttackSpec:
 
     def frame_range(self, n: int) -> tuple[int, int]:
         """Resolved ``(start, end)`` for a target of ``n`` frames; raises when outside the recording."""
-        start = self.params["start"] if self.params["start"] is not None else n // 3
-        end = self.params["end"] if self.params["end"] is not None else (2 * n) // 3
+        start, end = self.params["start"], self.params["end"]
+        if start is None:  # N//3, or 0 when only an early end is given
+            start = n // 3 if end is None or end > n // 3 else 0
+        if end is None:  # 2N//3, or N when only a late start is given
+            end = (2 * n) // 3 if start < (2 * n) // 3 else n
         if start >= n:
             raise self.error(f"start={start} is outside the recording ({n} target frames)", "start")
         if end > n:
