@@ -297,9 +297,9 @@ def _real_like(root: Path, T_target=None, fmt="pcd", n=9) -> Path:
 def test_real_recording_without_truth(tmp_path):
     T = make_T(rot_z(0.3), [1000.0, 2000.0, 30.0])
     src = _real_like(tmp_path / "rec", T_target=T)
+    x, y, z = transform_points(T, np.array([[8.0, 2.0, -0.5]]))[0].tolist()  # the post, in the world
     out = attack_dataset(src, tmp_path / "att", ["tree:start=1,end=4,points=500,distance=12",
-                                                 "removal:x=%r,y=%r,z=%r,radius=0.8,start=5,end=8"
-                                                 % tuple(transform_points(T, np.array([[8.0, 2.0, -0.5]]))[0].tolist())])
+                                                 f"removal:x={x!r},y={y!r},z={z!r},radius=0.8,start=5,end=8"])
     ds = load_dataset(out)
     truth = ds.truth()
     assert len(truth) == 9 and not (out / "truth" / "frames.csv").exists()
