@@ -32,10 +32,18 @@ from lidar_fg.geometry import invert, orthonormalised
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
-from lidar_fg.pipeline.run import PipelineConfig, build_reference_model, gnss_in_map, initialise_target
+from lidar_fg.pipeline.run import (
+    PipelineConfig,
+    ReferenceModel,
+    TargetInit,
+    build_reference_model,
+    gnss_in_map,
+    initialise_target,
+)
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.similarity import (
     OffsetLikelihood,
+    SequenceResult,
     SimilarityConfig,
     TargetPose,
     TimeSimilarity,
@@ -86,6 +94,10 @@ class SyncRun:
     timings: Timings
     pose_covariance: np.ndarray  # (K, 6, 6) [rot, trans] per frame, NaN where not estimated
     info: dict = field(default_factory=dict)
+    estimates: list[FrameEstimate] = field(default_factory=list, repr=False)
+    reference: ReferenceModel | None = field(default=None, repr=False)  # stages a-c on the reference
+    sequence: SequenceResult | None = field(default=None, repr=False)  # stage d per frame (fg method)
+    target_init: TargetInit | None = field(default=None, repr=False)  # initial poses, rig sightings
 
     def summary(self) -> dict:
         status = [r.status for r in self.rows]
@@ -164,7 +176,11 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
     ]:
         for s in seq.timings.get(k, []):
             timings.add(f"frame.{name}", s)
-    return res.frames, {"similarity": [lk.contrast for lk in liks], "ntp_steps_detected": res.n_steps}
+    return res.frames, {
+        "similarity": [lk.contrast for lk in liks],
+        "ntp_steps_detected": res.n_steps,
+        "sequence": seq,
+    }
 
 
 def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
@@ -175,6 +191,7 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
     rig_obs = sorted(_rig_observations(init, cfg.rig_sigma), key=lambda o: o[0])
     estimates: list[FrameEstimate] = []
     contrast: list[float] = []
+    poses, rels, liks = [], [], []
     prev_pose: TargetPose | None = None
     i_rig = 0
     for frame in progress_bar(tgt, len(tgt), "sync (online)", progress):
@@ -198,9 +215,13 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
             est = sync.push_target(_measurements(pose, rel, lik, cfg))
         estimates.append(est)
         contrast.append(lik.contrast)
+        poses.append(pose)
+        rels.append(rel)
+        liks.append(lik)
         prev_pose = pose
         timings.add("frame.total", time.perf_counter() - t0)
-    return estimates, {"similarity": contrast, "online_restarts": getattr(sync, "n_restarts", 0)}
+    seq = SequenceResult(np.arange(len(tgt)), poses, rels, {cfg.variant: liks})
+    return estimates, {"similarity": contrast, "online_restarts": getattr(sync, "n_restarts", 0), "sequence": seq}
 
 
 def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray, np.ndarray | None]:
@@ -270,6 +291,7 @@ def synchronise(
     estimates, extra = runner(ds, ref, init, nav, cfg, timings, progress)
     origin_world = invert(ref.T_map_world)[:3, 3]
     sim = extra.pop("similarity", [float("nan")] * len(estimates))
+    seq = extra.pop("sequence", None)
     rows = [
         e.to_sync_row(origin_world, ref.times, s)
         for e, s in zip(estimates, sim, strict=True)
@@ -283,7 +305,7 @@ def synchronise(
         "basemap": repr(ref.basemap),
         **extra,
     }
-    return SyncRun(ds, mode, method, cfg, rows, origin_world, timings, cov, info)
+    return SyncRun(ds, mode, method, cfg, rows, origin_world, timings, cov, info, estimates, ref, seq, init)
 
 
 def write_outputs(out: str | Path, run: SyncRun) -> dict[str, Path]:

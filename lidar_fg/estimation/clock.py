@@ -52,6 +52,7 @@ class ClockConfig(Config):
     reinit_after: int = 3  # consistent rejected matches that re-initialise the filter
     consistency_p: float = 0.99
     reinit_inflation: float = 4.0
+    max_step_s: float = float("inf")  # a consistent run further than this from the track is not a clock step
 
 
 @dataclass
@@ -166,6 +167,8 @@ class ClockTracker:
         mean = float(np.sum(w * z) / np.sum(w))
         spread = float(np.sum(w * (z - mean) ** 2))
         if spread > chi2.ppf(c.consistency_p, len(z) - 1):
+            return False
+        if self.n_matches > 0 and abs(mean - self.bias) > c.max_step_s:
             return False
         var = 1.0 / np.sum(w) + c.jitter_sigma**2
         self.kf.x = np.array([[mean], [self.drift]])

@@ -144,6 +144,22 @@ class ElevationGrid:
         return inside & np.isfinite(g) & (h <= e + self.margin)
 
 
+def ray_march(
+    points: np.ndarray, origin: np.ndarray, step: float, max_range: float = np.inf, stop_short: float = 1.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Samples every ``step`` along the rays from ``origin`` to ``points``, stopping ``stop_short`` steps
+    before each return (and at ``max_range``): (ray index per sample, (n, 3) sample positions)."""
+    d = points - origin
+    r = np.linalg.norm(d, axis=1)
+    n = np.floor((np.minimum(r - stop_short * step, max_range)) / step).astype(np.int64).clip(min=0)
+    if n.sum() == 0:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    ray = np.repeat(np.arange(len(points)), n)
+    i = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    s = (i + 0.5) * step / np.maximum(r[ray], 1e-9)
+    return ray, origin + d[ray] * s[:, None]
+
+
 def free_space_keys(
     points: np.ndarray, origin: np.ndarray, voxel: float, max_rays: int, rng, max_range: float = np.inf
 ) -> np.ndarray:
@@ -156,16 +172,8 @@ def free_space_keys(
     """
     if len(points) > max_rays:
         points = points[rng.choice(len(points), max_rays, replace=False)]
-    d = points - origin
-    r = np.linalg.norm(d, axis=1)
-    n = np.floor((np.minimum(r - 1.5 * voxel, max_range)) / voxel).astype(np.int64).clip(min=0)
-    if n.sum() == 0:
-        return np.zeros(0, np.int64)
-    ray = np.repeat(np.arange(len(points)), n)
-    step = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-    s = (step + 0.5) * voxel / np.maximum(r[ray], 1e-9)
-    samples = origin + d[ray] * s[:, None]
-    return unique_keys(voxel_keys(samples, voxel))
+    _, samples = ray_march(points, origin, voxel, max_range)
+    return unique_keys(voxel_keys(samples, voxel)) if len(samples) else np.zeros(0, np.int64)
 
 
 class BaseMapBuilder:

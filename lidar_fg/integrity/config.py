@@ -1,0 +1,44 @@
+"""Configuration of the integrity tests (saved with every ``detect`` run)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lidar_fg.config import Config
+from lidar_fg.sync import SyncConfig
+
+TESTS = ("global_chi2", "free_space", "missing_return", "time_nis", "time_cusum", "duplicate")
+
+
+@dataclass
+class IntegrityConfig(Config):
+    """Parameters of the tests (metres, seconds). Nulls are fitted on the data; these only shape evidence."""
+
+    alpha: float = 0.01  # family-wise level of each frame's verdict (Bonferroni over the tests that ran)
+    tests: tuple[str, ...] = TESTS
+    max_range_m: float = 40.0  # reference objects this far from the target at most are tested
+    window_frames: int = 2  # reference frames either side of the frame's time: their union is "now"
+    support_m: float = 0.35  # a target point within this of a reference point "now" is explained
+    cluster_eps_m: float = 0.5  # unexplained target points are clustered with this link distance
+    cluster_min_points: int = 3
+    min_height_m: float = 0.3  # points lower than this above the ground are ground (explained)
+    core_m: float = 0.05  # a ray passing this close to a point (of the other scanner) ...
+    through_margin_m: float = 0.5  # ... and returning at least this far beyond it passes through it
+    min_verifiable: int = 3  # a cluster is tested when at least this many of its points are verifiable
+    residual_cap: float = 25.0  # per-point whitened residual cap (chi2(3) units); unmatched points get it
+    rig_clearance_m: float = 2.0  # reference clusters this close to the target sensor are its own rig
+    min_object_points: int = 5  # reference clusters smaller than this are not tested for missing returns
+    max_clock_step_s: float = 0.05  # a consistent offset change up to this is a clock step, beyond: tampering
+    cusum_k: float = 2.0  # CUSUM allowance (chi2(1) units per frame)
+    cusum_sim_frames: int = 200_000  # Monte-Carlo length for the CUSUM threshold
+    trim_p: float = 1e-3  # calibration: frames/clusters below this p under the current fit are left out
+    seed: int = 0
+
+
+@dataclass
+class DetectConfig(Config):
+    """``lidar-fg detect``: the synchronisation it runs first, then the integrity tests."""
+
+    sync: SyncConfig = field(default_factory=SyncConfig)
+    integrity: IntegrityConfig = field(default_factory=IntegrityConfig)
+    mode: str = "offline"  # sync mode: "offline" | "online"

@@ -1,0 +1,332 @@
+"""``lidar-fg detect``: synchronise, gather each frame's evidence, calibrate the nulls on the data, test,
+and decide one verdict per target frame.
+
+    run = detect(load_dataset("ds"))          # DetectConfig defaults: offline fg sync, alpha = 0.01
+    write_detect_outputs("out", run)          # integrity.csv, tests.csv, suspects.json, sync.csv, ...
+
+The core loop (:func:`detect`): sync -> per frame spatial evidence (free space, missing returns, residuals)
+-> time evidence (Kalman track, likelihood ratios) -> calibrate -> tests -> verdicts.
+
+Verdict of a frame: the tests that ran on it (``m`` of them) are each run at ``alpha / m`` (Bonferroni),
+so the verdict's family-wise false-alarm rate is at most ``alpha``; the local tests inside
+``free_space`` / ``missing_return`` are combined by Benjamini-Hochberg at that level. ``spoofed`` when any
+test rejects; ``clean`` when none does and at least one test with evidence about the content or its time
+ran; ``unverifiable`` otherwise (no pose or time, nothing the reference can check).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2
+
+from lidar_fg.errors import ConfigError
+from lidar_fg.geometry import transform_points
+from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
+from lidar_fg.integrity.spatial import FrameEvidence, ReferenceViews, frame_evidence, registration_residuals
+from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, NegBinomialNull, TestResult, bh_adjusted
+from lidar_fg.integrity.temporal import (
+    TimeCalibration,
+    TimeEvidence,
+    calibrate_time,
+    duplicate_tests,
+    frame_digest,
+    time_evidence,
+    time_tests,
+)
+from lidar_fg.io.dataset import Dataset
+from lidar_fg.io.outputs import IntegrityRow, write_integrity_csv, write_summary, write_suspects
+from lidar_fg.io.tables import write_table
+from lidar_fg.progress import progress as progress_bar
+from lidar_fg.sync import SyncRun, synchronise, write_outputs
+from lidar_fg.timing import Timings
+
+log = logging.getLogger(__name__)
+
+TEST_COLUMNS = ("frame", "test", "statistic", "dof", "p_value", "alpha", "threshold", "rejected", "n_points")
+CONTENT_TESTS = ("global_chi2", "free_space", "missing_return", "time_nis", "time_cusum")
+
+
+@dataclass
+class Calibration:
+    """The nulls fitted on the data (clean frames / clusters, robustly)."""
+
+    residual_scale: float  # unscaled whitened residual -> chi2(3) units
+    global_null: ChiSquareNull | None
+    free_null: NegBinomialNull
+    missing_null: BetaBinomialNull
+    time: TimeCalibration | None
+
+    def to_dict(self) -> dict:
+        d = {"residual_scale": self.residual_scale}
+        if self.global_null is not None:
+            d["global_chi2"] = {
+                "a": self.global_null.a,
+                "ell": self.global_null.ell,
+                "n_frames": self.global_null.n_fit,
+            }
+        d["free_space"] = {"mean": self.free_null.mean, "var": self.free_null.var, "n_clusters": self.free_null.n_fit}
+        m = self.missing_null
+        d["missing_return"] = {"p0": m.p0, "rho": m.rho, "n_objects": m.n_fit}
+        if self.time is not None:
+            d["time_nis"] = {"scale": self.time.glr.scale, "n_frames": self.time.glr.n_fit}
+            d["time_cusum"] = {"n_simulated": len(self.time.cusum_sim)}
+        return d
+
+
+@dataclass
+class IntegrityRun:
+    """Everything ``detect`` produced: one row and one list of test results per target frame."""
+
+    sync: SyncRun
+    cfg: DetectConfig
+    rows: list[IntegrityRow]
+    tests: list[list[TestResult]]
+    suspects: list[dict]
+    calibration: Calibration
+    evidence: list[FrameEvidence] = field(repr=False)
+    time: TimeEvidence | None = field(default=None, repr=False)
+    timings: Timings = field(default_factory=Timings)
+
+    def summary(self) -> dict:
+        verdicts = [r.verdict for r in self.rows]
+        flagged = {n: sum(any(t.test == n and t.rejected for t in ts) for ts in self.tests) for n in TESTS}
+        return {
+            "dataset": str(self.sync.dataset.root),
+            "alpha": self.cfg.integrity.alpha,
+            "tests": list(self.cfg.integrity.tests),
+            "counts": {v: verdicts.count(v) for v in ("clean", "spoofed", "unverifiable")},
+            "frames_flagged_by_test": flagged,
+            "calibration": self.calibration.to_dict(),
+            "timings_ms": self.timings.summary(),
+            "n_suspects": len(self.suspects),
+        }
+
+
+# ------------------------------------------------------------------------------------------------ evidence
+def gather_evidence(run: SyncRun, cfg: IntegrityConfig, progress: bool = False) -> list[FrameEvidence]:
+    """Spatial evidence of every target frame at its estimated pose and time (one entry per frame)."""
+    if run.reference is None or run.sequence is None:
+        raise ConfigError("integrity tests need a factor-graph sync run (method 'fg'): it keeps stage d's output")
+    ref, seq = run.reference, run.sequence
+    views = ReferenceViews(ref, cfg)
+    rig_tracks = set(run.target_init.rig.track_ids) if run.target_init and run.target_init.rig else set()
+    out = []
+    for est, pose in progress_bar(zip(run.estimates, seq.poses, strict=True), len(seq.poses), "integrity", progress):
+        try:
+            T = est.T_map_sensor
+            pts = transform_points(T, pose.points_sensor)
+            rp, rm2 = registration_residuals(pose)
+            ev = frame_evidence(est.frame, pts, T[:3, 3], est.t_est, ref, views, cfg, rp, rm2, rig_tracks)
+        except (ValueError, np.linalg.LinAlgError, MemoryError) as e:  # a frame never stops the stream
+            log.warning("frame %d: integrity evidence failed: %s", est.frame, e)
+            ev = FrameEvidence(est.frame, problem=f"evidence failed: {e}")
+        out.append(ev)
+    return out
+
+
+def calibrate(evidence: list[FrameEvidence], time: TimeEvidence | None, cfg: IntegrityConfig) -> Calibration:
+    """Fit every null on the data, robustly (attacked frames / clusters are a minority and get trimmed)."""
+    raw = np.concatenate([e.residual_m2[np.isfinite(e.residual_m2)] for e in evidence if e.ok] or [np.zeros(0)])
+    scale = float(np.median(raw) / chi2.median(3)) if len(raw) else 1.0
+    m, n = _residual_means(evidence, scale, cfg)
+    try:
+        gnull = ChiSquareNull.fit(m, n, cfg.trim_p)
+    except ValueError:
+        gnull = None
+    fk = np.array([c.k for e in evidence for c in e.clusters])
+    mk = np.array([c.k for e in evidence for c in e.objects])
+    mn = np.array([c.n for e in evidence for c in e.objects])
+    tcal = calibrate_time(time, cfg) if time is not None and np.isfinite(time.glr).sum() >= 3 else None
+    return Calibration(
+        scale, gnull, NegBinomialNull.fit(fk, cfg.trim_p), BetaBinomialNull.fit(mk, mn, cfg.trim_p), tcal
+    )
+
+
+def _residual_means(evidence: list[FrameEvidence], scale: float, cfg: IntegrityConfig):
+    m = np.full(len(evidence), np.nan)
+    n = np.zeros(len(evidence))
+    for i, e in enumerate(evidence):
+        if e.ok and len(e.residual_m2):
+            u = np.minimum(np.nan_to_num(e.residual_m2 / scale, nan=cfg.residual_cap), cfg.residual_cap)
+            m[i], n[i] = float(u.mean()), len(u)
+    return m, n
+
+
+# ------------------------------------------------------------------------------------------------ tests
+def _local(name: str, clusters, null, alpha: float) -> tuple[TestResult, np.ndarray]:
+    """The local tests of one frame combined by BH: the family p-value is the smallest adjusted p.
+    Free space tests each cluster's contradicting count ``k``; missing return ``k`` of ``n`` rays."""
+    if not clusters:
+        return TestResult(name, alpha=alpha), np.zeros(0)
+    k = np.array([c.k for c in clusters])
+    n = np.array([c.n for c in clusters])
+    p = null.p_value(k) if isinstance(null, NegBinomialNull) else null.p_value(k, n)
+    adj = bh_adjusted(p)
+    i = int(np.argmin(adj))
+    return TestResult(name, float(k[i]), float(n[i]), float(adj[i]), alpha), adj
+
+
+def decide(evidence, time, digests, cal: Calibration, cfg: IntegrityConfig, origin_world: np.ndarray):
+    """Per frame: run the tests, set each at alpha/m, decide the verdict; and the suspects list."""
+    K = len(evidence)
+    m, n = _residual_means(evidence, cal.residual_scale, cfg)
+    nis, cus = time_tests(time, cal.time, cfg) if (time is not None and cal.time is not None) else ([None] * K,) * 2
+    dup = duplicate_tests(digests, cfg.alpha) if digests is not None else [None] * K
+    rows, all_tests, suspects = [], [], []
+    for k, ev in enumerate(evidence):
+        tests: dict[str, TestResult] = {}
+        local_adj: dict[str, np.ndarray] = {}
+        if "global_chi2" in cfg.tests:
+            tests["global_chi2"] = (
+                cal.global_null.test("global_chi2", m[k], int(n[k]), cfg.alpha)
+                if cal.global_null is not None
+                else TestResult("global_chi2", alpha=cfg.alpha)
+            )
+        for name, clusters, null in (
+            ("free_space", ev.clusters, cal.free_null),
+            ("missing_return", ev.objects, cal.missing_null),
+        ):
+            if name in cfg.tests:
+                tests[name], local_adj[name] = _local(name, clusters, null, cfg.alpha)
+        for name, res in (("time_nis", nis[k]), ("time_cusum", cus[k]), ("duplicate", dup[k])):
+            if name in cfg.tests:
+                tests[name] = res if res is not None else TestResult(name, alpha=cfg.alpha)
+        ran = [t for t in tests.values() if t.ran]
+        a = cfg.alpha / max(len(ran), 1)
+        for t in ran:
+            _set_level(t, a, cal, ev)
+        n_suspect = 0
+        for name, clusters in (("free_space", ev.clusters), ("missing_return", ev.objects)):
+            adj = local_adj.get(name)
+            if adj is None or not len(adj):
+                continue
+            for c, p in zip(clusters, adj, strict=True):
+                if p <= a:
+                    n_suspect += c.n_points
+                    suspects.append(_suspect(k, name, float(p), c, origin_world))
+        if tests.get("global_chi2") is not None and tests["global_chi2"].rejected and n_suspect == 0:
+            n_suspect = int(np.sum(~np.isfinite(ev.residual_m2)))
+        rows.append(_verdict(k, ran, n_suspect, len(ran)))
+        all_tests.append(list(tests.values()))
+    return rows, all_tests, suspects
+
+
+def _set_level(t: TestResult, a: float, cal: Calibration, ev: FrameEvidence) -> None:
+    t.alpha = a
+    t.rejected = bool(t.p_value <= a)
+    if t.test == "global_chi2" and np.isfinite(t.dof):
+        t.threshold = float(chi2.isf(a, t.dof))
+    elif t.test == "time_nis":
+        t.threshold = float(chi2.isf(a, 1))
+    elif t.test == "time_cusum" and cal.time is not None:
+        t.threshold = cal.time.cusum_threshold(a)
+    elif t.test == "free_space":  # threshold on the best cluster's count (BH at rank 1 = Bonferroni)
+        t.threshold = cal.free_null.threshold(a / max(len(ev.clusters), 1))
+    elif t.test == "missing_return" and np.isfinite(t.dof):
+        t.threshold = cal.missing_null.threshold(int(t.dof), a / max(len(ev.objects), 1))
+
+
+def _verdict(k: int, ran: list[TestResult], n_suspect: int, m: int) -> IntegrityRow:
+    if not ran:
+        return IntegrityRow(k, "unverifiable")
+    best = min(ran, key=lambda t: t.p_value)
+    p = min(1.0, best.p_value * m)
+    if any(t.rejected for t in ran):
+        verdict = "spoofed"
+    elif any(t.test in CONTENT_TESTS for t in ran):
+        verdict = "clean"
+    else:
+        verdict = "unverifiable"
+    return IntegrityRow(k, verdict, p, best.statistic, best.dof, best.test, int(n_suspect))
+
+
+def _suspect(k: int, test: str, p: float, c, origin_world: np.ndarray) -> dict:
+    return {
+        "frame": k,
+        "test": test,
+        "p_value": p,
+        "centroid": (c.centroid + origin_world).tolist(),
+        "bbox_min": (c.bbox_min + origin_world).tolist(),
+        "bbox_max": (c.bbox_max + origin_world).tolist(),
+        "n_points": int(c.n_points),
+        "k": int(c.k),
+        "n": int(c.n),
+    }
+
+
+# ------------------------------------------------------------------------------------------------ driver
+def _seed(run: SyncRun) -> tuple[float, float, float] | None:
+    """The smoother's clock at the first frame that has one: (offset, sigma, drift over the first second)."""
+    ok = [e for e in run.estimates if np.isfinite(e.offset) and np.isfinite(e.offset_sigma)]
+    if len(ok) < 2:
+        return None
+    a = ok[0]
+    b = next((e for e in ok if e.stamp - a.stamp >= 1.0), ok[-1])
+    drift = (b.offset - a.offset) / (b.stamp - a.stamp) if b.stamp > a.stamp else 0.0
+    return float(a.offset), float(max(a.offset_sigma, 1e-3)), float(np.clip(drift, -1e-4, 1e-4))
+
+
+def detect(
+    ds: Dataset,
+    cfg: DetectConfig | None = None,
+    progress: bool = False,
+    sync_run: SyncRun | None = None,
+    calibration: Calibration | None = None,
+) -> IntegrityRun:
+    """Integrity tests on every target frame of ``ds`` (one verdict per frame).
+
+    ``sync_run``: reuse a factor-graph sync run of the same dataset; ``calibration``: nulls fitted elsewhere
+    (e.g. on a clean recording of the same rig) instead of on this sequence.
+    """
+    cfg = cfg or DetectConfig()
+    icfg = cfg.integrity
+    unknown = sorted(set(icfg.tests) - set(TESTS))
+    if unknown:
+        raise ConfigError(f"IntegrityConfig.tests: unknown test(s) {unknown}; known: {list(TESTS)}")
+    if not 0 < icfg.alpha < 1:
+        raise ConfigError(f"IntegrityConfig.alpha must be in (0, 1), got {icfg.alpha}")
+    timings = Timings()
+    if sync_run is None:
+        with timings.timer("sync"):
+            sync_run = synchronise(ds, mode=cfg.mode, method="fg", cfg=cfg.sync, progress=progress)
+    with timings.timer("evidence.spatial"):
+        evidence = gather_evidence(sync_run, icfg, progress)
+    with timings.timer("evidence.time"):
+        liks = sync_run.sequence.likelihoods[cfg.sync.variant]
+        time = time_evidence(ds.target.stamps, liks, _seed(sync_run), icfg, cfg.sync.online.clock)
+    with timings.timer("evidence.digests"):
+        digests = [frame_digest(f.points) for f in ds.target] if "duplicate" in icfg.tests else None
+    with timings.timer("calibrate"):
+        cal = calibration or calibrate(evidence, time, icfg)
+    with timings.timer("decide"):
+        rows, tests, suspects = decide(evidence, time, digests, cal, icfg, sync_run.origin_world)
+    if len(rows) != len(ds.target):
+        raise RuntimeError(f"internal error: {len(rows)} integrity rows for {len(ds.target)} target frames")
+    return IntegrityRun(sync_run, cfg, rows, tests, suspects, cal, evidence, time, timings)
+
+
+def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
+    """The sync outputs plus ``integrity.csv``, ``tests.csv``, ``suspects.json``, ``reference_map.npz``,
+    ``detect_config.json`` and an ``integrity`` section in ``summary.json``."""
+    out = Path(out)
+    paths = write_outputs(out, run.sync)
+    n = len(run.sync.dataset.target)
+    paths["integrity"] = write_integrity_csv(out / "integrity.csv", run.rows, n_frames=n)
+    rows = [t.to_row(k) for k, ts in enumerate(run.tests) for t in ts]
+    paths["tests"] = write_table(out / "tests.csv", TEST_COLUMNS, [[r[c] for c in TEST_COLUMNS] for r in rows])
+    paths["suspects"] = write_suspects(out / "suspects.json", run.suspects)
+    ref = run.sync.reference
+    if ref is not None:
+        pts = ref.basemap.points
+        if len(pts) > 200_000:
+            pts = pts[np.random.default_rng(0).choice(len(pts), 200_000, replace=False)]
+        np.savez_compressed(out / "reference_map.npz", points=pts + run.sync.origin_world)
+        paths["reference_map"] = out / "reference_map.npz"
+    paths["detect_config"] = run.cfg.save(out / "detect_config.json")
+    summary = {**run.sync.summary(), "integrity": run.summary()}
+    paths["summary"] = write_summary(out / "summary.json", summary)
+    return paths

@@ -1,0 +1,290 @@
+"""Spatial evidence of one registered target frame against what the trusted reference sees at its time.
+
+Per target point (map frame, at the estimated pose and time ``t``), with the reference frames nearest to
+``t`` (``window_frames`` either side; their union is the reference's view "now"):
+
+* *static*: explained by the base map;
+* *supported*: within ``support_m`` of a reference point now (a real moving object both see);
+* *verifiable*: most reference rays passing within ``core_m`` of it got that far (not stopped before:
+  a point behind an occlusion edge is not verifiable);
+* *contradicted*: verifiable, and most of those rays returned ``through_margin_m`` or more beyond it:
+  the reference saw through the point (free space), neither static nor supported: an injected object.
+
+Evidence for the tests (:mod:`lidar_fg.integrity.detect` turns it into p-values):
+
+* global: the registration's whitened per-point residuals (G-ICP Mahalanobis, unmatched points capped)
+  over the points that are not supported by the reference now;
+* free space: per cluster of unexplained target points, contradicted / verifiable counts;
+* missing return: per moving object the reference sees now, the target rays that pass through it
+  (``k``) against the target returns on it (``hit``); a deleted object leaves only rays passing through.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from lidar_fg.geometry import transform_points
+from lidar_fg.integrity.config import IntegrityConfig
+from lidar_fg.pipeline.motion import euclidean_clusters
+from lidar_fg.pipeline.run import ReferenceModel
+
+
+@dataclass
+class ReferenceView:
+    """One reference frame as rays from the reference origin: directions (a KD-tree on the unit sphere)
+    and ranges, so that "did a reference ray pass this point, and where did it return?" is a ball query."""
+
+    frame: int
+    t: float
+    points: np.ndarray  # map frame
+    ranges: np.ndarray
+    tree: cKDTree = field(repr=False)  # on the points
+    dir_tree: cKDTree = field(repr=False)  # on the unit directions
+
+
+class ReferenceViews:
+    """Per reference frame :class:`ReferenceView`, built on demand and cached (targets advance in time)."""
+
+    def __init__(self, ref: ReferenceModel, cfg: IntegrityConfig, cache: int = 16):
+        self.ref, self.cfg = ref, cfg
+        self.origin = ref.T_map_sensor[:3, 3]
+        self._cache: OrderedDict[int, ReferenceView] = OrderedDict()
+        self._size = cache
+
+    def __len__(self) -> int:
+        return len(self.ref.frames)
+
+    def __getitem__(self, j: int) -> ReferenceView:
+        if j in self._cache:
+            self._cache.move_to_end(j)
+            return self._cache[j]
+        pts = self.ref.frames[j].points
+        if not len(pts):
+            pts = np.full((1, 3), 1e9)
+        d = pts - self.origin
+        r = np.linalg.norm(d, axis=1)
+        view = ReferenceView(
+            j, float(self.ref.times[j]), pts, r, cKDTree(pts), cKDTree(d / np.maximum(r, 1e-9)[:, None])
+        )
+        self._cache[j] = view
+        if len(self._cache) > self._size:
+            self._cache.popitem(last=False)
+        return view
+
+    def rays_at(self, Q: np.ndarray, window: list[ReferenceView]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per point of ``Q``, the reference rays of ``window`` passing within ``core_m`` of it: how many,
+        how many reached it (returned no nearer than ``support_m`` before it) and how many passed through
+        it (returned at least ``through_margin_m`` beyond it)."""
+        cfg = self.cfg
+        d = Q - self.origin
+        rq = np.linalg.norm(d, axis=1)
+        u = d / np.maximum(rq, 1e-9)[:, None]
+        rad = np.minimum(cfg.core_m / np.maximum(rq, 1e-3), 0.1)
+        near = np.zeros(len(Q), np.int64)
+        reach = np.zeros(len(Q), np.int64)
+        through = np.zeros(len(Q), np.int64)
+        for v in window:
+            lists = v.dir_tree.query_ball_point(u, rad)
+            lengths = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+            if not lengths.sum():
+                continue
+            flat = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(lengths.sum()))
+            owner = np.repeat(np.arange(len(Q)), lengths)
+            rr = v.ranges[flat]
+            near += lengths
+            reach += np.bincount(owner, rr >= rq[owner] - cfg.support_m, len(Q)).astype(np.int64)
+            through += np.bincount(owner, rr > rq[owner] + cfg.through_margin_m, len(Q)).astype(np.int64)
+        return near, reach, through
+
+    def window(self, t: float) -> list[ReferenceView]:
+        """The reference frames nearest to time ``t``, ``window_frames`` either side."""
+        times = self.ref.times
+        j = int(np.clip(np.searchsorted(times, t), 0, len(times) - 1))
+        if j > 0 and abs(times[j - 1] - t) < abs(times[j] - t):
+            j -= 1
+        w = self.cfg.window_frames
+        return [self[i] for i in range(max(0, j - w), min(len(times), j + w + 1))]
+
+    def nearest(self, t: float) -> int:
+        return int(np.argmin(np.abs(self.ref.times - t)))
+
+
+@dataclass
+class Cluster:
+    """A group of target points (or a reference object) tested locally."""
+
+    index: np.ndarray  # into the frame's points (target clusters) or the reference frame's points
+    k: int  # contradicting points (free space) / target rays passing through (missing return)
+    n: int  # verifiable points / rays through + returns on it
+    centroid: np.ndarray
+    bbox_min: np.ndarray
+    bbox_max: np.ndarray
+    n_points: int
+
+
+@dataclass
+class FrameEvidence:
+    """What one target frame's points say against the reference now (see the module docstring)."""
+
+    frame: int
+    n_points: int = 0
+    residual_m2: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)  # unscaled; NaN unmatched
+    n_static: int = 0
+    n_supported: int = 0
+    n_verifiable: int = 0
+    n_contradicted: int = 0
+    clusters: list[Cluster] = field(default_factory=list)  # free-space clusters
+    objects: list[Cluster] = field(default_factory=list)  # missing-return objects
+    ref_frame: int = -1
+    ok: bool = False
+    problem: str = ""
+
+
+def _bbox(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return p.mean(axis=0), p.min(axis=0), p.max(axis=0)
+
+
+def frame_evidence(
+    k: int,
+    points_map: np.ndarray,
+    origin_map: np.ndarray,
+    t: float,
+    ref: ReferenceModel,
+    views: ReferenceViews,
+    cfg: IntegrityConfig,
+    residual_points_map: np.ndarray | None = None,
+    residual_m2: np.ndarray | None = None,
+    rig_tracks: set[int] | None = None,
+) -> FrameEvidence:
+    """Evidence of target frame ``k`` whose points are ``points_map`` seen from ``origin_map`` at time ``t``.
+
+    ``residual_points_map``/``residual_m2``: the registration's (downsampled) points and their unscaled
+    whitened squared residuals (NaN: no correspondence). ``rig_tracks``: reference tracks of the target's
+    own rig (not tested for missing returns: the target does not see itself).
+    """
+    ev = FrameEvidence(k, n_points=len(points_map))
+    if not np.isfinite(t) or len(points_map) == 0 or not np.all(np.isfinite(origin_map)):
+        ev.problem = "no pose, time or points"
+        return ev
+    window = views.window(t)
+    ev.ref_frame = views.nearest(t)
+    static = ref.basemap.static_mask(points_map) | near_ground(points_map, cfg.min_height_m)
+
+    def supported(P: np.ndarray) -> np.ndarray:
+        s = np.zeros(len(P), bool)
+        for v in window:
+            d, _ = v.tree.query(P, distance_upper_bound=cfg.support_m)
+            s |= np.isfinite(d)
+        return s
+
+    sup = supported(points_map)
+    # the reference's rays at the points it does not explain: verifiable where most of the rays passing
+    # the point reached it (it is not behind an occlusion edge), contradicted where most of those that
+    # reached it passed through
+    seen = np.zeros(len(points_map), bool)
+    contra = np.zeros(len(points_map), bool)
+    cand = np.flatnonzero(~static & ~sup)
+    if len(cand):
+        near, reach, through = views.rays_at(points_map[cand], window)
+        seen[cand] = (reach > 0) & (2 * reach >= near)
+        contra[cand] = seen[cand] & (2 * through > reach)
+    ev.n_static, ev.n_supported = int(static.sum()), int((sup & ~static).sum())
+    ev.n_verifiable, ev.n_contradicted = int(seen.sum()), int(contra.sum())
+
+    # global: whitened registration residuals of points the reference does not explain as moving now
+    if residual_points_map is not None and residual_m2 is not None and len(residual_m2):
+        keep = ~supported(residual_points_map) | ref.basemap.static_mask(residual_points_map)
+        ev.residual_m2 = residual_m2[keep]
+
+    # free space: clusters of unexplained target points
+    unexplained = np.flatnonzero(~static & ~sup)
+    if len(unexplained) >= cfg.cluster_min_points:
+        lab = euclidean_clusters(points_map[unexplained], cfg.cluster_eps_m, cfg.cluster_min_points)
+        for c in range(lab.max() + 1 if len(lab) else 0):
+            idx = unexplained[lab == c]
+            n = int(seen[idx].sum())
+            if n < cfg.min_verifiable:
+                continue
+            cen, lo, hi = _bbox(points_map[idx])
+            ev.clusters.append(Cluster(idx, int(contra[idx].sum()), n, cen, lo, hi, len(idx)))
+
+    # missing return: moving objects the reference sees now, against the target's rays
+    ev.objects = _missing_returns(points_map, origin_map, ref, ev.ref_frame, cfg, rig_tracks or set())
+    ev.ok = True
+    return ev
+
+
+def near_ground(points: np.ndarray, height: float, cell: float = 1.0) -> np.ndarray:
+    """Points less than ``height`` above the lowest point of their ``cell`` x ``cell`` column and its eight
+    neighbours (map frame, z up): the ground, which grazing reference rays make look free and which the base
+    map therefore misses where the reference sees it only at grazing incidence."""
+    if height <= 0 or len(points) == 0:
+        return np.zeros(len(points), bool)
+    ij = np.floor(points[:, :2] / cell).astype(np.int64)
+    ij -= ij.min(axis=0) - 1
+    shape = tuple(ij.max(axis=0) + 2)
+    low = np.full(shape, np.inf)
+    np.minimum.at(low, (ij[:, 0], ij[:, 1]), points[:, 2])
+    pad = np.full((shape[0] + 2, shape[1] + 2), np.inf)
+    pad[1:-1, 1:-1] = low
+    nb = np.min(
+        [pad[1 + a : 1 + a + shape[0], 1 + b : 1 + b + shape[1]] for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0
+    )
+    return points[:, 2] - nb[ij[:, 0], ij[:, 1]] < height
+
+
+def _missing_returns(points_map, origin, ref: ReferenceModel, j: int, cfg: IntegrityConfig, rig_tracks):
+    """Per reference object now: target returns on it (hits) and target rays that pass through it."""
+    frame_pts = ref.frames[j].points
+    objs = []
+    for c in ref.clusters[j]:
+        r = np.linalg.norm(c.centroid[:2] - origin[:2])
+        if c.n_points < cfg.min_object_points or c.track in rig_tracks:
+            continue
+        if cfg.rig_clearance_m <= r <= cfg.max_range_m:
+            objs.append(c)
+    if not objs or len(points_map) == 0:
+        return []
+    d = points_map - origin
+    rng_end = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(rng_end, 1e-9)[:, None]
+    out = []
+    step = cfg.core_m / 2
+    for c in objs:
+        P = frame_pts[c.index]
+        cen = P.mean(axis=0)
+        R = float(np.linalg.norm(P - cen, axis=1).max()) + cfg.support_m
+        dc = float(np.linalg.norm(cen - origin))
+        if dc <= R:
+            continue
+        cand = np.flatnonzero((u @ ((cen - origin) / dc) >= np.cos(np.arcsin(R / dc))) & (rng_end > dc - R))
+        if not len(cand):
+            continue
+        tree = cKDTree(P)
+        hit = np.isfinite(tree.query(points_map[cand], distance_upper_bound=cfg.support_m)[0])
+        rays = cand[~hit]
+        through = 0
+        if len(rays):
+            s = np.arange(dc - R, dc + R, step)
+            S = origin + u[rays, None, :] * s[None, :, None]  # (rays, samples, 3)
+            before = s[None, :] <= (rng_end[rays, None] - cfg.through_margin_m)
+            near = np.isfinite(tree.query(S.reshape(-1, 3), distance_upper_bound=cfg.core_m)[0]).reshape(S.shape[:2])
+            through = int(np.any(near & before, axis=1).sum())
+        n = through + int(hit.sum())
+        if n:
+            cen, lo, hi = _bbox(P)
+            out.append(Cluster(c.index, through, n, cen, lo, hi, c.n_points))
+    return out
+
+
+def registration_residuals(pose) -> tuple[np.ndarray, np.ndarray]:
+    """(points in the map frame, unscaled whitened squared residuals) of a registered frame (``TargetPose``)."""
+    r = pose.result
+    if not r.ok:
+        return np.zeros((0, 3)), np.zeros(0)
+    return transform_points(r.T_target_source, r.source_points), r.mahalanobis2 * r.residual_scale**2

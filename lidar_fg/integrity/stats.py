@@ -1,0 +1,231 @@
+"""Statistics of the integrity tests: test results, nulls calibrated on data, multiple-testing control.
+
+LiDAR residuals are heavy-tailed and spatially correlated, so no test here assumes independent
+Gaussian points. Each null has a form with free parameters fitted on frames (or clusters) believed clean,
+robustly (iterative trimming of the ones the current fit rejects at ``trim_p``):
+
+* :class:`ChiSquareNull`: a per-point mean score ``m`` over ``n`` points is ``a * chi2(nu) / nu`` with
+  effective degrees of freedom ``nu = n / ell`` (``ell``: points per independent piece of evidence, the
+  correlation length). Fitted ``a`` and ``ell`` make it a chi-square test calibrated on data.
+* :class:`BetaBinomialNull`: ``k`` contradicting points of ``n`` in a cluster, with a rate ``p0`` and an
+  intra-cluster correlation ``rho`` (overdispersion) fitted by moments (Kleinman 1973).
+* :class:`NegBinomialNull`: a count ``k`` (contradicting points of a cluster) is negative binomial
+  (overdispersed Poisson) with mean and variance fitted by moments.
+* :class:`ScaledChi2Null`: a per-frame statistic ``x ~ s * chi2(dof)``, ``s`` fitted on the median.
+
+:func:`bh_adjusted` gives Benjamini-Hochberg adjusted p-values (FDR control across the many local tests of a
+frame; under the global null of a clean frame it also controls the family-wise rate).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.stats import betabinom, chi2, nbinom
+
+NAN = float("nan")
+
+
+@dataclass
+class TestResult:
+    """One test on one frame: statistic, degrees of freedom, p-value, the level it was run at and the
+    statistic's rejection threshold at that level."""
+
+    __test__ = False  # not a pytest test class
+
+    test: str
+    statistic: float = NAN
+    dof: float = NAN
+    p_value: float = NAN
+    alpha: float = NAN
+    threshold: float = NAN
+    rejected: bool = False
+    n_points: int = 0
+
+    @property
+    def ran(self) -> bool:
+        return bool(np.isfinite(self.p_value))
+
+    def to_row(self, frame: int) -> dict:
+        d = asdict(self)
+        d["rejected"] = int(d["rejected"])
+        return {"frame": frame, **d}
+
+
+def bh_adjusted(p: np.ndarray) -> np.ndarray:
+    """Benjamini-Hochberg adjusted p-values (reject at FDR q where adjusted <= q)."""
+    p = np.asarray(p, float)
+    m = len(p)
+    if m == 0:
+        return p
+    order = np.argsort(p)
+    q = p[order] * m / np.arange(1, m + 1)
+    q = np.minimum.accumulate(q[::-1])[::-1]
+    out = np.empty(m)
+    out[order] = np.minimum(q, 1.0)
+    return out
+
+
+@dataclass
+class ChiSquareNull:
+    """``m ~ a * chi2(n / ell) / (n / ell)`` for a per-point mean score ``m`` over ``n`` points."""
+
+    a: float
+    ell: float
+    n_fit: int = 0
+
+    def dof(self, n: float) -> float:
+        return max(float(n) / self.ell, 1.0)
+
+    def statistic(self, m: float, n: float) -> float:
+        return self.dof(n) * float(m) / self.a
+
+    def test(self, name: str, m: float, n: int, alpha: float) -> TestResult:
+        if not (np.isfinite(m) and n > 0):
+            return TestResult(name, alpha=alpha)
+        nu = self.dof(n)
+        x = self.statistic(m, n)
+        p = float(chi2.sf(x, nu))
+        return TestResult(name, x, nu, p, alpha, float(chi2.isf(alpha, nu)), p <= alpha, int(n))
+
+    @classmethod
+    def fit(cls, m: np.ndarray, n: np.ndarray, trim_p: float = 1e-3, iterations: int = 4) -> ChiSquareNull:
+        m, n = np.asarray(m, float), np.asarray(n, float)
+        ok = np.isfinite(m) & (n > 0)
+        m, n = m[ok], n[ok]
+        if len(m) < 3:
+            raise ValueError(f"ChiSquareNull.fit needs at least 3 frames, got {len(m)}")
+        # robust start: median for the mean, the median of the normalised squared deviation for ell
+        a = float(np.median(m))
+        ell = max(float(np.median((m - a) ** 2 * n / (2 * a**2)) / chi2.median(1)), 1e-3)
+        keep = np.ones(len(m), bool)
+        for _ in range(iterations):
+            nu = np.maximum(n / ell, 1.0)
+            keep = chi2.sf(nu * m / a, nu) > trim_p
+            keep &= chi2.cdf(nu * m / a, nu) > trim_p  # trim both tails: a deaf frame is suspect too
+            if keep.sum() < 3:
+                break
+            a = float(np.mean(m[keep]))
+            ell = max(float(np.mean((m[keep] - a) ** 2 * n[keep]) / (2 * a**2)), 1e-3)
+        return cls(a, ell, int(keep.sum()))
+
+
+@dataclass
+class BetaBinomialNull:
+    """``k`` of ``n`` points contradict the reference in a clean cluster: beta-binomial(p0, rho)."""
+
+    p0: float
+    rho: float
+    n_fit: int = 0
+
+    def _ab(self) -> tuple[float, float]:
+        s = (1.0 - self.rho) / self.rho
+        return self.p0 * s, (1.0 - self.p0) * s
+
+    def p_value(self, k: np.ndarray, n: np.ndarray) -> np.ndarray:
+        a, b = self._ab()
+        k, n = np.asarray(k), np.asarray(n)
+        return np.where(n > 0, betabinom.sf(k - 1, n, a, b), 1.0)
+
+    def threshold(self, n: int, alpha: float) -> float:
+        """Smallest count k with P(K >= k) <= alpha for a cluster of ``n`` points."""
+        a, b = self._ab()
+        k = np.arange(n + 1)
+        ok = np.flatnonzero(betabinom.sf(k - 1, n, a, b) <= alpha)
+        return float(ok[0]) if len(ok) else float("inf")
+
+    @classmethod
+    def fit(
+        cls,
+        k: np.ndarray,
+        n: np.ndarray,
+        trim_p: float = 1e-3,
+        iterations: int = 4,
+        min_p0: float = 1e-3,
+        min_rho: float = 1e-3,
+    ) -> BetaBinomialNull:
+        k, n = np.asarray(k, float), np.asarray(n, float)
+        ok = n > 0
+        k, n = k[ok], n[ok]
+        null = cls(max(min_p0, 0.5 / max(n.sum(), 1.0)), 0.05, 0)
+        if len(k) < 3:
+            return null
+        keep = np.ones(len(k), bool)
+        for _ in range(iterations):
+            kk, nn = k[keep], n[keep]
+            N, M = nn.sum(), len(nn)
+            p0 = max((kk.sum() + 0.5) / (N + 1.0), min_p0)
+            # Kleinman's moment estimator of the intra-cluster correlation
+            s2 = np.sum(nn * (kk / nn - p0) ** 2) / max(M - 1, 1)
+            denom = p0 * (1 - p0) * (N - np.sum(nn**2) / N) / max(M - 1, 1)
+            rho = (s2 - p0 * (1 - p0)) / denom if denom > 0 else min_rho
+            rho = float(np.clip(rho, min_rho, 0.99))
+            null = cls(float(p0), rho, int(keep.sum()))
+            new_keep = null.p_value(k, n) > trim_p
+            if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+                break
+            keep = new_keep
+        return null
+
+
+@dataclass
+class NegBinomialNull:
+    """``k ~ NegBinomial(mean, var)`` (``var >= 1.05 mean``), fitted by moments with trimming."""
+
+    mean: float
+    var: float
+    n_fit: int = 0
+
+    def _rp(self) -> tuple[float, float]:
+        p = self.mean / self.var
+        return self.mean * p / (1.0 - p), p
+
+    def p_value(self, k: np.ndarray) -> np.ndarray:
+        r, p = self._rp()
+        return np.asarray(nbinom.sf(np.asarray(k) - 1, r, p), float)
+
+    def threshold(self, alpha: float) -> float:
+        r, p = self._rp()
+        return float(nbinom.isf(alpha, r, p) + 1)
+
+    @classmethod
+    def fit(cls, k: np.ndarray, trim_p: float = 1e-3, iterations: int = 4, min_mean: float = 0.5) -> NegBinomialNull:
+        k = np.asarray(k, float)
+        if len(k) < 3:
+            return cls(max(min_mean, float(k.mean()) if len(k) else min_mean), 4.0 * max(min_mean, 1.0), len(k))
+        keep = np.ones(len(k), bool)
+        null = cls(min_mean, 2 * min_mean, 0)
+        for _ in range(iterations):
+            m = max(float(k[keep].mean()), min_mean)
+            v = max(float(k[keep].var(ddof=1)) if keep.sum() > 1 else m, 1.05 * m)
+            null = cls(m, v, int(keep.sum()))
+            new_keep = null.p_value(k) > trim_p
+            if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+                break
+            keep = new_keep
+        return null
+
+
+@dataclass
+class ScaledChi2Null:
+    """``x ~ s * chi2(dof)``; ``s`` from the median of clean values (robust to a minority of attacks)."""
+
+    scale: float
+    dof: float = 1.0
+    n_fit: int = 0
+
+    def test(self, name: str, x: float, alpha: float) -> TestResult:
+        if not np.isfinite(x):
+            return TestResult(name, alpha=alpha)
+        z = float(x) / self.scale
+        p = float(chi2.sf(z, self.dof))
+        return TestResult(name, z, self.dof, p, alpha, float(chi2.isf(alpha, self.dof)), p <= alpha)
+
+    @classmethod
+    def fit(cls, x: np.ndarray, dof: float = 1.0, min_scale: float = 1e-6) -> ScaledChi2Null:
+        x = np.asarray(x, float)
+        x = x[np.isfinite(x)]
+        if len(x) < 3:
+            return cls(1.0, dof, 0)
+        return cls(max(float(np.median(x) / chi2.median(dof)), min_scale), dof, len(x))
