@@ -82,6 +82,7 @@ def test_kinds_and_parse():
     assert AttackSpec.parse("delay:start=45").frame_range(60) == (45, 60)
     assert AttackSpec.parse("delay:end=5").frame_range(60) == (0, 5)
     assert AttackSpec.parse({"kind": "tree", "points": 100}).params["points"] == 100
+    assert AttackSpec.parse({"kind": "removal", "actor": "7"}).params["actor"] == 7
 
 
 @pytest.mark.parametrize("spec, key", [
@@ -398,6 +399,12 @@ def test_cli_attack_and_simulate_attack(clean, tmp_path, capsys):
     stamps = load_dataset(out).target.stamps_ns
     assert truth.attack_labels("target", int(stamps[2]))["injected"].sum() == 4096
     assert (truth.labels("target", int(stamps[2])) == -1).sum() == 4096
+    # the same as attacking the clean run afterwards with the same seed
+    plain = simulate("rooftop", tmp_path / "p", frames=8, seed=2, progress=False)
+    again = attack_dataset(plain, tmp_path / "pa", ["tree:start=2,end=4", "delay:delay=0.2,start=5"], seed=2)
+    for a, b in zip(load_dataset(out).target, load_dataset(again).target, strict=True):
+        assert a.stamp_ns == b.stamp_ns and np.array_equal(a.points, b.points)
+    assert (out / "truth" / "attack_frames.csv").read_text() == (again / "truth" / "attack_frames.csv").read_text()
 
 
 def test_clean_simulation_has_attack_frames(clean):

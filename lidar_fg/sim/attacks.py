@@ -257,6 +257,8 @@ def _coerce(text: str, key: str, val: object, p: Param) -> object:
     def bad(problem: str) -> ConfigError:
         return ConfigError(f"attack spec {text!r}: key {key!r}: {problem}")
 
+    if isinstance(val, str) and p.type in ("int", "float", "actor"):
+        val = _value(val.strip())  # dict specs (e.g. from JSON) may carry numbers as text
     if p.type == "actor":
         if val == "auto":
             return val
@@ -702,7 +704,7 @@ def _plan(spec: AttackSpec, ctx: _Ctx, stamps_ns: list[int], index: int) -> _Pla
     elif spec.kind == "removal":
         if p["x"] is not None:
             ctx.require_pose(spec, "removal at world x,y,z")
-            info["mode"] = "sphere"
+            info["mode"], info["actor"] = "sphere", None
             info["pose_source"] = "sensor frame (frame=sensor)" if p["frame"] == "sensor" else ctx.pose_source
         else:
             info.update(_choose_actor(spec, ctx, start, end))
