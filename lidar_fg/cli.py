@@ -102,8 +102,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_attack(args: argparse.Namespace) -> int:
     from lidar_fg.sim.attacks import attack_dataset
 
-    out = attack_dataset(args.source, Path(args.out), args.attack, seed=args.seed, overwrite=args.overwrite,
-                         progress=not args.quiet)
+    out = attack_dataset(
+        args.source, Path(args.out), args.attack, seed=args.seed, overwrite=args.overwrite, progress=not args.quiet
+    )
     print(f"wrote dataset {out}")
     _print_attacks(out)
     return 0
@@ -141,6 +142,36 @@ def cmd_eval(args: argparse.Namespace) -> int:
     res = evaluate_run(args.dataset, args.out)
     print(format_eval(res))
     print(f"  wrote {Path(args.out) / 'eval.json'}")
+    return 0
+
+
+def cmd_detect(args: argparse.Namespace) -> int:
+    from lidar_fg.integrity import DetectConfig, detect, write_detect_outputs
+    from lidar_fg.io.dataset import load_dataset
+
+    cfg = DetectConfig.load(args.config) if args.config else DetectConfig()
+    if args.alpha is not None:
+        cfg = cfg.replace(integrity=cfg.integrity.replace(alpha=args.alpha))
+    if args.mode:
+        cfg = cfg.replace(mode=args.mode)
+    run = detect(load_dataset(args.dataset), cfg, progress=not args.quiet)
+    paths = write_detect_outputs(args.out, run)
+    s = run.summary()
+    print(f"{len(run.rows)} target frames at family-wise alpha {cfg.integrity.alpha}: {s['counts']}")
+    print(f"  frames flagged by test: {s['frames_flagged_by_test']}")
+    for k, v in paths.items():
+        print(f"  {k:14s} {v}")
+    if args.report:
+        from lidar_fg.integrity.report import write_report
+
+        print(f"  {'report':14s} {write_report(args.out, args.dataset)}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from lidar_fg.integrity.report import write_report
+
+    print(f"wrote {write_report(args.out, args.dataset)}")
     return 0
 
 
@@ -215,9 +246,14 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("attack", help="copy a dataset folder and inject attacks into its target (truth in truth/)")
     s.add_argument("source", help="dataset folder (simulated or a real recording)")
     s.add_argument("--out", required=True, help="attacked copy to write")
-    s.add_argument("--attack", action="append", required=True, metavar="KIND[:key=value,...]",
-                   help="tree, fake_object, removal, replay, delay, freeze, drift, relocate (repeatable, applied "
-                        "in order; see docs/attacks.md)")
+    s.add_argument(
+        "--attack",
+        action="append",
+        required=True,
+        metavar="KIND[:key=value,...]",
+        help="tree, fake_object, removal, replay, delay, freeze, drift, relocate (repeatable, applied "
+        "in order; see docs/attacks.md)",
+    )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--overwrite", action="store_true")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -232,7 +268,22 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_sync)
 
-    s = sub.add_parser("eval", help="compare sync outputs with the dataset's truth/")
+    s = sub.add_parser("detect", help="integrity tests: integrity.csv, tests.csv, suspects.json (+ the sync outputs)")
+    s.add_argument("dataset")
+    s.add_argument("--out", required=True)
+    s.add_argument("--alpha", type=float, help="family-wise false-alarm level per frame (default 0.01)")
+    s.add_argument("--mode", choices=["offline", "online"], help="sync mode (default offline)")
+    s.add_argument("--config", help="DetectConfig JSON (as saved in OUT/detect_config.json)")
+    s.add_argument("--report", action="store_true", help="also write OUT/report.html")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(func=cmd_detect)
+
+    s = sub.add_parser("report", help="OUT/report.html (figures, calibration, ROC) from a detect output folder")
+    s.add_argument("out")
+    s.add_argument("--dataset", help="dataset folder (default: the one recorded in OUT/summary.json)")
+    s.set_defaults(func=cmd_report)
+
+    s = sub.add_parser("eval", help="compare sync / detect outputs with the dataset's truth/")
     s.add_argument("dataset")
     s.add_argument("out")
     s.set_defaults(func=cmd_eval)
@@ -247,8 +298,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("demo", help="run the main job on an embedded default scenario")
     s.add_argument("--out", default="demo_out")
     s.add_argument("--frames", type=int, default=60)
-    s.add_argument("--seed", type=int, default=1,
-                   help="scenario seed (default 1; seed 0 is a known failure case, see docs/similarity.md)")
+    s.add_argument(
+        "--seed",
+        type=int,
+        default=1,
+        help="scenario seed (default 1; seed 0 is a known failure case, see docs/similarity.md)",
+    )
     s.set_defaults(func=cmd_demo)
     return p
 

@@ -96,11 +96,24 @@ def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
         "nees_offset_mean": float(np.nanmean(nees_off[conv])) if np.isfinite(nees_off[conv]).any() else float("nan"),
         "nees_pose_per_dof_mean": float(np.nanmean(nees_pose)) if np.isfinite(nees_pose).any() else float("nan"),
     }
+    if (out / "integrity.csv").is_file():  # a detect run: the integrity metrics too
+        from lidar_fg.integrity.evaluate import evaluate_integrity
+
+        res["integrity"] = evaluate_integrity(ds.root, out)
     write_summary(out / "eval.json", res)
     return res
 
 
 def format_eval(res: dict) -> str:
+    text = _format_sync(res)
+    if "integrity" in res:
+        from lidar_fg.integrity.evaluate import format_integrity
+
+        text += "\n" + format_integrity(res["integrity"])
+    return text
+
+
+def _format_sync(res: dict) -> str:
     o = res["offset_ms_after_convergence"]
     return "\n".join(
         [

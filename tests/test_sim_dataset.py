@@ -223,12 +223,6 @@ def test_same_seed_same_output_other_seed_other_layout(tmp_path):
         simulate("rooftop", tmp_path / "a", frames=1, seed=11, progress=False)
 
 
-def test_attacks_reserved(tmp_path):
-    with pytest.raises(LidarFgError, match=r"not implemented yet \(issue 7\): tree"):
-        simulate("rooftop", tmp_path / "x", frames=1, attacks=("tree:start=10,end=50",), progress=False)
-    assert not (tmp_path / "x").exists()
-
-
 def test_gnss_latlon_option(tmp_path):
     cfg = ScenarioConfig.from_dict({"gnss": {"latlon": True}})
     a = simulate("rooftop", tmp_path / "ll", frames=1, seed=5, config=cfg, progress=False)

@@ -19,11 +19,12 @@ class IntegrityConfig(Config):
     max_range_m: float = 40.0  # reference objects this far from the target at most are tested
     window_frames: int = 2  # reference frames either side of the frame's time: their union is "now"
     support_m: float = 0.35  # a target point within this of a reference point "now" is explained
-    cluster_eps_m: float = 0.5  # unexplained target points are clustered with this link distance
+    cluster_eps_m: float = 0.3  # unexplained target points are clustered with this link distance
     cluster_min_points: int = 3
     min_height_m: float = 0.3  # points lower than this above the ground are ground (explained)
     core_m: float = 0.05  # a ray passing this close to a point (of the other scanner) ...
     through_margin_m: float = 0.5  # ... and returning at least this far beyond it passes through it
+    min_through: int = 2  # a point is contradicted by at least this many reference rays passing through it
     min_verifiable: int = 3  # a cluster is tested when at least this many of its points are verifiable
     residual_cap: float = 25.0  # per-point whitened residual cap (chi2(3) units); unmatched points get it
     rig_clearance_m: float = 2.0  # reference clusters this close to the target sensor are its own rig

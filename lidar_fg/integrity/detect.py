@@ -68,7 +68,7 @@ class Calibration:
                 "ell": self.global_null.ell,
                 "n_frames": self.global_null.n_fit,
             }
-        d["free_space"] = {"mean": self.free_null.mean, "var": self.free_null.var, "n_clusters": self.free_null.n_fit}
+        d["free_space"] = {"mean": self.free_null.mean, "var": self.free_null.var, "n_frames": self.free_null.n_fit}
         m = self.missing_null
         d["missing_return"] = {"p0": m.p0, "rho": m.rho, "n_objects": m.n_fit}
         if self.time is not None:
@@ -137,7 +137,9 @@ def calibrate(evidence: list[FrameEvidence], time: TimeEvidence | None, cfg: Int
         gnull = ChiSquareNull.fit(m, n, cfg.trim_p)
     except ValueError:
         gnull = None
-    fk = np.array([c.k for e in evidence for c in e.clusters])
+    # free space: the null of a frame's largest contradicting cluster (0 without one), fitted over frames,
+    # so that many contradicting clusters in a minority of attacked frames cannot dominate the fit
+    fk = np.array([max((c.k for c in e.clusters), default=0) for e in evidence if e.ok])
     mk = np.array([c.k for e in evidence for c in e.objects])
     mn = np.array([c.n for e in evidence for c in e.objects])
     tcal = calibrate_time(time, cfg) if time is not None and np.isfinite(time.glr).sum() >= 3 else None

@@ -192,7 +192,7 @@ def frame_evidence(
     if len(cand):
         near, reach, through = views.rays_at(points_map[cand], window)
         seen[cand] = (reach > 0) & (2 * reach >= near)
-        contra[cand] = seen[cand] & (2 * through > reach)
+        contra[cand] = seen[cand] & (2 * through > reach) & (through >= cfg.min_through)
     ev.n_static, ev.n_supported = int(static.sum()), int((sup & ~static).sum())
     ev.n_verifiable, ev.n_contradicted = int(seen.sum()), int(contra.sum())
 

@@ -151,7 +151,12 @@ class BetaBinomialNull:
         null = cls(max(min_p0, 0.5 / max(n.sum(), 1.0)), 0.05, 0)
         if len(k) < 3:
             return null
-        keep = np.ones(len(k), bool)
+        # robust start: the median rate; clusters far above it (under a loose rho) are left out of the fit
+        f = k / n
+        start = cls(float(np.clip(np.median(f), min_p0, 0.99)), 0.1, len(k))
+        keep = start.p_value(k, n) > trim_p
+        if keep.sum() < 3:
+            keep = np.ones(len(k), bool)
         for _ in range(iterations):
             kk, nn = k[keep], n[keep]
             N, M = nn.sum(), len(nn)
@@ -194,8 +199,13 @@ class NegBinomialNull:
         k = np.asarray(k, float)
         if len(k) < 3:
             return cls(max(min_mean, float(k.mean()) if len(k) else min_mean), 4.0 * max(min_mean, 1.0), len(k))
-        keep = np.ones(len(k), bool)
-        null = cls(min_mean, 2 * min_mean, 0)
+        # robust start (median, MAD), so that a minority of attacked clusters cannot widen the first fit
+        med = float(np.median(k))
+        mad = 1.4826 * float(np.median(np.abs(k - med)))
+        null = cls(max(med, min_mean), max(mad**2, 1.05 * max(med, min_mean)), len(k))
+        keep = null.p_value(k) > trim_p
+        if keep.sum() < 3:
+            keep = np.ones(len(k), bool)
         for _ in range(iterations):
             m = max(float(k[keep].mean()), min_mean)
             v = max(float(k[keep].var(ddof=1)) if keep.sum() > 1 else m, 1.05 * m)

@@ -1,0 +1,154 @@
+"""Integrity metrics of a ``detect`` output folder against the dataset's attack truth (``lidar-fg eval``).
+
+Everything is recomputed from ``OUT/integrity.csv``, ``OUT/suspects.json``, ``OUT/sync.csv`` and
+``DATASET/truth/`` (``attack_frames.csv``, ``attacks.json``, ``attack_labels/``):
+
+* false alarm rate on clean frames (truth ``none``) with its Wilson 95 % interval;
+* per injected attack (one entry per spec of ``attacks.json``, so sizes and distances are told apart):
+  detection rate over its frames, unverifiable frames, AUC of the frame score (``-log10 p``) against the
+  clean frames, detection latency (frames from the attack's first frame to the first ``spoofed`` one) and,
+  for attacks that add or delete points, the localisation: the IoU of the points inside the flagged
+  suspects' boxes with the injected points (``removal``: the removed points inside the boxes / all).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from lidar_fg.errors import InputError
+from lidar_fg.geometry import T_from_xyz_quat, transform_points
+from lidar_fg.integrity.report import rate_with_ci, roc_auc
+from lidar_fg.io.dataset import load_dataset
+from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv
+
+POINT_KINDS = ("tree", "fake_object", "removal")
+PARAMS = ("points", "distance", "bearing", "height", "object", "delay", "lag", "rate", "mode", "yaw", "shift")
+
+
+def _inside(P: np.ndarray, boxes: list[tuple[np.ndarray, np.ndarray]], margin: float = 0.1) -> np.ndarray:
+    m = np.zeros(len(P), bool)
+    for lo, hi in boxes:
+        m |= np.all((lo - margin <= P) & (hi + margin >= P), axis=1)
+    return m
+
+
+def _label(a: dict) -> str:
+    extra = ",".join(f"{k}={a[k]}" for k in PARAMS if k in a and not isinstance(a[k], list | dict))
+    return f"{a['kind']}[{a['start']}:{a['end']}]" + (f"({extra})" if extra else "")
+
+
+def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01) -> dict:
+    """Integrity metrics of ``OUT`` (a detect run) against ``DATASET/truth``."""
+    ds = load_dataset(dataset)
+    truth = ds.truth()
+    if truth is None:
+        raise InputError("dataset has no truth/ folder: integrity needs attack truth", ds.root)
+    out = Path(out)
+    rows = read_integrity_csv(out / "integrity.csv")
+    n = len(ds.target)
+    if len(rows["frame"]) != n:
+        raise InputError(f"{len(rows['frame'])} rows for {n} target frames", out / "integrity.csv")
+    af = truth.attack_frames()
+    attack = np.asarray(af["attack"])
+    spoofed = rows["verdict"] == "spoofed"
+    p = np.where(np.isfinite(rows["p_value"]), rows["p_value"], 1.0)
+    score = -np.log10(np.clip(p, 1e-300, 1.0))
+    clean = attack == "none"
+    far = rate_with_ci(int((spoofed & clean).sum()), int(clean.sum()))
+    suspects = (
+        json.loads((out / "suspects.json").read_text()).get("suspects", []) if (out / "suspects.json").is_file() else []
+    )
+    boxes: dict[int, list] = {}
+    for s in suspects:
+        boxes.setdefault(int(s["frame"]), []).append((np.asarray(s["bbox_min"]), np.asarray(s["bbox_max"])))
+    sync = read_sync_csv(out / "sync.csv") if (out / "sync.csv").is_file() else None
+    per_attack = []
+    for a in truth.attacks:
+        k0, k1 = int(a["start"]), int(a["end"])
+        idx = np.arange(k0, k1)
+        idx = idx[np.array([a["kind"] in attack[i].split("+") for i in idx], bool)] if len(idx) else idx
+        if not len(idx):
+            continue
+        det = spoofed[idx]
+        first = np.flatnonzero(det)
+        entry = {
+            "attack": _label(a),
+            "kind": a["kind"],
+            "frames": int(len(idx)),
+            "detected": int(det.sum()),
+            "detection_rate": float(det.mean()),
+            "unverifiable": int((rows["verdict"][idx] == "unverifiable").sum()),
+            "latency_frames": int(first[0]) if len(first) else None,
+            "auc": roc_auc(np.r_[score[idx], score[clean]], np.r_[np.ones(len(idx), bool), np.zeros(clean.sum(), bool)])
+            if clean.any()
+            else float("nan"),
+        }
+        if a["kind"] in POINT_KINDS and sync is not None:
+            entry["iou"] = _localisation(ds, truth, sync, idx, boxes, a["kind"])
+        per_attack.append(entry)
+    by_kind: dict[str, dict] = {}
+    for e in per_attack:
+        d = by_kind.setdefault(e["kind"], {"frames": 0, "detected": 0, "latency_frames": []})
+        d["frames"] += e["frames"]
+        d["detected"] += e["detected"]
+        d["latency_frames"].append(e["latency_frames"])
+    for d in by_kind.values():
+        d["detection_rate"] = d["detected"] / max(d["frames"], 1)
+    res = {
+        "alpha": alpha,
+        "clean_frames": int(clean.sum()),
+        "false_alarms": far.k,
+        "false_alarm_rate": far.rate,
+        "false_alarm_ci95": [far.low, far.high],
+        "per_attack": per_attack,
+        "per_kind": by_kind,
+    }
+    return res
+
+
+def _localisation(ds, truth, sync, idx: np.ndarray, boxes: dict, kind: str) -> float:
+    """Mean over the attack's frames of the point IoU (removal: the covered share of removed points)."""
+    tgt = ds.target
+    vals = []
+    for k in idx:
+        lab = truth.attack_labels(tgt.name, int(tgt.stamps_ns[k]))
+        if lab is None:
+            continue
+        row = [sync[c][k] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
+        if not np.all(np.isfinite(row)):
+            vals.append(0.0)
+            continue
+        T = T_from_xyz_quat(np.array(row[:3]), np.array(row[3:]))
+        b = boxes.get(int(k), [])
+        if kind == "removal":
+            R = transform_points(T, np.asarray(lab["removed"]).reshape(-1, 3))
+            if len(R):
+                vals.append(float(_inside(R, b).mean()) if b else 0.0)
+            continue
+        inj = np.asarray(lab["injected"], bool)
+        P = transform_points(T, tgt[int(k)].points)
+        if not inj.any():
+            continue
+        S = _inside(P, b) if b else np.zeros(len(P), bool)
+        vals.append(float((S & inj).sum() / max((S | inj).sum(), 1)))
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def format_integrity(res: dict) -> str:
+    lines = [
+        f"integrity at alpha = {res['alpha']}: false alarms on clean frames {res['false_alarms']}/{res['clean_frames']}"
+        f" = {100 * res['false_alarm_rate']:.2f} % (95 % CI {100 * res['false_alarm_ci95'][0]:.2f}"
+        f"-{100 * res['false_alarm_ci95'][1]:.2f} %)",
+        f"  {'attack':58s} {'frames':>6s} {'detected':>9s} {'AUC':>6s} {'latency':>7s} {'IoU':>5s}",
+    ]
+    for e in res["per_attack"]:
+        lat = "-" if e["latency_frames"] is None else str(e["latency_frames"])
+        iou = f"{e['iou']:.2f}" if np.isfinite(e.get("iou", np.nan)) else "-"
+        lines.append(
+            f"  {e['attack'][:58]:58s} {e['frames']:6d} {100 * e['detection_rate']:8.1f}% "
+            f"{e['auc']:6.3f} {lat:>7s} {iou:>5s}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,165 @@
+"""Integrity tests: the statistics (against known distributions), the time evidence, and detect end to end
+on a small simulated run with an injected tree (against the attack truth), through the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.stats import nbinom
+
+from lidar_fg.cli import main
+from lidar_fg.integrity.config import TESTS, DetectConfig
+from lidar_fg.integrity.detect import TEST_COLUMNS
+from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, NegBinomialNull, bh_adjusted
+from lidar_fg.integrity.temporal import cusum, duplicate_tests, frame_digest, glr_at
+from lidar_fg.io.outputs import read_integrity_csv
+from lidar_fg.io.tables import read_table
+from lidar_fg.similarity import OffsetLikelihood
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+def test_bh_adjusted_matches_the_step_up_definition():
+    p = np.array([0.01, 0.04, 0.03, 0.2, 0.001])
+    adj = bh_adjusted(p)
+    m = len(p)
+    order = np.argsort(p)
+    ranked = p[order] * m / np.arange(1, m + 1)
+    expect = np.minimum.accumulate(ranked[::-1])[::-1]
+    assert np.allclose(adj[order], expect)
+    q = 0.05  # rejections at q: the largest i with p_(i) <= i q / m, and all below
+    i_max = max(i for i in range(1, m + 1) if p[order][i - 1] <= i * q / m)
+    assert set(np.flatnonzero(adj <= q)) == set(order[:i_max])
+
+
+def test_chi_square_null_recovers_scale_and_correlation_and_is_calibrated():
+    rng = np.random.default_rng(0)
+    a, ell, K = 3.0, 20.0, 4000
+    n = rng.integers(2000, 8000, K)
+    nu = n / ell
+    m = a * rng.chisquare(nu) / nu
+    attacked = rng.random(K) < 0.1
+    m_obs = np.where(attacked, m * 1.6, m)  # a minority of attacked frames must not spoil the fit
+    null = ChiSquareNull.fit(m_obs, n)
+    assert null.a == pytest.approx(a, rel=0.03)
+    assert null.ell == pytest.approx(ell, rel=0.2)
+    p = np.array([null.test("g", mi, ni, 0.01).p_value for mi, ni in zip(m[~attacked], n[~attacked], strict=True)])
+    assert 0.005 <= np.mean(p <= 0.01) <= 0.02
+    p_att = np.array(
+        [null.test("g", mi, ni, 0.01).p_value for mi, ni in zip(m_obs[attacked], n[attacked], strict=True)]
+    )
+    assert np.mean(p_att <= 0.01) > 0.95
+
+
+def test_negative_binomial_null_trims_attacked_clusters():
+    rng = np.random.default_rng(1)
+    mean, var = 5.0, 20.0
+    p_nb = mean / var
+    r = mean * p_nb / (1 - p_nb)
+    k = nbinom.rvs(r, p_nb, size=3000, random_state=rng)
+    k_obs = np.r_[k, rng.integers(150, 4000, 200)]  # tree clusters
+    null = NegBinomialNull.fit(k_obs)
+    assert null.mean == pytest.approx(mean, rel=0.1)
+    assert null.var == pytest.approx(var, rel=0.25)
+    assert np.mean(null.p_value(k) <= 0.01) <= 0.015  # discrete: at most alpha (+ sampling)
+    assert np.all(null.p_value(np.arange(150, 160)) < 1e-6)
+
+
+def test_beta_binomial_null_fits_rate_and_overdispersion():
+    rng = np.random.default_rng(2)
+    p0, rho = 0.2, 0.1
+    s = (1 - rho) / rho
+    n = rng.integers(20, 200, 3000)
+    k = rng.binomial(n, rng.beta(p0 * s, (1 - p0) * s, len(n)))
+    null = BetaBinomialNull.fit(np.r_[k, [60] * 50], np.r_[n, [60] * 50])  # + removed objects: all rays through
+    assert null.p0 == pytest.approx(p0, abs=0.02)
+    assert null.rho == pytest.approx(rho, rel=0.3)
+    assert null.p_value(np.array([60]), np.array([60]))[0] < 1e-6
+
+
+# ------------------------------------------------------------------------------------------------ time
+def test_glr_of_a_parabolic_curve_is_the_squared_z():
+    x = np.linspace(-0.1, 0.1, 201)
+    sigma = 0.005
+    lk = OffsetLikelihood(0, 0.0, "continuous", x, 3.0 * (x - 0.01) ** 2, offset=0.01, sigma=sigma, informative=True)
+    assert glr_at(lk, 0.01 + 2 * sigma) == pytest.approx(4.0, rel=0.02)
+    assert glr_at(lk, 0.01) == pytest.approx(0.0, abs=1e-6)
+    assert glr_at(lk, 0.5) == pytest.approx(-2 * lk.log_likelihood().min())  # outside: the curve's worst
+
+
+def test_cusum_accumulates_a_sustained_small_shift():
+    z = np.r_[np.zeros(10), np.full(5, 4.0), np.zeros(10)]
+    s = cusum(z, 2.0)
+    assert np.all(s[:10] == 0) and np.allclose(s[10:15], 2.0 * np.arange(1, 6))
+    assert s[15] == pytest.approx(8.0) and s[-1] == 0.0  # decays by k per frame once the shift stops
+
+
+def test_duplicate_flags_repeats_only():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(100, 3)), rng.normal(size=(100, 3))
+    res = duplicate_tests([frame_digest(x) for x in (a, b, a.copy(), b + 1e-9)], 0.01)
+    assert [r.rejected for r in res] == [False, False, True, False]
+
+
+# ------------------------------------------------------------------------------------------------ end to end
+@pytest.fixture(scope="module")
+def detected(tmp_path_factory):
+    from lidar_fg.sim import simulate
+
+    tmp = tmp_path_factory.mktemp("integrity")
+    ds = simulate(
+        "rooftop", tmp / "ds", frames=45, seed=1, attacks=["tree:start=15,end=30,distance=12"], progress=False
+    )
+    out = tmp / "out"
+    assert main(["detect", str(ds), "--out", str(out), "--report", "--quiet"]) == 0
+    return ds, out
+
+
+def test_detect_writes_one_row_per_frame_and_flags_the_tree(detected):
+    ds, out = detected
+    rows = read_integrity_csv(out / "integrity.csv")
+    truth = read_table(ds / "truth" / "attack_frames.csv", ["frame"], text_columns=["attack"])
+    assert len(rows["frame"]) == len(truth["frame"]) >= 40  # the simulator drops a frame now and then
+    tree = truth["attack"] == "tree"
+    assert tree.sum() == 15
+    spoofed = rows["verdict"] == "spoofed"
+    assert spoofed[tree].mean() >= 0.9  # DESIGN target 99 %: measured by the benchmark on 150+ frames
+    assert spoofed[~tree].mean() <= 0.1  # clean frames (alpha = 0.01; 30 frames here)
+    tests = read_table(out / "tests.csv", TEST_COLUMNS, text_columns=["test"])
+    assert set(tests["test"]) <= set(TESTS)
+    ran = np.isfinite(tests["p_value"])
+    assert np.all(tests["alpha"][ran] <= 0.01 + 1e-12)  # Bonferroni share of the frame's alpha
+    cfg = DetectConfig.load(out / "detect_config.json")
+    assert cfg.integrity.alpha == 0.01
+
+
+def test_suspects_localise_the_tree(detected):
+    ds, out = detected
+    attack = json.loads((ds / "truth" / "attacks.json").read_text())["attacks"][0]
+    lo, hi = np.asarray(attack["world_bbox"][0]), np.asarray(attack["world_bbox"][1])
+    sus = [s for s in json.loads((out / "suspects.json").read_text())["suspects"] if 15 <= s["frame"] < 30]
+    assert sus, "no suspects in the tree frames"
+    c = np.array([s["centroid"] for s in sus])
+    inside = np.all((c >= lo - 0.5) & (c <= hi + 0.5), axis=1)
+    assert inside.mean() >= 0.8
+
+
+def test_report_and_eval_from_the_files(detected, capsys):
+    ds, out = detected
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64") >= 4 and 'src="http' not in html
+    assert main(["eval", str(ds), str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "false alarms on clean frames" in text and "tree[15:30]" in text
+    res = json.loads((out / "eval.json").read_text())["integrity"]
+    tree = res["per_attack"][0]
+    assert tree["detection_rate"] >= 0.9 and tree["latency_frames"] <= 1 and tree["auc"] > 0.9
+    assert tree["iou"] > 0.3
+
+
+def test_detect_rejects_bad_config(tmp_path, detected):
+    ds, _ = detected
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"integrity": {"tests": ["global_chi2", "nope"]}}))
+    assert main(["detect", str(ds), "--out", str(tmp_path / "o"), "--config", str(cfg), "--quiet"]) == 3
