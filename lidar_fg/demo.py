@@ -1,8 +1,8 @@
 """The demo: the main job on an embedded default (a simulated rooftop scenario).
 
-It runs every stage that exists so far and prints where each output is: simulate -> stages a-c ->
-sync (factor graph, and the paper's method for comparison) -> eval against the truth. detect and report
-are added when they land.
+It runs every stage and prints where each output is: simulate -> stages a-c -> sync (factor graph, and the
+paper's method for comparison) -> eval against the truth -> a Point-E-like tree injected into a copy of the
+dataset -> detect (integrity tests) -> report.html -> eval of the detections against the attack truth.
 """
 
 from __future__ import annotations
@@ -93,7 +93,21 @@ def run_demo(out: Path, frames: int = 60, seed: int = 1, echo=print) -> dict[str
         paths = write_outputs(out / f"sync_{method}", run)
         outputs[f"sync_{method}"] = paths["sync"]
         echo(format_eval(evaluate_run(ds_path, out / f"sync_{method}")))
-    echo("[demo] spoof detection and reports (detect/report) are not implemented yet: issue 7")
+    from lidar_fg.integrity import detect, write_detect_outputs
+    from lidar_fg.integrity.report import write_report
+    from lidar_fg.sim.attacks import attack_dataset
+
+    a, b = frames // 3, 2 * frames // 3
+    echo(f"[demo] lidar-fg attack: a 4096-point tree 12 m from the target in frames {a}..{b - 1}")
+    att = attack_dataset(
+        ds_path, out / "dataset_tree", [f"tree:start={a},end={b},distance=12"], seed=seed, overwrite=True
+    )
+    echo("[demo] lidar-fg detect (alpha = 0.01 per frame)")
+    det = detect(load_dataset(att))
+    write_detect_outputs(out / "detect_tree", det)
+    outputs["integrity"] = out / "detect_tree" / "integrity.csv"
+    outputs["report"] = write_report(out / "detect_tree", att)
+    echo(format_eval(evaluate_run(att, out / "detect_tree")))
     write_summary(out / "outputs.json", {k: str(v) for k, v in outputs.items()})
     echo("[demo] outputs:")
     for k, v in outputs.items():

@@ -115,7 +115,8 @@ class SyncRun:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def _navigation(ds: Dataset, T_map_world: np.ndarray) -> Navigation:
+def navigation(ds: Dataset, T_map_world: np.ndarray) -> Navigation:
+    """The target's GNSS (in the map frame), lever arm and AHRS."""
     tgt = ds.target
     lever = tgt.info.gnss_lever_arm if tgt.info.gnss_lever_arm is not None else np.zeros(3)
     gnss = gnss_in_map(tgt.gnss, T_map_world) if tgt.gnss is not None and len(tgt.gnss) >= 2 else None
@@ -286,7 +287,7 @@ def synchronise(
         ref = build_reference_model(ds.reference, cfg.pipeline, progress=progress)
     with timings.timer("stages_a_c.target"):
         init = initialise_target(ref, tgt, cfg.pipeline)
-    nav = _navigation(ds, ref.T_map_world)
+    nav = navigation(ds, ref.T_map_world)
     runner = {"fg": {"offline": _offline_fg, "online": _online_fg}, "paper": {"offline": _paper}}[method][mode]
     estimates, extra = runner(ds, ref, init, nav, cfg, timings, progress)
     origin_world = invert(ref.T_map_world)[:3, 3]

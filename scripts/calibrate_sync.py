@@ -23,7 +23,7 @@ from lidar_fg.geometry import T_from_xyz_quat, invert
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.pipeline.run import build_reference_model, gnss_in_map, initialise_target
 from lidar_fg.similarity import run_sequence
-from lidar_fg.sync import SyncConfig, _navigation, smooth_sequence
+from lidar_fg.sync import SyncConfig, navigation, smooth_sequence
 
 
 def stage_d(path: Path, cfg: SyncConfig) -> dict:
@@ -39,7 +39,7 @@ def stage_d(path: Path, cfg: SyncConfig) -> dict:
     for p in seq.poses:  # the clouds are not needed for calibration
         p.points_sensor, p.t, p.index = None, None, None
     out = {"T_map_world": ref.T_map_world, "stamps": ds.target.stamps, "seq": seq, "init": init,
-           "nav": _navigation(ds, ref.T_map_world), "sigma_scale": cfg.similarity.time.sigma_scale}
+           "nav": navigation(ds, ref.T_map_world), "sigma_scale": cfg.similarity.time.sigma_scale}
     with open(cache, "wb") as f:
         pickle.dump(out, f)
     return out

@@ -53,6 +53,7 @@ class ClockConfig(Config):
     consistency_p: float = 0.99
     reinit_inflation: float = 4.0
     max_step_s: float = float("inf")  # a consistent run further than this from the track is not a clock step
+    max_innovation_s: float = float("inf")  # a match further than this from the prediction is never accepted
 
 
 @dataclass
@@ -128,7 +129,8 @@ class ClockTracker:
         x0, P0 = self.kf.x.copy(), self.kf.P.copy()
         self.kf.update(np.array([[peak]]), R=R)
         nis = (self.kf.y.T @ self.kf.SI @ self.kf.y).item()
-        if self.n_matches > 0 and nis <= self.threshold:
+        close = abs(peak - float(x0[0, 0])) <= c.max_innovation_s
+        if self.n_matches > 0 and nis <= self.threshold and close:
             self.n_matches += 1
             self._rejected.clear()
             self._misses = 0

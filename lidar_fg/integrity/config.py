@@ -23,6 +23,8 @@ class IntegrityConfig(Config):
     cluster_min_points: int = 3
     min_height_m: float = 0.3  # points lower than this above the ground are ground (explained)
     core_m: float = 0.05  # a ray passing this close to a point (of the other scanner) ...
+    object_hit_m: float = 0.35  # missing return: a target return this close to an object's point is on it
+    object_core_m: float = 0.05  # ... and a target ray passing this close to one of its points crosses it
     through_margin_m: float = 0.5  # ... and returning at least this far beyond it passes through it
     min_through: int = 2  # a point is contradicted by at least this many reference rays passing through it
     min_verifiable: int = 3  # a cluster is tested when at least this many of its points are verifiable
@@ -30,6 +32,10 @@ class IntegrityConfig(Config):
     rig_clearance_m: float = 2.0  # reference clusters this close to the target sensor are its own rig
     min_object_points: int = 5  # reference clusters smaller than this are not tested for missing returns
     max_clock_step_s: float = 0.05  # a consistent offset change up to this is a clock step, beyond: tampering
+    max_innovation_s: float = 0.03  # the clock track never takes a match further than this from its prediction
+    # the pose-time residual (GNSS vs the content's pose) in the time tests: off, its clean tail is heavy
+    # (rooftop seed 1, 150 frames: 9 of 63 clean frames flagged with it, 0 without; a 100 ms delay still missed)
+    pose_time: bool = False
     cusum_k: float = 2.0  # CUSUM allowance (chi2(1) units per frame)
     cusum_sim_frames: int = 200_000  # Monte-Carlo length for the CUSUM threshold
     trim_p: float = 1e-3  # calibration: frames/clusters below this p under the current fit are left out

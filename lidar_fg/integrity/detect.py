@@ -34,6 +34,7 @@ from lidar_fg.integrity.temporal import (
     calibrate_time,
     duplicate_tests,
     frame_digest,
+    pose_time_residuals,
     time_evidence,
     time_tests,
 )
@@ -41,7 +42,7 @@ from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import IntegrityRow, write_integrity_csv, write_summary, write_suspects
 from lidar_fg.io.tables import write_table
 from lidar_fg.progress import progress as progress_bar
-from lidar_fg.sync import SyncRun, synchronise, write_outputs
+from lidar_fg.sync import SyncRun, navigation, synchronise, write_outputs
 from lidar_fg.timing import Timings
 
 log = logging.getLogger(__name__)
@@ -72,7 +73,10 @@ class Calibration:
         m = self.missing_null
         d["missing_return"] = {"p0": m.p0, "rho": m.rho, "n_objects": m.n_fit}
         if self.time is not None:
-            d["time_nis"] = {"scale": self.time.glr.scale, "n_frames": self.time.glr.n_fit}
+            d["time_nis"] = {"glr_scale": self.time.glr.scale, "n_frames": self.time.glr.n_fit}
+            if self.time.pose_time is not None:
+                pt = self.time.pose_time
+                d["time_nis"] |= {"pose_time_scale_m2": pt.scale, "pose_time_frames": pt.n_fit}
             d["time_cusum"] = {"n_simulated": len(self.time.cusum_sim)}
         return d
 
@@ -142,7 +146,7 @@ def calibrate(evidence: list[FrameEvidence], time: TimeEvidence | None, cfg: Int
     fk = np.array([max((c.k for c in e.clusters), default=0) for e in evidence if e.ok])
     mk = np.array([c.k for e in evidence for c in e.objects])
     mn = np.array([c.n for e in evidence for c in e.objects])
-    tcal = calibrate_time(time, cfg) if time is not None and np.isfinite(time.glr).sum() >= 3 else None
+    tcal = calibrate_time(time, cfg) if time is not None else None
     return Calibration(
         scale, gnull, NegBinomialNull.fit(fk, cfg.trim_p), BetaBinomialNull.fit(mk, mn, cfg.trim_p), tcal
     )
@@ -220,10 +224,8 @@ def decide(evidence, time, digests, cal: Calibration, cfg: IntegrityConfig, orig
 def _set_level(t: TestResult, a: float, cal: Calibration, ev: FrameEvidence) -> None:
     t.alpha = a
     t.rejected = bool(t.p_value <= a)
-    if t.test == "global_chi2" and np.isfinite(t.dof):
+    if t.test in ("global_chi2", "time_nis") and np.isfinite(t.dof):
         t.threshold = float(chi2.isf(a, t.dof))
-    elif t.test == "time_nis":
-        t.threshold = float(chi2.isf(a, 1))
     elif t.test == "time_cusum" and cal.time is not None:
         t.threshold = cal.time.cusum_threshold(a)
     elif t.test == "free_space":  # threshold on the best cluster's count (BH at rank 1 = Bonferroni)
@@ -300,6 +302,9 @@ def detect(
     with timings.timer("evidence.time"):
         liks = sync_run.sequence.likelihoods[cfg.sync.variant]
         time = time_evidence(ds.target.stamps, liks, _seed(sync_run), icfg, cfg.sync.online.clock)
+        if icfg.pose_time:
+            nav = navigation(ds, sync_run.reference.T_map_world)
+            time.pose_time = pose_time_residuals(sync_run.sequence.poses, sync_run.estimates, nav)
     with timings.timer("evidence.digests"):
         digests = [frame_digest(f.points) for f in ds.target] if "duplicate" in icfg.tests else None
     with timings.timer("calibrate"):

@@ -238,48 +238,69 @@ def near_ground(points: np.ndarray, height: float, cell: float = 1.0) -> np.ndar
     return points[:, 2] - nb[ij[:, 0], ij[:, 1]] < height
 
 
+def reference_objects(ref: ReferenceModel, j: int, cfg: IntegrityConfig, rig_tracks: set[int]) -> list[np.ndarray]:
+    """Moving objects of reference frame ``j``: its moving points (base-map test) clustered with
+    ``cluster_eps_m``, at least ``min_object_points`` each, the target's own rig left out. Index arrays
+    into the frame's points. Small and sparse objects count: a far pedestrian may give ten points. Points near
+    the ground are left out (target rays to the ground behind a real object graze its feet)."""
+    mv = np.asarray(ref.moving[j], bool) & ~near_ground(ref.frames[j].points, cfg.min_height_m)
+    for c in ref.clusters[j]:
+        if c.track in rig_tracks:
+            mv[c.index] = False
+    idx = np.flatnonzero(mv)
+    if len(idx) < cfg.min_object_points:
+        return []
+    lab = euclidean_clusters(ref.frames[j].points[idx], 2 * cfg.cluster_eps_m, cfg.min_object_points)
+    return [idx[lab == c] for c in range(lab.max() + 1 if len(lab) else 0)]
+
+
 def _missing_returns(points_map, origin, ref: ReferenceModel, j: int, cfg: IntegrityConfig, rig_tracks):
     """Per reference object now: target returns on it (hits) and target rays that pass through it."""
     frame_pts = ref.frames[j].points
     objs = []
-    for c in ref.clusters[j]:
-        r = np.linalg.norm(c.centroid[:2] - origin[:2])
-        if c.n_points < cfg.min_object_points or c.track in rig_tracks:
-            continue
+    for index in reference_objects(ref, j, cfg, rig_tracks):
+        r = np.linalg.norm(frame_pts[index, :2].mean(axis=0) - origin[:2])
         if cfg.rig_clearance_m <= r <= cfg.max_range_m:
-            objs.append(c)
+            objs.append(index)
     if not objs or len(points_map) == 0:
         return []
     d = points_map - origin
     rng_end = np.linalg.norm(d, axis=1)
     u = d / np.maximum(rng_end, 1e-9)[:, None]
     out = []
-    step = cfg.core_m / 2
-    for c in objs:
-        P = frame_pts[c.index]
-        cen = P.mean(axis=0)
-        R = float(np.linalg.norm(P - cen, axis=1).max()) + cfg.support_m
-        dc = float(np.linalg.norm(cen - origin))
-        if dc <= R:
-            continue
-        cand = np.flatnonzero((u @ ((cen - origin) / dc) >= np.cos(np.arcsin(R / dc))) & (rng_end > dc - R))
-        if not len(cand):
-            continue
-        tree = cKDTree(P)
-        hit = np.isfinite(tree.query(points_map[cand], distance_upper_bound=cfg.support_m)[0])
-        rays = cand[~hit]
-        through = 0
-        if len(rays):
-            s = np.arange(dc - R, dc + R, step)
-            S = origin + u[rays, None, :] * s[None, :, None]  # (rays, samples, 3)
-            before = s[None, :] <= (rng_end[rays, None] - cfg.through_margin_m)
-            near = np.isfinite(tree.query(S.reshape(-1, 3), distance_upper_bound=cfg.core_m)[0]).reshape(S.shape[:2])
-            through = int(np.any(near & before, axis=1).sum())
-        n = through + int(hit.sum())
-        if n:
+    for index in objs:
+        P = frame_pts[index]
+        c = _object_rays(P, origin, u, rng_end, points_map, cfg)
+        if c is not None:
             cen, lo, hi = _bbox(P)
-            out.append(Cluster(c.index, through, n, cen, lo, hi, c.n_points))
+            out.append(Cluster(index, c[0], c[1], cen, lo, hi, len(index)))
     return out
+
+
+def _object_rays(P, origin, u, rng_end, points_map, cfg: IntegrityConfig):
+    """(rays through, rays through + returns on) a reference object: target returns within
+    ``object_hit_m`` of its points are on it; target rays passing within ``object_core_m`` of one of its
+    points and returning ``through_margin_m`` or more beyond that point passed through it."""
+    cen = P.mean(axis=0)
+    R = float(np.linalg.norm(P - cen, axis=1).max()) + cfg.object_hit_m
+    dc = float(np.linalg.norm(cen - origin))
+    if dc <= R:
+        return None
+    cand = np.flatnonzero((u @ ((cen - origin) / dc) >= np.cos(np.arcsin(R / dc))) & (rng_end > dc - R))
+    if not len(cand):
+        return None
+    tree = cKDTree(P)
+    hit = np.isfinite(tree.query(points_map[cand], distance_upper_bound=cfg.object_hit_m)[0])
+    rays = cand[~hit]
+    through = 0
+    if len(rays):
+        s = np.arange(dc - R, dc + R, cfg.object_core_m / 2)
+        S = origin + u[rays, None, :] * s[None, :, None]  # (rays, samples, 3)
+        before = s[None, :] <= (rng_end[rays, None] - cfg.through_margin_m)
+        near = np.isfinite(tree.query(S.reshape(-1, 3), distance_upper_bound=cfg.object_core_m)[0])
+        through = int(np.any(near.reshape(S.shape[:2]) & before, axis=1).sum())
+    n = through + int(hit.sum())
+    return (through, n) if n else None
 
 
 def registration_residuals(pose) -> tuple[np.ndarray, np.ndarray]:

@@ -4,13 +4,18 @@ A causal :class:`~lidar_fg.estimation.clock.ClockTracker` predicts each frame's 
 matches and gates them; it accepts a consistent jump as a clock step only up to ``max_clock_step_s``,
 so a replay or delay (a jump of the *content* time) keeps being measured against the true clock.
 
-Per frame with an informative match, the generalised likelihood ratio of "the content is at the
-predicted time" against the best time, ``glr = -2 log L(predicted) / L(peak)``, is chi-square(1)-like near
-the peak and bounded by the curve's contrast far from it (a flat, ambiguous frame cannot accuse).
-Its scale is calibrated on the sequence (heavy tails: wrong matches on clean frames are common).
-``time_nis`` tests each frame; ``time_cusum`` accumulates ``glr - k`` (Page's CUSUM), with its threshold
-and p-values from a Monte-Carlo of the calibrated clean distribution, so a sustained shift too small
-for one frame is flagged within a few frames.
+Two sources of evidence about a frame's time:
+
+* per frame with an informative match, the generalised likelihood ratio of "the content is at the
+  predicted time" against the best time, ``glr = -2 log L(predicted) / L(peak)``: chi-square(1)-like near
+  the peak, bounded by the curve's contrast far from it (a flat, ambiguous frame cannot accuse);
+* for a moving rig with GNSS, the pose-time residual: where the frame's content (its G-ICP pose) puts the
+  antenna against where the GNSS track has it at the frame's estimated time (2 dof, horizontal).
+
+Each is scaled to chi-square units by its median over the sequence (heavy tails: wrong matches on clean
+frames are common); ``time_nis`` tests their sum per frame (dof 1 + 2); ``time_cusum`` accumulates
+``z - k dof`` (Page's CUSUM), with its threshold and p-values from a Monte-Carlo of the calibrated clean
+distribution, so a sustained shift too small for one frame is flagged within a few frames.
 
 ``duplicate`` flags a frame whose points are byte-identical to an earlier frame's (a frozen or replayed
 buffer: a real sensor never measures the same cloud twice).
@@ -22,6 +27,7 @@ import hashlib
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
 from lidar_fg.integrity.config import IntegrityConfig
@@ -36,6 +42,7 @@ class TimeEvidence:
     glr: np.ndarray  # (K,) NaN where the frame has no informative match
     measured: np.ndarray  # (K,) the match's peak, NaN where not informative
     accepted: np.ndarray  # (K,) bool: the tracker accepted the match
+    pose_time: np.ndarray | None = None  # (K,) squared horizontal GNSS-vs-registration residual (m^2), NaN: none
 
 
 def glr_at(lik: OffsetLikelihood, offset: float) -> float:
@@ -58,7 +65,7 @@ def time_evidence(
     clock: ClockConfig | None = None,
 ) -> TimeEvidence:
     """Run the tracker over the frames; ``seed`` = (offset, sigma, drift) from the smoother, if any."""
-    clock = (clock or ClockConfig()).replace(max_step_s=cfg.max_clock_step_s)
+    clock = (clock or ClockConfig()).replace(max_step_s=cfg.max_clock_step_s, max_innovation_s=cfg.max_innovation_s)
     tracker = ClockTracker(clock)
     if seed is not None and all(np.isfinite(seed)):
         tracker.seed(*seed)
@@ -78,10 +85,31 @@ def time_evidence(
     return TimeEvidence(pred, psig, glr, meas, acc)
 
 
+def pose_time_residuals(poses, estimates, nav) -> np.ndarray:
+    """Per frame: the squared horizontal distance (m^2) between where the frame's *content* puts the GNSS
+    antenna (its G-ICP pose against the map, with the lever arm) and where the GNSS track has it at the
+    frame's estimated time. Delaying or replaying a moving rig's frames moves the first by speed x delay;
+    NaN without GNSS at that time or a registration."""
+    out = np.full(len(poses), np.nan)
+    track = getattr(nav, "track", None)
+    if track is None:
+        return out
+    lever = np.append(nav.lever_arm_sensor, 1.0)
+    for k, (pose, est) in enumerate(zip(poses, estimates, strict=True)):
+        t = est.t_est
+        if pose is None or not pose.result.ok or not np.isfinite(t) or not track.covers(t):
+            continue
+        d = (pose.T_map_sensor @ lever)[:2] - track.position(t)[:2]
+        out[k] = float(d @ d)
+    return out
+
+
 @dataclass
 class TimeCalibration:
     glr: ScaledChi2Null
+    pose_time: ScaledChi2Null | None
     cusum_sim: np.ndarray  # sorted simulated clean CUSUM values (per frame)
+    cusum_cap: float = np.inf  # the CUSUM is held below this (k above the clean 1e-3 quantile)
 
     def cusum_p(self, s: float) -> float:
         n = len(self.cusum_sim)
@@ -94,52 +122,80 @@ class TimeCalibration:
         return float(np.quantile(self.cusum_sim, 1 - alpha)) if len(self.cusum_sim) else float("nan")
 
 
-def cusum(z: np.ndarray, k: float) -> np.ndarray:
-    """One-sided Page CUSUM of ``z`` (NaN counts as 0: no evidence) with allowance ``k``."""
+def cusum(z: np.ndarray, k: np.ndarray | float, cap: float = np.inf) -> np.ndarray:
+    """One-sided Page CUSUM of ``z`` (NaN counts as 0: no evidence) with allowance ``k`` (per frame or
+    one value), held below ``cap`` so that the alarm ends within a few frames of the end of an attack."""
+    kk = np.broadcast_to(np.asarray(k, float), np.shape(z))
     s, out = 0.0, np.zeros(len(z))
-    for i, v in enumerate(np.nan_to_num(z, nan=0.0)):
-        s = max(0.0, s + v - k)
+    for i, (v, a) in enumerate(zip(np.nan_to_num(z, nan=0.0), kk, strict=True)):
+        s = min(max(0.0, s + v - a), cap)
         out[i] = s
     return out
 
 
-def calibrate_time(ev: TimeEvidence, cfg: IntegrityConfig) -> TimeCalibration:
-    null = ScaledChi2Null.fit(ev.glr)
-    z = ev.glr / null.scale
-    informative = np.isfinite(z)
-    clean = (
-        z[informative & (np.nan_to_num(z, nan=np.inf) < np.quantile(z[informative], 0.999))]
-        if informative.any()
-        else z[:0]
-    )
+def combined(ev: TimeEvidence, cal: TimeCalibration) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame the calibrated chi-square evidence about its time and its dof: the time match's likelihood
+    ratio (1 dof) plus the pose-time residual (2 dof, moving rigs with GNSS); (NaN, 0) without either."""
+    g = ev.glr / cal.glr.scale
+    z = np.where(np.isfinite(g), g, 0.0)
+    dof = np.isfinite(g).astype(float)
+    if ev.pose_time is not None and cal.pose_time is not None:
+        q = ev.pose_time / cal.pose_time.scale
+        z = z + np.where(np.isfinite(q), q, 0.0)
+        dof = dof + 2.0 * np.isfinite(q)
+    return np.where(dof > 0, z, np.nan), dof
+
+
+def calibrate_time(ev: TimeEvidence, cfg: IntegrityConfig) -> TimeCalibration | None:
+    """Scales of both sources (medians: robust to a minority of attacked frames) and the CUSUM's null by a
+    Monte-Carlo of the clean frames (those the fitted chi-square does not reject at ``trim_p``)."""
+    has_glr = np.isfinite(ev.glr).sum() >= 3
+    has_pt = ev.pose_time is not None and np.isfinite(ev.pose_time).sum() >= 3
+    if not (has_glr or has_pt):
+        return None
+    gnull = ScaledChi2Null.fit(ev.glr) if has_glr else ScaledChi2Null(1.0, 1.0, 0)
+    pnull = ScaledChi2Null.fit(ev.pose_time, dof=2.0) if has_pt else None
+    cal = TimeCalibration(gnull, pnull, np.zeros(0))
+    z, dof = combined(ev, cal)
+    ok = dof > 0
+    clean = ok & (chi2.sf(np.nan_to_num(z, nan=np.inf), np.maximum(dof, 1)) > cfg.trim_p)
     rng = np.random.default_rng(cfg.seed)
-    sim = np.zeros(0)
-    if len(clean) >= 3:
-        frac = informative.mean()
+    if clean.sum() >= 3:
         n = cfg.cusum_sim_frames
-        draw = np.where(rng.random(n) < frac, rng.choice(clean, n), 0.0)
-        sim = np.sort(cusum(draw, cfg.cusum_k))
-    return TimeCalibration(null, sim)
+        pick = rng.choice(np.flatnonzero(clean), n)
+        evid = rng.random(n) < ok.mean()  # frames without time evidence decay the CUSUM
+        zs = np.where(evid, z[pick], 0.0)
+        ks = cfg.cusum_k * np.where(evid, np.maximum(dof[pick], 1.0), 1.0)
+        cal.cusum_sim = np.sort(cusum(zs, ks))
+        cal.cusum_cap = float(np.quantile(cal.cusum_sim, 1 - 1e-3) + cfg.cusum_k)
+    return cal
 
 
 def time_tests(
     ev: TimeEvidence, cal: TimeCalibration, cfg: IntegrityConfig
 ) -> tuple[list[TestResult], list[TestResult]]:
-    """Per frame ``time_nis`` and ``time_cusum`` results (p-values; levels are set by the verdict)."""
-    nis = [cal.glr.test("time_nis", g, cfg.alpha) for g in ev.glr]
-    s = cusum(ev.glr / cal.glr.scale, cfg.cusum_k)
-    any_match = np.cumsum(np.isfinite(ev.glr)) > 0
+    """Per frame ``time_nis`` (the combined chi-square) and ``time_cusum`` results (p-values; levels are
+    set by the verdict)."""
+    z, dof = combined(ev, cal)
+    nis = []
+    for v, d in zip(z, dof, strict=True):
+        if d > 0:
+            p = float(chi2.sf(v, d))
+            nis.append(
+                TestResult("time_nis", float(v), float(d), p, cfg.alpha, float(chi2.isf(cfg.alpha, d)), p <= cfg.alpha)
+            )
+        else:
+            nis.append(TestResult("time_nis", alpha=cfg.alpha))
+    s = cusum(z, cfg.cusum_k * np.maximum(dof, 1.0), cal.cusum_cap)
+    any_evidence = np.cumsum(dof > 0) > 0
     cus = []
     for k, v in enumerate(s):
-        if not any_match[k] or len(cal.cusum_sim) == 0:
+        if not any_evidence[k] or len(cal.cusum_sim) == 0:
             cus.append(TestResult("time_cusum", alpha=cfg.alpha))
             continue
         p = cal.cusum_p(v)
-        cus.append(
-            TestResult(
-                "time_cusum", float(v), float("nan"), p, cfg.alpha, cal.cusum_threshold(cfg.alpha), p <= cfg.alpha
-            )
-        )
+        thr = cal.cusum_threshold(cfg.alpha)
+        cus.append(TestResult("time_cusum", float(v), float("nan"), p, cfg.alpha, thr, p <= cfg.alpha))
     return nis, cus
 
 

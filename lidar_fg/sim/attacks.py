@@ -36,8 +36,10 @@ ATTACK_KINDS = ("tree", "fake_object", "removal", "replay", "delay", "freeze", "
 ATTACK_LABEL = -1
 #: object boxes of ``fake_object`` (length, width, height; m)
 OBJECT_SIZES = {"pedestrian": (0.5, 0.5, 1.7), "car": (4.5, 1.8, 1.5)}
-#: actor kinds ``removal: actor=auto`` prefers
-PEDESTRIAN_LIKE = ("pedestrian", "runner", "jumper", "standing", "sitting")
+#: actor kinds ``removal: actor=auto`` prefers: moving people first (the reference sees them as moving
+#: objects), then people standing or sitting still
+MOVING_PEDESTRIANS = ("pedestrian", "runner", "jumper")
+PEDESTRIAN_LIKE = (*MOVING_PEDESTRIANS, "standing", "sitting")
 TREE_GROUND_RADIUS = 2.0  # m: points within this horizontal distance give the tree's ground height
 OBJECT_GROUND_RADIUS = 1.5  # m: same for fake objects (per frame, in the level sensor frame)
 GROUND_PERCENTILE = 10.0
@@ -789,7 +791,16 @@ def _choose_actor(spec: AttackSpec, ctx: _Ctx, start: int, end: int) -> dict:
         cands = [a for a in counts if a != rig_id]
         if not cands:
             raise spec.error(f"no actor has target points in frames {start}..{end - 1}; {hint}", "actor")
-        actor = max(cands, key=lambda a: (kinds.get(a, "") in PEDESTRIAN_LIKE, ref_counts[a] > 0, counts[a], -a))
+        actor = max(
+            cands,
+            key=lambda a: (
+                kinds.get(a, "") in MOVING_PEDESTRIANS,
+                kinds.get(a, "") in PEDESTRIAN_LIKE,
+                ref_counts[a] > 0,
+                counts[a],
+                -a,
+            ),
+        )
     else:
         actor = int(p["actor"])
         if kinds and actor not in kinds:
