@@ -3,6 +3,7 @@
 from lidar_fg.bench import (  # noqa: F401  (registers on import)
     estimation_bench,
     integrity_bench,
+    integrity_real_bench,
     io_bench,
     pipeline_bench,
     sim_bench,
