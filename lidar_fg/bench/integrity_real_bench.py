@@ -36,7 +36,7 @@ from lidar_fg.geometry import T_from_rpy, invert, make_T, rotation_angle_deg, rp
 from lidar_fg.io.dataset import DatasetWriter, load_dataset, read_truth
 from lidar_fg.io.frames import read_frame
 from lidar_fg.pipeline.preprocess import level_rotation
-from lidar_fg.registration import RegistrationConfig, register
+from lidar_fg.registration import RegistrationConfig, prepare, register
 from lidar_fg.types import Frame, ScannerInfo
 
 SCENES_SUBDIR = "lidar2lidar_real_world"
@@ -162,10 +162,12 @@ def refine_extrinsic(top: np.ndarray, pts: np.ndarray, T_rough: np.ndarray, seed
     x, y = T_rough[0, 3], T_rough[1, 3]
     z = (d_s - d_top - n_top[0] * x - n_top[1] * y) / n_top[2]  # both ground planes coincide
     T_ground = T = T_from_rpy(roll, pitch, yaw, [x, y, z])
-    res = None
+    res, prepared = None, {}
     for mcd, vox in GICP_STAGES:
-        res = register(top, pts, T, RegistrationConfig(voxel_size=vox, max_correspondence_distance=mcd,
-                                                       max_iterations=50))
+        cfg = RegistrationConfig(voxel_size=vox, max_correspondence_distance=mcd, max_iterations=50)
+        if vox not in prepared:  # both clouds prepared once per voxel size
+            prepared[vox] = (prepare(top, cfg), prepare(pts, cfg))
+        res = register(*prepared[vox], T, cfg)
         T = res.T_target_source
     return Extrinsic(T_rough, T_ground, T, float(res.fitness), float(res.inlier_rmse))
 
@@ -303,17 +305,19 @@ def build_cases(root: Path, work: Path, n_bands: int = 2, seed: int = 0, scenes:
     from lidar_fg.sim.attacks import attack_dataset
 
     cases, extr, rejected = [], {}, []
-    for sd in scenes or list_scenes(root):
+    for i_scene, sd in enumerate(scenes or list_scenes(root)):
         sc = read_scene(sd)
         top = sc.frames["top"].points
-        for tg in targets:
+        for i_tg, tg in enumerate(targets):
             ex = extr[f"{sc.name}/{tg}"] = refine_extrinsic(top, sc.frames[tg].points, sc.rough[tg], seed)
             clean = write_pair_dataset(Path(work) / sc.name / tg / "clean", sc, tg, ex.T)
             cases.append(Case(sc.name, tg, "none", clean))
             for kind in kinds:
                 P = TREE if kind == "tree" else PEDESTRIAN
                 chosen: list[dict] = []
-                for band in P["bands"][:n_bands]:
+                for i_band, band in enumerate(P["bands"][:n_bands]):
+                    # the attack's random stream: fixed per (scene, target, kind, band), whatever else is built
+                    stream = seed + 1000 * i_scene + 100 * i_tg + 10 * (kind == "fake_object") + i_band
                     cands = candidate_positions(top, ex.T, band, BEARINGS, P["height"], P["radius"])
                     for c in sorted(cands, key=lambda c: -c["distance"]):  # stable: best visibility first per distance
                         if c["visibility"] < P["min_visibility"]:
@@ -324,7 +328,7 @@ def build_cases(root: Path, work: Path, n_bands: int = 2, seed: int = 0, scenes:
                                 "distance": c["distance"], "bearing": c["bearing"]}
                         spec.update({"height": P["height"]} if kind == "tree" else {"object": "pedestrian"})
                         dst = Path(work) / sc.name / tg / f"{kind}_{len(chosen)}"
-                        attack_dataset(clean, dst, [spec], seed=seed + len(cases), overwrite=True)
+                        attack_dataset(clean, dst, [spec], seed=stream, overwrite=True)
                         n_inj, gerr = injected_ground_error(dst, top, ex.T)
                         why = None
                         if n_inj < P["min_injected"]:
