@@ -163,3 +163,30 @@ def test_detect_rejects_bad_config(tmp_path, detected):
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"integrity": {"tests": ["global_chi2", "nope"]}}))
     assert main(["detect", str(ds), "--out", str(tmp_path / "o"), "--config", str(cfg), "--quiet"]) == 3
+
+
+def test_time_tests_are_calibrated_and_flag_a_sustained_shift_within_three_frames():
+    from lidar_fg.integrity.config import IntegrityConfig
+    from lidar_fg.integrity.temporal import TimeEvidence, calibrate_time, time_tests
+
+    rng = np.random.default_rng(4)
+    K = 3000
+    glr = 0.6 * rng.chisquare(1, K)  # heavy enough: the scale is unknown to the calibration
+    glr[rng.random(K) < 0.4] = np.nan  # uninformative frames
+    attack = np.zeros(K, bool)
+    attack[2000:2040] = True  # a delay: every informative frame in the block matches badly
+    glr[attack] = np.where(np.isfinite(glr[attack]), 0.6 * rng.chisquare(1, attack.sum()) + 12.0, np.nan)
+    z = np.full(K, np.nan)
+    ev = TimeEvidence(z, z, glr, z, np.zeros(K, bool))
+    cfg = IntegrityConfig(cusum_sim_frames=100_000)
+    cal = calibrate_time(ev, cfg)
+    nis, cus = time_tests(ev, cal, cfg)
+    p_nis = np.array([t.p_value for t in nis])
+    p_cus = np.array([t.p_value for t in cus])
+    clean = ~attack & np.isfinite(p_nis)
+    assert 0.004 <= np.mean(p_nis[clean] <= 0.01) <= 0.02
+    far = np.mean(p_cus[:1990] <= 0.01)  # well before the attack (no CUSUM tail)
+    assert 0.002 <= far <= 0.02
+    first = np.flatnonzero((p_cus[2000:2040] <= 0.01) | (p_nis[2000:2040] <= 0.01))
+    assert len(first) and first[0] <= 2
+    assert np.mean(p_cus[2000:2040] <= 0.01) > 0.9

@@ -11,6 +11,7 @@ The loop reads like the algorithm:
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -24,6 +25,8 @@ from lidar_fg.estimation.estimate import FrameEstimate, frame_status
 from lidar_fg.estimation.factors import FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -92,7 +95,13 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
             for k in keys:
                 d = eyes[k]
                 damped.add(gtsam.JacobianFactor(k, sl * d, np.zeros(len(d)), gtsam.noiseModel.Unit.Create(len(d))))
-            delta = damped.optimize(ordering)
+            try:
+                delta = damped.optimize(ordering)
+            except RuntimeError as e:  # nearly indeterminate (badly conditioned) damped system: damp more
+                if "Indeterminate" not in str(e):
+                    raise
+                lam *= 10.0
+                continue
             new = values.retract(delta)
             new_err = graph.error(new)
             if new_err <= err:
@@ -188,7 +197,12 @@ class Smoother:
         err0 = graph.error(values)
         result, iterations = levenberg_marquardt(graph, values, cfg.max_iterations, cfg.relative_error_tol)
         t2 = time.perf_counter()
-        marg = gtsam.Marginals(graph, result) if cfg.covariances else None
+        marg = None
+        if cfg.covariances:
+            try:
+                marg = gtsam.Marginals(graph, result)
+            except RuntimeError as e:  # an ill-conditioned graph: estimates stand, sigmas become NaN
+                log.warning("smoother: no marginal covariances (%s)", str(e).strip().splitlines()[0])
         out = []
         for k, m in enumerate(frames):
             off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")

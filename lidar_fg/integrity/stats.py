@@ -106,8 +106,10 @@ class ChiSquareNull:
             keep &= chi2.cdf(nu * m / a, nu) > trim_p  # trim both tails: a deaf frame is suspect too
             if keep.sum() < 3:
                 break
-            a = float(np.mean(m[keep]))
-            ell = max(float(np.mean((m[keep] - a) ** 2 * n[keep]) / (2 * a**2)), 1e-3)
+            # robust (median) estimates on the kept frames: attacked frames that the fit does not yet reject
+            # would otherwise widen it (a mean-variance fit made the test deaf on the rooftop benchmark)
+            a = float(np.median(m[keep]))
+            ell = max(float(np.median((m[keep] - a) ** 2 * n[keep] / (2 * a**2)) / chi2.median(1)), 1e-3)
         return cls(a, ell, int(keep.sum()))
 
 
