@@ -547,13 +547,16 @@ def _pjlab(ctx: BenchContext) -> dict:
         msg = "skipped: ../shared/data/real/pjlab is absent (real recordings are not part of the package)"
         print(f"[bench] integrity.pjlab {msg}")
         return {"skipped": msg}
+    import lidar_fg.integrity.detect  # noqa: F401  (imported now, so the code state recorded is the one that runs)
+
+    code = _git_state()
     with ctx.timer("build_cases"):
         cases, extr, rejected = build_cases(root, ctx.tmp / "cases", n_bands=1 if ctx.quick else 2)
     cfg = detect_config()
     results, cals = run_loso(cases, cfg, ctx, echo=print)
     return {
         "data": str(root / SCENES_SUBDIR),
-        "code": _git_state(),
+        "code": code,
         "setup": {
             "reference": "top (64 rings), T_world_sensor = identity",
             "targets": "left, right: fixed, T_world_sensor = refined extrinsic",
