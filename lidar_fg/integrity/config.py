@@ -19,7 +19,8 @@ class IntegrityConfig(Config):
     max_range_m: float = 40.0  # reference objects this far from the target at most are tested
     window_frames: int = 2  # reference frames either side of the frame's time: their union is "now"
     support_m: float = 0.35  # a target point within this of a reference point "now" is explained
-    cluster_eps_m: float = 0.3  # unexplained target points are clustered with this link distance
+    cluster_eps_m: float = 0.3  # unexplained target points are clustered with this link distance ...
+    cluster_eps_per_m: float = 0.02  # ... plus this per metre of range (PJLab: 0.3-0.5 m ray spacing at 12 m)
     cluster_min_points: int = 3
     min_height_m: float = 0.3  # points lower than this above the ground are ground (explained)
     core_m: float = 0.05  # a ray passing this close to a point (of the other scanner) ...

@@ -204,7 +204,9 @@ def frame_evidence(
     # free space: clusters of unexplained target points
     unexplained = np.flatnonzero(~static & ~sup)
     if len(unexplained) >= cfg.cluster_min_points:
-        lab = euclidean_clusters(points_map[unexplained], cfg.cluster_eps_m, cfg.cluster_min_points)
+        P = points_map[unexplained]  # link distance grows with range: a scanner's ray spacing does
+        rng_m = np.linalg.norm(P - origin_map, axis=1)
+        lab = euclidean_clusters(P, cfg.cluster_eps_m, cfg.cluster_min_points, rng_m, cfg.cluster_eps_per_m, 1.0)
         for c in range(lab.max() + 1 if len(lab) else 0):
             idx = unexplained[lab == c]
             n = int(seen[idx].sum())

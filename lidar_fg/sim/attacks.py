@@ -831,8 +831,11 @@ def _apply_tree(pl: _Plan, ctx: _Ctx, rng: np.random.Generator, each: _Each) -> 
     zs, k_used = [], []
     for k in range(pl.start, pl.end):  # ground: the first attacked frames' own points near (x, y)
         f = ctx.read(k)
-        W = transform_points(ctx.pose(k, p["frame"]), f.points)
+        T = ctx.pose(k, p["frame"])
+        W = transform_points(T, f.points)
+        # ground candidates: near (x, y) and clearly below the sensor (not a wall, a car or the rig itself)
         near = np.hypot(W[:, 0] - x, W[:, 1] - y) <= TREE_GROUND_RADIUS
+        near &= W[:, 2] < T[2, 3] - 0.5 * p["sensor_height"]
         zs.append(W[near, 2])
         k_used.append(k)
         if sum(len(z) for z in zs) >= 10:
@@ -881,6 +884,7 @@ def _apply_fake_object(pl: _Plan, ctx: _Ctx, rng: np.random.Generator, each: _Ea
         R_sl = _level_rotation(ctx, k)
         L = f.points @ R_sl  # points in the level frame
         near = np.hypot(L[:, 0] - cxy[0], L[:, 1] - cxy[1]) <= OBJECT_GROUND_RADIUS
+        near &= L[:, 2] < -0.5 * p["sensor_height"]  # below the sensor: not a wall, a car or the rig
         zg = _percentile_ground(L[near, 2]) if near.sum() >= 5 else -p["sensor_height"]
         T_sb = make_T(R_sl @ rot_z(b + np.radians(p["yaw"])), R_sl @ [cxy[0], cxy[1], zg + size[2] / 2])
         idx, rng_in = _box_hits(f.points, T_sb, size)
