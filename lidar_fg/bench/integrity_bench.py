@@ -54,6 +54,7 @@ def run_scenario(ctx: BenchContext, scenario: str, frames: int, seed: int) -> di
             "false_alarms": f"{res['false_alarms']}/{res['clean_frames']}",
             "false_alarm_rate": res["false_alarm_rate"],
             "false_alarm_ci95": res["false_alarm_ci95"],
+            "false_alarm_rate_at": res["false_alarm_rate_at"],
             "per_attack": res["per_attack"],
             "calibration": run.calibration.to_dict(),
             "frames_flagged_by_test": run.summary()["frames_flagged_by_test"],

@@ -103,6 +103,11 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
         "false_alarms": far.k,
         "false_alarm_rate": far.rate,
         "false_alarm_ci95": [far.low, far.high],
+        # calibration: the share of clean frames whose family-wise p-value is below other levels
+        "false_alarm_rate_at": {
+            str(a): float(np.mean(p[clean] <= a)) if clean.any() else float("nan")
+            for a in (0.001, 0.01, 0.05, 0.1, 0.2)
+        },
         "per_attack": per_attack,
         "per_kind": by_kind,
     }
@@ -142,6 +147,8 @@ def format_integrity(res: dict) -> str:
         f"integrity at alpha = {res['alpha']}: false alarms on clean frames {res['false_alarms']}/{res['clean_frames']}"
         f" = {100 * res['false_alarm_rate']:.2f} % (95 % CI {100 * res['false_alarm_ci95'][0]:.2f}"
         f"-{100 * res['false_alarm_ci95'][1]:.2f} %)",
+        "  false-alarm rate at other levels (calibration): "
+        + ", ".join(f"{a}: {100 * v:.1f} %" for a, v in res.get("false_alarm_rate_at", {}).items()),
         f"  {'attack':58s} {'frames':>6s} {'detected':>9s} {'AUC':>6s} {'latency':>7s} {'IoU':>5s}",
     ]
     for e in res["per_attack"]:
