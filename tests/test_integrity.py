@@ -185,8 +185,19 @@ def test_time_tests_are_calibrated_and_flag_a_sustained_shift_within_three_frame
     p_cus = np.array([t.p_value for t in cus])
     clean = ~attack & np.isfinite(p_nis)
     assert 0.004 <= np.mean(p_nis[clean] <= 0.01) <= 0.02
-    far = np.mean(p_cus[:1990] <= 0.01)  # well before the attack (no CUSUM tail)
-    assert 0.002 <= far <= 0.02
+    tested = np.isfinite(p_cus)  # the CUSUM is tested on frames with time evidence of their own
+    assert np.array_equal(tested, np.isfinite(glr))
+    far = np.mean(p_cus[:1990][tested[:1990]] <= 0.01)  # well before the attack (no CUSUM tail)
+    assert 0.002 <= far <= 0.03  # one run: CUSUM alarms come in bursts, so this varies (seeds 0-11: 0.7-2.3 %)
+    fars = []
+    for seed in range(5, 11):  # the mean over runs is tighter
+        r = np.random.default_rng(seed)
+        g = 0.6 * r.chisquare(1, K)
+        g[r.random(K) < 0.4] = np.nan
+        e = TimeEvidence(z, z, g, z, np.zeros(K, bool))
+        p = np.array([t.p_value for t in time_tests(e, calibrate_time(e, cfg), cfg)[1]])
+        fars.append(np.mean(p[np.isfinite(p)] <= 0.01))
+    assert 0.005 <= np.mean(fars) <= 0.02
     first = np.flatnonzero((p_cus[2000:2040] <= 0.01) | (p_nis[2000:2040] <= 0.01))
     assert len(first) and first[0] <= 2
-    assert np.mean(p_cus[2000:2040] <= 0.01) > 0.9
+    assert np.mean(p_cus[2000:2040][tested[2000:2040]] <= 0.01) > 0.9

@@ -10,7 +10,7 @@ robustly (iterative trimming of the ones the current fit rejects at ``trim_p``):
 * :class:`BetaBinomialNull`: ``k`` contradicting points of ``n`` in a cluster, with a rate ``p0`` and an
   intra-cluster correlation ``rho`` (overdispersion) fitted by moments (Kleinman 1973).
 * :class:`NegBinomialNull`: a count ``k`` (contradicting points of a cluster) is negative binomial
-  (overdispersed Poisson) with mean and variance fitted by moments.
+  (overdispersed Poisson) with mean and variance fitted by moments in a forward search from the lower half.
 * :class:`ScaledChi2Null`: a per-frame statistic ``x ~ s * chi2(dof)``, ``s`` fitted on the median.
 
 :func:`bh_adjusted` gives Benjamini-Hochberg adjusted p-values (FDR control across the many local tests of a
@@ -197,17 +197,16 @@ class NegBinomialNull:
         return float(nbinom.isf(alpha, r, p) + 1)
 
     @classmethod
-    def fit(cls, k: np.ndarray, trim_p: float = 1e-3, iterations: int = 4, min_mean: float = 0.5) -> NegBinomialNull:
+    def fit(cls, k: np.ndarray, trim_p: float = 1e-3, iterations: int = 50, min_mean: float = 0.5) -> NegBinomialNull:
+        """Forward search: moments of the lower half first, then of every count the current fit does not
+        reject at ``trim_p``, until the kept set is stable. Robust while the clean counts are the majority
+        and lie below the attacked ones (a benchmark with 40 % attacked frames made a median/MAD start keep
+        100-point fake objects, whose counts then widened the fit until it could not see them)."""
         k = np.asarray(k, float)
         if len(k) < 3:
             return cls(max(min_mean, float(k.mean()) if len(k) else min_mean), 4.0 * max(min_mean, 1.0), len(k))
-        # robust start (median, MAD), so that a minority of attacked clusters cannot widen the first fit
-        med = float(np.median(k))
-        mad = 1.4826 * float(np.median(np.abs(k - med)))
-        null = cls(max(med, min_mean), max(mad**2, 1.05 * max(med, min_mean)), len(k))
-        keep = null.p_value(k) > trim_p
-        if keep.sum() < 3:
-            keep = np.ones(len(k), bool)
+        keep = k <= np.median(k)
+        null = cls(min_mean, 1.05 * min_mean, 0)
         for _ in range(iterations):
             m = max(float(k[keep].mean()), min_mean)
             v = max(float(k[keep].var(ddof=1)) if keep.sum() > 1 else m, 1.05 * m)

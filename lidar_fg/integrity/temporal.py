@@ -161,12 +161,12 @@ def calibrate_time(ev: TimeEvidence, cfg: IntegrityConfig) -> TimeCalibration | 
     clean = ok & (chi2.sf(np.nan_to_num(z, nan=np.inf), np.maximum(dof, 1)) > cfg.trim_p)
     rng = np.random.default_rng(cfg.seed)
     if clean.sum() >= 3:
-        n = cfg.cusum_sim_frames
+        n = int(cfg.cusum_sim_frames / max(ok.mean(), 0.05))  # about cusum_sim_frames with evidence
         pick = rng.choice(np.flatnonzero(clean), n)
         evid = rng.random(n) < ok.mean()  # frames without time evidence decay the CUSUM
         zs = np.where(evid, z[pick], 0.0)
         ks = cfg.cusum_k * np.where(evid, np.maximum(dof[pick], 1.0), 1.0)
-        cal.cusum_sim = np.sort(cusum(zs, ks))
+        cal.cusum_sim = np.sort(cusum(zs, ks)[evid])  # the CUSUM is tested at frames with evidence only
         cal.cusum_cap = float(np.quantile(cal.cusum_sim, 1 - 1e-3) + cfg.cusum_k)
     return cal
 
@@ -187,10 +187,10 @@ def time_tests(
         else:
             nis.append(TestResult("time_nis", alpha=cfg.alpha))
     s = cusum(z, cfg.cusum_k * np.maximum(dof, 1.0), cal.cusum_cap)
-    any_evidence = np.cumsum(dof > 0) > 0
     cus = []
     for k, v in enumerate(s):
-        if not any_evidence[k] or len(cal.cusum_sim) == 0:
+        # a frame without time evidence of its own is not tested: the CUSUM there speaks of earlier frames
+        if dof[k] <= 0 or len(cal.cusum_sim) == 0:
             cus.append(TestResult("time_cusum", alpha=cfg.alpha))
             continue
         p = cal.cusum_p(v)
