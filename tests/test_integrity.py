@@ -10,9 +10,10 @@ import pytest
 from scipy.stats import nbinom
 
 from lidar_fg.cli import main
-from lidar_fg.integrity.config import TESTS, DetectConfig
+from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
 from lidar_fg.integrity.detect import TEST_COLUMNS
-from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, NegBinomialNull, bh_adjusted
+from lidar_fg.integrity.spatial import _scan_gap
+from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, GapNull, NegBinomialNull, bh_adjusted
 from lidar_fg.integrity.temporal import cusum, duplicate_tests, frame_digest, glr_at
 from lidar_fg.io.outputs import read_integrity_csv
 from lidar_fg.io.tables import read_table
@@ -64,6 +65,64 @@ def test_negative_binomial_null_trims_attacked_clusters():
     assert null.var == pytest.approx(var, rel=0.25)
     assert np.mean(null.p_value(k) <= 0.01) <= 0.015  # discrete: at most alpha (+ sampling)
     assert np.all(null.p_value(np.arange(150, 160)) < 1e-6)
+
+
+def test_negative_binomial_null_survives_a_large_attacked_share():
+    """40 % of frames attacked (the integrity benchmarks' share): the forward search keeps the clean fit."""
+    rng = np.random.default_rng(3)
+    mean, var = 2.0, 6.0
+    p_nb = mean / var
+    k = nbinom.rvs(mean * p_nb / (1 - p_nb), p_nb, size=90, random_state=rng)
+    null = NegBinomialNull.fit(np.r_[k, rng.integers(28, 40, 25), rng.integers(150, 250, 35)])
+    assert null.mean == pytest.approx(k.mean(), rel=0.25) and null.var < 3 * var
+    assert null.p_value(28) < 1e-4
+
+
+def test_gap_null_fits_share_and_overdispersion_and_flags_an_emptied_footprint():
+    rng = np.random.default_rng(5)
+    c, rho = 1.5, 0.03
+    p0 = rng.uniform(0.05, 0.3, 2000)
+    n = rng.integers(100, 1000, 2000)
+    pe = c * p0 / (1 - p0 + c * p0)
+    s = (1 - rho) / rho
+    k = rng.binomial(n, rng.beta(pe * s, (1 - pe) * s))
+    deleted = rng.random(2000) < 0.05  # removed objects: the footprint keeps only a few stray rays
+    k_obs = np.where(deleted, rng.binomial(n, 0.1 * pe), k)
+    null = GapNull.fit(k_obs, n, p0)
+    assert null.c == pytest.approx(c, rel=0.1) and null.rho == pytest.approx(rho, rel=0.35)
+    p = null.p_value(k_obs, n, p0)
+    assert np.mean(p[~deleted] <= 0.01) <= 0.02
+    assert np.mean(p[deleted] <= 0.01) > 0.8
+
+
+def _wall_scan(person: bool, rng):
+    """A target at the origin scanning a wall 10 m ahead (uniform random rays), a person 0.5 x 1.6 m in
+    front of it at 8 m; returns (unit rays, the person's points as the reference sees them)."""
+    az, el = rng.uniform(-0.3, 0.3, 20000), rng.uniform(-0.2, 0.25, 20000)
+    u = np.c_[np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)]
+    gy, gz = np.meshgrid(np.linspace(-0.25, 0.25, 6), np.linspace(-0.3, 1.3, 14))
+    P = np.c_[np.full(gy.size, 8.0), gy.ravel(), gz.ravel()]
+    if not person:  # the attacker deleted the returns on the person: those rays are gone
+        y, z = u[:, 1] / u[:, 0] * 8.0, u[:, 2] / u[:, 0] * 8.0
+        u = u[~((np.abs(y) <= 0.25) & (z >= -0.3) & (z <= 1.3))]
+    return u, P
+
+
+def test_scan_gap_sees_a_deleted_object():
+    rng = np.random.default_rng(6)
+    cfg = IntegrityConfig()
+    origin = np.zeros(3)
+    u, P = _wall_scan(True, rng)
+    k1, n1, p1 = _scan_gap(P, origin, u, cfg)
+    assert k1 / n1 == pytest.approx(p1, rel=0.25)  # rays as dense on the person as around it
+    u, P = _wall_scan(False, rng)
+    k0, n0, p0 = _scan_gap(P, origin, u, cfg)
+    assert p0 == p1 and k0 < 0.5 * k1  # edge cells keep the rays that miss the person
+    null = GapNull(1.0, 0.01)  # rho as fitted on the rooftop benchmark's clean objects (0.01-0.03)
+    assert null.p_value(k0, n0, p0) < 0.01 and null.p_value(k1, n1, p1) > 0.05
+    # at the edge of the scan (no rays left of the object) there is no evidence
+    keep = u[:, 1] / u[:, 0] * 8.0 > -0.3
+    assert _scan_gap(P, origin, u[keep], cfg) is None
 
 
 def test_beta_binomial_null_fits_rate_and_overdispersion():

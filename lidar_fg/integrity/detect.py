@@ -27,7 +27,14 @@ from lidar_fg.errors import ConfigError
 from lidar_fg.geometry import transform_points
 from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
 from lidar_fg.integrity.spatial import FrameEvidence, ReferenceViews, frame_evidence, registration_residuals
-from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, NegBinomialNull, TestResult, bh_adjusted
+from lidar_fg.integrity.stats import (
+    BetaBinomialNull,
+    ChiSquareNull,
+    GapNull,
+    NegBinomialNull,
+    TestResult,
+    bh_adjusted,
+)
 from lidar_fg.integrity.temporal import (
     TimeCalibration,
     TimeEvidence,
@@ -60,6 +67,7 @@ class Calibration:
     free_null: NegBinomialNull
     missing_null: BetaBinomialNull
     time: TimeCalibration | None
+    gap_null: GapNull = field(default_factory=GapNull)
 
     def to_dict(self) -> dict:
         d = {"residual_scale": self.residual_scale}
@@ -72,6 +80,8 @@ class Calibration:
         d["free_space"] = {"mean": self.free_null.mean, "var": self.free_null.var, "n_frames": self.free_null.n_fit}
         m = self.missing_null
         d["missing_return"] = {"p0": m.p0, "rho": m.rho, "n_objects": m.n_fit}
+        g = self.gap_null
+        d["missing_return"] |= {"gap_odds": g.c, "gap_rho": g.rho, "gap_objects": g.n_fit}
         if self.time is not None:
             d["time_nis"] = {"glr_scale": self.time.glr.scale, "n_frames": self.time.glr.n_fit}
             if self.time.pose_time is not None:
@@ -144,11 +154,17 @@ def calibrate(evidence: list[FrameEvidence], time: TimeEvidence | None, cfg: Int
     # free space: the null of a frame's largest contradicting cluster (0 without one), fitted over frames,
     # so that many contradicting clusters in a minority of attacked frames cannot dominate the fit
     fk = np.array([max((c.k for c in e.clusters), default=0) for e in evidence if e.ok])
-    mk = np.array([c.k for e in evidence for c in e.objects])
-    mn = np.array([c.n for e in evidence for c in e.objects])
+    objs = [c for e in evidence for c in e.objects]
+    mk, mn = np.array([c.k for c in objs]), np.array([c.n for c in objs])
+    gk, gn, gp = (np.array([getattr(c, a) for c in objs]) for a in ("gap_k", "gap_n", "gap_p0"))
     tcal = calibrate_time(time, cfg) if time is not None else None
     return Calibration(
-        scale, gnull, NegBinomialNull.fit(fk, cfg.trim_p), BetaBinomialNull.fit(mk, mn, cfg.trim_p), tcal
+        scale,
+        gnull,
+        NegBinomialNull.fit(fk, cfg.trim_p),
+        BetaBinomialNull.fit(mk, mn, cfg.trim_p),
+        tcal,
+        GapNull.fit(gk, gn, gp, cfg.trim_p),
     )
 
 
@@ -163,14 +179,18 @@ def _residual_means(evidence: list[FrameEvidence], scale: float, cfg: IntegrityC
 
 
 # ------------------------------------------------------------------------------------------------ tests
-def _local(name: str, clusters, null, alpha: float) -> tuple[TestResult, np.ndarray]:
+def _local(name: str, clusters, null, alpha: float, gap: GapNull | None = None) -> tuple[TestResult, np.ndarray]:
     """The local tests of one frame combined by BH: the family p-value is the smallest adjusted p.
-    Free space tests each cluster's contradicting count ``k``; missing return ``k`` of ``n`` rays."""
+    Free space tests each cluster's contradicting count ``k``; missing return ``k`` of ``n`` rays through,
+    and with ``gap`` the object's scan gap, the two per object combined by Bonferroni (2 x the smaller p)."""
     if not clusters:
         return TestResult(name, alpha=alpha), np.zeros(0)
     k = np.array([c.k for c in clusters])
     n = np.array([c.n for c in clusters])
     p = null.p_value(k) if isinstance(null, NegBinomialNull) else null.p_value(k, n)
+    if gap is not None:
+        pg = gap.p_value(*(np.array([getattr(c, a) for c in clusters]) for a in ("gap_k", "gap_n", "gap_p0")))
+        p = np.minimum(1.0, 2.0 * np.minimum(p, pg))
     adj = bh_adjusted(p)
     i = int(np.argmin(adj))
     return TestResult(name, float(k[i]), float(n[i]), float(adj[i]), alpha), adj
@@ -197,7 +217,8 @@ def decide(evidence, time, digests, cal: Calibration, cfg: IntegrityConfig, orig
             ("missing_return", ev.objects, cal.missing_null),
         ):
             if name in cfg.tests:
-                tests[name], local_adj[name] = _local(name, clusters, null, cfg.alpha)
+                gap = cal.gap_null if name == "missing_return" else None
+                tests[name], local_adj[name] = _local(name, clusters, null, cfg.alpha, gap)
         for name, res in (("time_nis", nis[k]), ("time_cusum", cus[k]), ("duplicate", dup[k])):
             if name in cfg.tests:
                 tests[name] = res if res is not None else TestResult(name, alpha=cfg.alpha)
@@ -249,6 +270,7 @@ def _verdict(k: int, ran: list[TestResult], n_suspect: int, m: int) -> Integrity
 
 
 def _suspect(k: int, test: str, p: float, c, origin_world: np.ndarray) -> dict:
+    gap = {"gap_k": int(c.gap_k), "gap_n": int(c.gap_n)} if test == "missing_return" else {}
     return {
         "frame": k,
         "test": test,
@@ -259,7 +281,7 @@ def _suspect(k: int, test: str, p: float, c, origin_world: np.ndarray) -> dict:
         "n_points": int(c.n_points),
         "k": int(c.k),
         "n": int(c.n),
-    }
+    } | gap
 
 
 # ------------------------------------------------------------------------------------------------ driver

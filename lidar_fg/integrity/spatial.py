@@ -16,7 +16,10 @@ Evidence for the tests (:mod:`lidar_fg.integrity.detect` turns it into p-values)
   over the points that are not supported by the reference now;
 * free space: per cluster of unexplained target points, contradicted / verifiable counts;
 * missing return: per moving object the reference sees now, the target rays that pass through it
-  (``k``) against the target returns on it (``hit``); a deleted object leaves only rays passing through.
+  (``k``) against the target returns on it (``hit``); a deleted object leaves only rays passing through;
+  and the scan gap: the target's rays (at any range) inside the object's angular footprint against those
+  in a ring of cells around it. A real object is hit by rays as dense as around it; deleting its points
+  leaves a hole in the target's scan, since those rays returned from the object and from nothing else.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import binary_closing, binary_dilation
 from scipy.spatial import cKDTree
 
 from lidar_fg.geometry import transform_points
@@ -125,6 +129,11 @@ class Cluster:
     bbox_min: np.ndarray
     bbox_max: np.ndarray
     n_points: int
+    # missing return, scan gap: target rays (any range) in the object's angular footprint / in it and a ring
+    # around it, and the footprint's share of that area (a deleted object leaves a gap in the target's scan)
+    gap_k: int = 0
+    gap_n: int = 0
+    gap_p0: float = float("nan")
 
 
 @dataclass
@@ -273,10 +282,67 @@ def _missing_returns(points_map, origin, ref: ReferenceModel, j: int, cfg: Integ
     for index in objs:
         P = frame_pts[index]
         c = _object_rays(P, origin, u, rng_end, points_map, cfg)
-        if c is not None:
+        g = _scan_gap(P, origin, u, cfg)
+        if c is not None or g is not None:
             cen, lo, hi = _bbox(P)
-            out.append(Cluster(index, c[0], c[1], cen, lo, hi, len(index)))
+            k, n = c if c is not None else (0, 0)
+            gk, gn, gp = g if g is not None else (0, 0, float("nan"))
+            out.append(Cluster(index, k, n, cen, lo, hi, len(index), gk, gn, gp))
     return out
+
+
+def _scan_gap(P, origin, u, cfg: IntegrityConfig, ring_cells: int = 6):
+    """(rays in the footprint, rays in the footprint and the ring, the footprint's area share) of a reference
+    object's points ``P`` seen from the target ``origin`` along unit rays ``u``: directions projected on the
+    plane through the object's centre normal to the line of sight, in cells of ``object_hit_m / 2``;
+    footprint: the cells of the object's points (closed); ring: ``ring_cells`` cells around them past a
+    one-cell guard, except above it (sky). None unless the target's rays surround the object left, right
+    and below (at least ``min_verifiable`` each): at the edge of the scan an empty footprint is no
+    evidence. A deletion empties the cells wholly on the object; its edge cells keep rays that miss it."""
+    cen = P.mean(axis=0)
+    e = cen - origin
+    dc = float(np.linalg.norm(e))
+    if dc <= cfg.object_hit_m:
+        return None
+    e /= dc
+    a = np.cross(e, [0.0, 0.0, 1.0] if abs(e[2]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(e, a)
+    cell = cfg.object_hit_m / 2
+
+    def plane(V: np.ndarray) -> np.ndarray:  # gnomonic projection at the object's distance, in cells
+        return np.floor(dc * np.c_[V @ a, V @ b] / (V @ e)[:, None] / cell).astype(np.int64)
+
+    V = P - origin
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    obj = plane(V)
+    lo, hi = obj.min(axis=0) - 2 - ring_cells, obj.max(axis=0) + 3 + ring_cells
+    shape = tuple(hi - lo)
+    occ = np.zeros(shape, bool)
+    occ[obj[:, 0] - lo[0], obj[:, 1] - lo[1]] = True
+    sq = np.ones((3, 3), bool)
+    foot = binary_closing(occ, sq) | occ  # the object's cells, gaps between sparse reference points filled
+    guard = binary_dilation(foot, sq)  # one cell around it (pose error, its edge) counts nowhere
+    ring = binary_dilation(guard, np.ones((2 * ring_cells + 1,) * 2, bool)) & ~guard
+    ia, ib = np.nonzero(foot)  # grid axes: a (horizontal), b (down)
+    ga, gb = np.indices(shape)
+    ring &= gb >= ib.min()  # not above the object: rays into the sky return nothing, object or not
+    rows = (gb >= ib.min()) & (gb <= ib.max())  # beside the object
+    cols = (ga >= ia.min()) & (ga <= ia.max())  # under it
+    sides = (ring & rows & (ga < ia.min()), ring & rows & (ga > ia.max()), ring & cols & (gb > ib.max()))
+    half = float(np.hypot(*(shape))) * cell / 2  # the grid's angular radius, on the plane at dc
+    front = np.flatnonzero(u @ e > np.cos(np.arctan2(half, dc)))
+    if not len(front):
+        return None
+    q = plane(u[front]) - lo
+    inside = np.all((q >= 0) & (q < shape), axis=1)
+    q = q[inside]
+    in_f, in_r = foot[q[:, 0], q[:, 1]], ring[q[:, 0], q[:, 1]]
+    n = int(in_f.sum() + in_r.sum())
+    # a gap is only a gap inside the scan: the target's rays must surround the object (not at a scan edge)
+    if n == 0 or min(int(side[q[:, 0], q[:, 1]].sum()) for side in sides) < cfg.min_verifiable:
+        return None
+    return int(in_f.sum()), n, float(foot.sum() / (foot.sum() + ring.sum()))
 
 
 def _object_rays(P, origin, u, rng_end, points_map, cfg: IntegrityConfig):

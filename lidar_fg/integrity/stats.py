@@ -11,6 +11,8 @@ robustly (iterative trimming of the ones the current fit rejects at ``trim_p``):
   intra-cluster correlation ``rho`` (overdispersion) fitted by moments (Kleinman 1973).
 * :class:`NegBinomialNull`: a count ``k`` (contradicting points of a cluster) is negative binomial
   (overdispersed Poisson) with mean and variance fitted by moments in a forward search from the lower half.
+* :class:`GapNull`: the share of an object's footprint-and-ring rays that fall in its footprint
+  (beta-binomial around the footprint's area share), lower tail: a hole in the target's scan.
 * :class:`ScaledChi2Null`: a per-frame statistic ``x ~ s * chi2(dof)``, ``s`` fitted on the median.
 
 :func:`bh_adjusted` gives Benjamini-Hochberg adjusted p-values (FDR control across the many local tests of a
@@ -171,6 +173,63 @@ class BetaBinomialNull:
             null = cls(float(p0), rho, int(keep.sum()))
             new_keep = null.p_value(k, n) > trim_p
             if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+                break
+            keep = new_keep
+        return null
+
+
+@dataclass
+class GapNull:
+    """Scan gap of an object: ``k`` of the ``n`` target rays of its footprint and ring fall in the footprint,
+    whose area share is ``p0``; clean: beta-binomial with mean share ``p0`` shifted by the odds ratio ``c``
+    (rings reach into the sky or out of the field of view) and intra-object correlation ``rho``. Lower tail:
+    a deleted object leaves too few rays in its footprint."""
+
+    c: float = 1.0
+    rho: float = 0.05
+    n_fit: int = 0
+
+    def _ab(self, p0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = np.clip(self.c * p0 / (1.0 - p0 + self.c * p0), 1e-6, 1 - 1e-6)
+        s = (1.0 - self.rho) / self.rho
+        return p * s, (1.0 - p) * s
+
+    def p_value(self, k: np.ndarray, n: np.ndarray, p0: np.ndarray) -> np.ndarray:
+        k, n, p0 = np.asarray(k), np.asarray(n), np.asarray(p0, float)
+        ok = (n > 0) & np.isfinite(p0)
+        a, b = self._ab(np.where(ok, p0, 0.5))
+        return np.where(ok, betabinom.cdf(k, np.maximum(n, 1), a, b), 1.0)
+
+    def threshold(self, n: int, p0: float, alpha: float) -> float:
+        """Largest footprint count ``k`` with P(K <= k) <= alpha (-1: none)."""
+        a, b = self._ab(np.asarray(p0))
+        ok = np.flatnonzero(betabinom.cdf(np.arange(n + 1), n, a, b) <= alpha)
+        return float(ok[-1]) if len(ok) else -1.0
+
+    @classmethod
+    def fit(cls, k, n, p0, trim_p: float = 1e-3, iterations: int = 20, min_rho: float = 1e-3) -> GapNull:
+        """Moments on the objects the current fit does not put in the lower tail at ``trim_p`` (deleted
+        objects are there), from a loose start."""
+        k, n, p0 = (np.asarray(x, float) for x in (k, n, p0))
+        ok = (n > 1) & np.isfinite(p0)
+        k, n, p0 = k[ok], n[ok], p0[ok]
+        null = cls(1.0, 0.2, 0)
+        if len(k) < 3:
+            return cls(1.0, 0.2, len(k))
+        keep = null.p_value(k, n, p0) > trim_p
+        for _ in range(iterations):
+            if keep.sum() < 3:
+                break
+            kk, nn, pp = k[keep], n[keep], p0[keep]
+            odds = (kk.sum() + 0.5) / max((nn - kk).sum(), 1.0)
+            c = float(np.clip(odds / ((nn * pp).sum() / (nn * (1 - pp)).sum()), 0.1, 10.0))
+            pe = c * pp / (1 - pp + c * pp)
+            num = np.sum((kk - nn * pe) ** 2 - nn * pe * (1 - pe))
+            den = np.sum(nn * (nn - 1) * pe * (1 - pe))
+            rho = float(np.clip(num / den if den > 0 else min_rho, min_rho, 0.99))
+            null = cls(c, rho, int(keep.sum()))
+            new_keep = null.p_value(k, n, p0) > trim_p
+            if np.array_equal(new_keep, keep):
                 break
             keep = new_keep
         return null
