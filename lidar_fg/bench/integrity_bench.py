@@ -38,13 +38,28 @@ def attack_sets(n: int) -> dict[str, list[str]]:
     }
 
 
-def run_scenario(ctx: BenchContext, scenario: str, frames: int, seed: int) -> dict:
+def sweep_sets(n: int) -> dict[str, list[str]]:
+    """Sizes and distances (from the target at the attack's first frame): three attacks per copy, each on
+    its own 15 % of the frames, clean frames between them."""
+    r = [(int(a * n), int(b * n)) for a, b in ((0.1, 0.25), (0.4, 0.55), (0.7, 0.85))]
+    kinds = {
+        "small": ["fake_object:points=20,distance=5", "fake_object:points=20,distance=15", "tree:distance=5"],
+        "medium": ["fake_object:points=50,distance=10", "fake_object:points=50,distance=20", "tree:distance=30"],
+        "large": ["fake_object:points=200,distance=5", "fake_object:points=200,distance=20",
+                  "fake_object:points=100,distance=30,object=car"],
+    }
+    return {
+        name: [f"{a},start={s},end={e}" for a, (s, e) in zip(specs, r, strict=True)] for name, specs in kinds.items()
+    }
+
+
+def run_scenario(ctx: BenchContext, scenario: str, frames: int, seed: int, sets=attack_sets) -> dict:
     from lidar_fg.sim import simulate
     from lidar_fg.sim.attacks import attack_dataset
 
     clean = simulate(scenario, out=ctx.tmp / scenario, frames=frames, seed=seed, progress=False)
     out: dict = {"scenario": scenario, "seed": seed, "frames": frames, "targets": TARGETS}
-    for name, attacks in attack_sets(frames).items():
+    for name, attacks in sets(frames).items():
         root = attack_dataset(clean, ctx.tmp / f"{scenario}_{name}", attacks, seed=seed)
         with ctx.timer(f"{name}.detect_total"):
             run = detect(load_dataset(root))
@@ -75,3 +90,13 @@ def _playground(ctx: BenchContext) -> dict:
 @benchmark("integrity.street", "attacks + detect on street (roadside VLP-32C vs Avia on a car)")
 def _street(ctx: BenchContext) -> dict:
     return run_scenario(ctx, "street", 40 if ctx.quick else 150, seed=1)
+
+
+@benchmark("integrity.sweep.rooftop", "fake objects of 20-200 points at 5-30 m and trees at 5/30 m on rooftop")
+def _sweep_rooftop(ctx: BenchContext) -> dict:
+    return run_scenario(ctx, "rooftop", 40 if ctx.quick else 150, seed=1, sets=sweep_sets)
+
+
+@benchmark("integrity.sweep.playground", "fake objects of 20-200 points at 5-30 m and trees at 5/30 m on playground")
+def _sweep_playground(ctx: BenchContext) -> dict:
+    return run_scenario(ctx, "playground", 40 if ctx.quick else 150, seed=1, sets=sweep_sets)

@@ -179,21 +179,33 @@ def _residual_means(evidence: list[FrameEvidence], scale: float, cfg: IntegrityC
 
 
 # ------------------------------------------------------------------------------------------------ tests
-def _local(name: str, clusters, null, alpha: float, gap: GapNull | None = None) -> tuple[TestResult, np.ndarray]:
+def _local(name: str, clusters, null, alpha: float, gap: GapNull | None = None):
     """The local tests of one frame combined by BH: the family p-value is the smallest adjusted p.
     Free space tests each cluster's contradicting count ``k``; missing return ``k`` of ``n`` rays through,
-    and with ``gap`` the object's scan gap, the two per object combined by Bonferroni (2 x the smaller p)."""
+    and with ``gap`` the object's scan gap, the two per object combined by Bonferroni (2 x the smaller p).
+    The statistic is the best cluster's ``k`` (dof ``n``); when its scan gap gave the smaller p, the rays
+    missing from its footprint (expected - observed, dof ``gap_n``). Returns (result, BH-adjusted p per
+    cluster, the statistic's threshold as a function of the per-cluster level)."""
     if not clusters:
-        return TestResult(name, alpha=alpha), np.zeros(0)
+        return TestResult(name, alpha=alpha), np.zeros(0), None
     k = np.array([c.k for c in clusters])
     n = np.array([c.n for c in clusters])
     p = null.p_value(k) if isinstance(null, NegBinomialNull) else null.p_value(k, n)
+    p_own = p.copy()
     if gap is not None:
         pg = gap.p_value(*(np.array([getattr(c, a) for c in clusters]) for a in ("gap_k", "gap_n", "gap_p0")))
         p = np.minimum(1.0, 2.0 * np.minimum(p, pg))
     adj = bh_adjusted(p)
     i = int(np.argmin(adj))
-    return TestResult(name, float(k[i]), float(n[i]), float(adj[i]), alpha), adj
+    c = clusters[i]
+    if gap is not None and pg[i] < p_own[i]:
+        expected = gap.expected(c.gap_n, c.gap_p0)
+        res = TestResult(name, float(expected - c.gap_k), float(c.gap_n), float(adj[i]), alpha)
+        return res, adj, lambda a: expected - gap.threshold(c.gap_n, c.gap_p0, a / 2)
+    res = TestResult(name, float(k[i]), float(n[i]), float(adj[i]), alpha)
+    if isinstance(null, NegBinomialNull):
+        return res, adj, null.threshold
+    return res, adj, lambda a: null.threshold(int(n[i]), a / (2 if gap is not None else 1))
 
 
 def decide(evidence, time, digests, cal: Calibration, cfg: IntegrityConfig, origin_world: np.ndarray):
@@ -206,6 +218,7 @@ def decide(evidence, time, digests, cal: Calibration, cfg: IntegrityConfig, orig
     for k, ev in enumerate(evidence):
         tests: dict[str, TestResult] = {}
         local_adj: dict[str, np.ndarray] = {}
+        local_thr: dict = {}
         if "global_chi2" in cfg.tests:
             tests["global_chi2"] = (
                 cal.global_null.test("global_chi2", m[k], int(n[k]), cfg.alpha)
@@ -218,14 +231,17 @@ def decide(evidence, time, digests, cal: Calibration, cfg: IntegrityConfig, orig
         ):
             if name in cfg.tests:
                 gap = cal.gap_null if name == "missing_return" else None
-                tests[name], local_adj[name] = _local(name, clusters, null, cfg.alpha, gap)
+                tests[name], local_adj[name], local_thr[name] = _local(name, clusters, null, cfg.alpha, gap)
         for name, res in (("time_nis", nis[k]), ("time_cusum", cus[k]), ("duplicate", dup[k])):
             if name in cfg.tests:
                 tests[name] = res if res is not None else TestResult(name, alpha=cfg.alpha)
         ran = [t for t in tests.values() if t.ran]
         a = cfg.alpha / max(len(ran), 1)
         for t in ran:
-            _set_level(t, a, cal, ev)
+            _set_level(t, a, cal)
+            if local_thr.get(t.test) is not None:  # the best cluster's threshold at rank 1 of BH (Bonferroni)
+                n_local = len(ev.clusters if t.test == "free_space" else ev.objects)
+                t.threshold = float(local_thr[t.test](a / max(n_local, 1)))
         n_suspect = 0
         for name, clusters in (("free_space", ev.clusters), ("missing_return", ev.objects)):
             adj = local_adj.get(name)
@@ -242,17 +258,13 @@ def decide(evidence, time, digests, cal: Calibration, cfg: IntegrityConfig, orig
     return rows, all_tests, suspects
 
 
-def _set_level(t: TestResult, a: float, cal: Calibration, ev: FrameEvidence) -> None:
+def _set_level(t: TestResult, a: float, cal: Calibration) -> None:
     t.alpha = a
     t.rejected = bool(t.p_value <= a)
     if t.test in ("global_chi2", "time_nis") and np.isfinite(t.dof):
         t.threshold = float(chi2.isf(a, t.dof))
     elif t.test == "time_cusum" and cal.time is not None:
         t.threshold = cal.time.cusum_threshold(a)
-    elif t.test == "free_space":  # threshold on the best cluster's count (BH at rank 1 = Bonferroni)
-        t.threshold = cal.free_null.threshold(a / max(len(ev.clusters), 1))
-    elif t.test == "missing_return" and np.isfinite(t.dof):
-        t.threshold = cal.missing_null.threshold(int(t.dof), a / max(len(ev.objects), 1))
 
 
 def _verdict(k: int, ran: list[TestResult], n_suspect: int, m: int) -> IntegrityRow:

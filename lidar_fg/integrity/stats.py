@@ -200,6 +200,10 @@ class GapNull:
         a, b = self._ab(np.where(ok, p0, 0.5))
         return np.where(ok, betabinom.cdf(k, np.maximum(n, 1), a, b), 1.0)
 
+    def expected(self, n: float, p0: float) -> float:
+        """Mean footprint count of a clean object with ``n`` rays and area share ``p0``."""
+        return float(n * self.c * p0 / (1.0 - p0 + self.c * p0))
+
     def threshold(self, n: int, p0: float, alpha: float) -> float:
         """Largest footprint count ``k`` with P(K <= k) <= alpha (-1: none)."""
         a, b = self._ab(np.asarray(p0))
