@@ -24,14 +24,13 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lidar_fg.bench.registry import BenchContext, benchmark
+from lidar_fg.bench.registry import BenchContext, benchmark, code_state
 from lidar_fg.geometry import T_from_rpy, invert, make_T, rotation_angle_deg, rpy_from_T
 from lidar_fg.io.dataset import DatasetWriter, load_dataset, read_truth
 from lidar_fg.io.frames import read_frame
@@ -527,18 +526,6 @@ def case_line(r: dict) -> str:
             f"{extra}")
 
 
-def _git_state() -> str:
-    here = Path(__file__).resolve().parents[2]
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
-                              timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "lidar_fg"], cwd=here,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return f"{head}{' + uncommitted changes in lidar_fg/' if dirty else ''}"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-
-
 @benchmark("integrity.pjlab", "integrity on the real PJLab road scenes: top = reference, left/right = fixed "
                               "targets, tree / fake pedestrian injected, leave-one-scene-out nulls, alpha 0.01")
 def _pjlab(ctx: BenchContext) -> dict:
@@ -549,7 +536,7 @@ def _pjlab(ctx: BenchContext) -> dict:
         return {"skipped": msg}
     import lidar_fg.integrity.detect  # noqa: F401  (imported now, so the code state recorded is the one that runs)
 
-    code = _git_state()
+    code = code_state()
     with ctx.timer("build_cases"):
         cases, extr, rejected = build_cases(root, ctx.tmp / "cases", n_bands=1 if ctx.quick else 2)
     cfg = detect_config()

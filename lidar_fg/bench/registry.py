@@ -19,6 +19,7 @@ from __future__ import annotations
 import fnmatch
 import os
 import platform
+import subprocess
 import tempfile
 import time
 import traceback
@@ -98,7 +99,13 @@ def run(
     chosen = [b for n, b in benches.items() if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
     if not chosen:
         raise ValueError(f"no benchmark matches {patterns}; known: {', '.join(benches)}")
-    results = {"machine": machine_line(), "date": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": quick, "benchmarks": {}}
+    results = {
+        "machine": machine_line(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "code": code_state(),
+        "quick": quick,
+        "benchmarks": {},
+    }
     for b in chosen:
         echo(f"[bench] {b.name}: {b.description}")
         with tempfile.TemporaryDirectory(prefix="lidar_fg_bench_") as tmp:
@@ -130,6 +137,21 @@ def run(
     return results
 
 
+def code_state() -> str:
+    """The git commit of the running code, marked when ``lidar_fg/`` has uncommitted changes."""
+    here = Path(__file__).resolve().parents[2]
+    try:
+        git = ["git", "-C", str(here)]
+        head = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10)
+        status = [*git, "status", "--porcelain", "--untracked-files=no", "lidar_fg"]
+        dirty = subprocess.run(status, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    if head.returncode != 0:
+        return "unknown (not a git checkout)"
+    return head.stdout.strip() + (" + uncommitted changes in lidar_fg/" if dirty.stdout.strip() else "")
+
+
 def _fmt(v: object) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
@@ -139,7 +161,8 @@ def _fmt(v: object) -> str:
 def to_markdown(results: dict) -> str:
     lines = [
         f"Machine: {results['machine']}  ",
-        f"Date: {results['date']}" + (" (quick)" if results["quick"] else ""),
+        f"Date: {results['date']}" + (" (quick)" if results["quick"] else "") + "  ",
+        f"Code: {results.get('code', 'unknown')}",
         "",
         "| benchmark | timer | n | median ms | p95 ms |",
         "|---|---|---|---|---|",
