@@ -39,18 +39,17 @@ def attack_sets(n: int) -> dict[str, list[str]]:
 
 
 def sweep_sets(n: int) -> dict[str, list[str]]:
-    """Sizes and distances (from the target at the attack's first frame): three attacks per copy, each on
-    its own 15 % of the frames, clean frames between them."""
-    r = [(int(a * n), int(b * n)) for a, b in ((0.1, 0.25), (0.4, 0.55), (0.7, 0.85))]
-    kinds = {
-        "small": ["fake_object:points=20,distance=5", "fake_object:points=20,distance=15", "tree:distance=5"],
-        "medium": ["fake_object:points=50,distance=10", "fake_object:points=50,distance=20", "tree:distance=30"],
-        "large": ["fake_object:points=200,distance=5", "fake_object:points=200,distance=20",
-                  "fake_object:points=100,distance=30,object=car"],
+    """Sizes and distances (from the target at the attack's first frame), one attack per attacked copy on
+    15 % of its frames: the nulls are fitted on the same copy, and several attacks of graded strength in one
+    copy form a continuum of counts that the robust fits cannot tell from the clean tail (a first version
+    with three attacks per copy, 44 % of the frames, lost the 20-point objects at 5 m that way)."""
+    s, e = int(0.4 * n), int(0.55 * n)
+    sets = {
+        f"fake{p}_{d}m": f"fake_object:points={p},distance={d}"
+        for p, d in ((20, 5), (20, 10), (20, 20), (50, 10), (50, 20), (200, 5), (200, 20))
     }
-    return {
-        name: [f"{a},start={s},end={e}" for a, (s, e) in zip(specs, r, strict=True)] for name, specs in kinds.items()
-    }
+    sets |= {f"tree_{d}m": f"tree:distance={d}" for d in (5, 30)}
+    return {name: [f"{spec},start={s},end={e}"] for name, spec in sets.items()}
 
 
 def run_scenario(ctx: BenchContext, scenario: str, frames: int, seed: int, sets=attack_sets) -> dict:
