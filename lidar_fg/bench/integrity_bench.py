@@ -91,11 +91,14 @@ def _street(ctx: BenchContext) -> dict:
     return run_scenario(ctx, "street", 40 if ctx.quick else 150, seed=1)
 
 
-@benchmark("integrity.sweep.rooftop", "fake objects of 20-200 points at 5-30 m and trees at 5/30 m on rooftop")
+SWEEP = "one attack per copy: fake objects of 20-200 points at 5-20 m, trees at 5 and 30 m"
+
+
+@benchmark("integrity.sweep.rooftop", f"{SWEEP}, rooftop")
 def _sweep_rooftop(ctx: BenchContext) -> dict:
     return run_scenario(ctx, "rooftop", 40 if ctx.quick else 150, seed=1, sets=sweep_sets)
 
 
-@benchmark("integrity.sweep.playground", "fake objects of 20-200 points at 5-30 m and trees at 5/30 m on playground")
+@benchmark("integrity.sweep.playground", f"{SWEEP}, playground")
 def _sweep_playground(ctx: BenchContext) -> dict:
     return run_scenario(ctx, "playground", 40 if ctx.quick else 150, seed=1, sets=sweep_sets)

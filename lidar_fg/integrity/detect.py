@@ -198,8 +198,8 @@ def _local(name: str, clusters, null, alpha: float, gap: GapNull | None = None):
     adj = bh_adjusted(p)
     i = int(np.argmin(adj))
     c = clusters[i]
-    if gap is not None and pg[i] < p_own[i]:
-        expected = gap.expected(c.gap_n, c.gap_p0)
+    expected = gap.expected(c.gap_n, c.gap_p0) if gap is not None and c.gap_n > 0 else 0.0
+    if gap is not None and pg[i] < p_own[i] and expected > c.gap_k:
         res = TestResult(name, float(expected - c.gap_k), float(c.gap_n), float(adj[i]), alpha)
         return res, adj, lambda a: expected - gap.threshold(c.gap_n, c.gap_p0, a / 2)
     res = TestResult(name, float(k[i]), float(n[i]), float(adj[i]), alpha)
