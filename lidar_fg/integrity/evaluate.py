@@ -87,7 +87,11 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
             else float("nan"),
         }
         if a["kind"] in POINT_KINDS and sync is not None:
-            entry["iou"] = _localisation(ds, truth, sync, idx, boxes, a["kind"])
+            entry["iou"], changed = _localisation(ds, truth, sync, idx, boxes, a["kind"])
+            # points injected (removed) per attacked frame: 0 means the attack changed nothing there (e.g. the
+            # place is outside the target's view), so nothing could be detected
+            entry["points_median"] = float(np.median(changed)) if changed else float("nan")
+            entry["frames_unchanged"] = int(sum(c == 0 for c in changed))
         per_attack.append(entry)
     by_kind: dict[str, dict] = {}
     for e in per_attack:
@@ -114,14 +118,18 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
     return res
 
 
-def _localisation(ds, truth, sync, idx: np.ndarray, boxes: dict, kind: str) -> float:
-    """Mean over the attack's frames of the point IoU (removal: the covered share of removed points)."""
+def _localisation(ds, truth, sync, idx: np.ndarray, boxes: dict, kind: str) -> tuple[float, list[int]]:
+    """Mean over the attack's frames of the point IoU (removal: the covered share of removed points), and
+    the number of injected (removed) points of each frame with labels."""
     tgt = ds.target
-    vals = []
+    vals, changed = [], []
     for k in idx:
         lab = truth.attack_labels(tgt.name, int(tgt.stamps_ns[k]))
         if lab is None:
             continue
+        changed.append(
+            int(len(np.asarray(lab["removed"]).reshape(-1, 3)) if kind == "removal" else np.sum(lab["injected"]))
+        )
         row = [sync[c][k] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
         if not np.all(np.isfinite(row)):
             vals.append(0.0)
@@ -139,7 +147,7 @@ def _localisation(ds, truth, sync, idx: np.ndarray, boxes: dict, kind: str) -> f
             continue
         S = _inside(P, b) if b else np.zeros(len(P), bool)
         vals.append(float((S & inj).sum() / max((S | inj).sum(), 1)))
-    return float(np.mean(vals)) if vals else float("nan")
+    return (float(np.mean(vals)) if vals else float("nan")), changed
 
 
 def format_integrity(res: dict) -> str:
@@ -149,13 +157,16 @@ def format_integrity(res: dict) -> str:
         f"-{100 * res['false_alarm_ci95'][1]:.2f} %)",
         "  false-alarm rate at other levels (calibration): "
         + ", ".join(f"{a}: {100 * v:.1f} %" for a, v in res.get("false_alarm_rate_at", {}).items()),
-        f"  {'attack':58s} {'frames':>6s} {'detected':>9s} {'AUC':>6s} {'latency':>7s} {'IoU':>5s}",
+        f"  {'attack':58s} {'frames':>6s} {'detected':>9s} {'AUC':>6s} {'latency':>7s} {'IoU':>5s} {'points':>6s}",
     ]
     for e in res["per_attack"]:
         lat = "-" if e["latency_frames"] is None else str(e["latency_frames"])
         iou = f"{e['iou']:.2f}" if np.isfinite(e.get("iou", np.nan)) else "-"
+        pts = f"{e['points_median']:.0f}" if np.isfinite(e.get("points_median", np.nan)) else "-"
         lines.append(
             f"  {e['attack'][:58]:58s} {e['frames']:6d} {100 * e['detection_rate']:8.1f}% "
-            f"{e['auc']:6.3f} {lat:>7s} {iou:>5s}"
+            f"{e['auc']:6.3f} {lat:>7s} {iou:>5s} {pts:>6s}"
         )
+    if any(e.get("frames_unchanged") for e in res["per_attack"]):
+        lines.append("  (points: median injected / removed points per attacked frame; 0: the attack changed nothing)")
     return "\n".join(lines)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import os
 import shutil
 from collections import Counter
@@ -29,6 +30,8 @@ from lidar_fg.io.dataset import ATTACK_FRAME_COLUMNS, Dataset, load_dataset
 from lidar_fg.io.frames import read_frame, write_frame
 from lidar_fg.sim.meshes import _unit_sphere, rot_z
 from lidar_fg.types import Frame
+
+log = logging.getLogger(__name__)
 
 ATTACK_KINDS = ("tree", "fake_object", "removal", "replay", "delay", "freeze", "drift", "relocate")
 
@@ -1081,6 +1084,11 @@ def apply_attacks(root: str | Path, attacks: Iterable[str | Mapping], seed: int 
                          "start": pl.start, "end": pl.end, "target": ctx.name, "seed": int(seed),
                          "stream": pl.index, **pl.info})
     ctx.write_truth(resolved)
+    for r in resolved:  # an attack that changed no point of its frames cannot be detected: say so
+        changed = ctx.n_removed if r["kind"] == "removal" else ctx.n_injected
+        if r["kind"] in ("tree", "fake_object", "removal") and not changed[r["start"] : r["end"]].any():
+            log.warning("attack %s on %s: no point %s in frames %d-%d (outside the target's view?)", r["spec"],
+                        ctx.name, "removed" if r["kind"] == "removal" else "injected", r["start"], r["end"] - 1)
     return resolved
 
 
