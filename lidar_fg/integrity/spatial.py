@@ -315,6 +315,8 @@ def _scan_gap(P, origin, u, cfg: IntegrityConfig, ring_cells: int = 6):
 
     V = P - origin
     V /= np.linalg.norm(V, axis=1, keepdims=True)
+    if np.min(V @ e) < 0.5:  # spans more than 60 deg from its centre's direction: no plane to project on
+        return None
     obj = plane(V)
     lo, hi = obj.min(axis=0) - 2 - ring_cells, obj.max(axis=0) + 3 + ring_cells
     shape = tuple(hi - lo)
