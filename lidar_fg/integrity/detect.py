@@ -156,7 +156,7 @@ def calibrate(evidence: list[FrameEvidence], time: TimeEvidence | None, cfg: Int
     fk = np.array([max((c.k for c in e.clusters), default=0) for e in evidence if e.ok])
     objs = [c for e in evidence for c in e.objects]
     mk, mn = np.array([c.k for c in objs]), np.array([c.n for c in objs])
-    gk, gn, gp = (np.array([getattr(c, a) for c in objs]) for a in ("gap_k", "gap_n", "gap_p0"))
+    gk, gn, gp = _gap_arrays(objs)
     tcal = calibrate_time(time, cfg) if time is not None else None
     return Calibration(
         scale,
@@ -166,6 +166,11 @@ def calibrate(evidence: list[FrameEvidence], time: TimeEvidence | None, cfg: Int
         tcal,
         GapNull.fit(gk, gn, gp, cfg.trim_p),
     )
+
+
+def _gap_arrays(objects) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(gap_k, gap_n, gap_p0) of reference objects, as arrays."""
+    return tuple(np.array([getattr(c, a) for c in objects]) for a in ("gap_k", "gap_n", "gap_p0"))
 
 
 def _residual_means(evidence: list[FrameEvidence], scale: float, cfg: IntegrityConfig):
@@ -193,7 +198,7 @@ def _local(name: str, clusters, null, alpha: float, gap: GapNull | None = None):
     p = null.p_value(k) if isinstance(null, NegBinomialNull) else null.p_value(k, n)
     p_own = p.copy()
     if gap is not None:
-        pg = gap.p_value(*(np.array([getattr(c, a) for c in clusters]) for a in ("gap_k", "gap_n", "gap_p0")))
+        pg = gap.p_value(*_gap_arrays(clusters))
         p = np.minimum(1.0, 2.0 * np.minimum(p, pg))
     adj = bh_adjusted(p)
     i = int(np.argmin(adj))

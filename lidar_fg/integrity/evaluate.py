@@ -87,11 +87,13 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
             else float("nan"),
         }
         if a["kind"] in POINT_KINDS and sync is not None:
-            entry["iou"], changed = _localisation(ds, truth, sync, idx, boxes, a["kind"])
+            entry["iou"] = _localisation(ds, truth, sync, idx, boxes, a["kind"])
+        if a["kind"] in POINT_KINDS:
             # points injected (removed) per attacked frame: 0 means the attack changed nothing there (e.g. the
             # place is outside the target's view), so nothing could be detected
-            entry["points_median"] = float(np.median(changed)) if changed else float("nan")
-            entry["frames_unchanged"] = int(sum(c == 0 for c in changed))
+            changed = np.asarray(af["n_removed" if a["kind"] == "removal" else "n_injected"])[idx]
+            entry["points_median"] = float(np.median(changed))
+            entry["frames_unchanged"] = int(np.sum(changed == 0))
         per_attack.append(entry)
     by_kind: dict[str, dict] = {}
     for e in per_attack:
@@ -118,18 +120,14 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
     return res
 
 
-def _localisation(ds, truth, sync, idx: np.ndarray, boxes: dict, kind: str) -> tuple[float, list[int]]:
-    """Mean over the attack's frames of the point IoU (removal: the covered share of removed points), and
-    the number of injected (removed) points of each frame with labels."""
+def _localisation(ds, truth, sync, idx: np.ndarray, boxes: dict, kind: str) -> float:
+    """Mean over the attack's frames of the point IoU (removal: the covered share of removed points)."""
     tgt = ds.target
-    vals, changed = [], []
+    vals = []
     for k in idx:
         lab = truth.attack_labels(tgt.name, int(tgt.stamps_ns[k]))
         if lab is None:
             continue
-        changed.append(
-            int(len(np.asarray(lab["removed"]).reshape(-1, 3)) if kind == "removal" else np.sum(lab["injected"]))
-        )
         row = [sync[c][k] for c in ("x", "y", "z", "qx", "qy", "qz", "qw")]
         if not np.all(np.isfinite(row)):
             vals.append(0.0)
@@ -147,7 +145,7 @@ def _localisation(ds, truth, sync, idx: np.ndarray, boxes: dict, kind: str) -> t
             continue
         S = _inside(P, b) if b else np.zeros(len(P), bool)
         vals.append(float((S & inj).sum() / max((S | inj).sum(), 1)))
-    return (float(np.mean(vals)) if vals else float("nan")), changed
+    return float(np.mean(vals)) if vals else float("nan")
 
 
 def format_integrity(res: dict) -> str:
