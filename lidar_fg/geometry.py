@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -82,3 +84,23 @@ def orthonormalised(T: np.ndarray) -> np.ndarray:
     out = np.array(T, dtype=np.float64, copy=True)
     out[:3, :3] = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
     return out
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """3x3 rotation by ``yaw`` (rad) about z."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def heading(T: np.ndarray) -> float:
+    """Yaw (rad) of the +x axis of ``T``'s rotation projected on the horizontal plane."""
+    return float(np.arctan2(T[1, 0], T[0, 0]))
+
+
+@lru_cache(maxsize=8)
+def unit_sphere(resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (V, 3) and triangles (F, 3) of Open3D's unit UV sphere at ``resolution``."""
+    import open3d as o3d
+
+    m = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=resolution)
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64)

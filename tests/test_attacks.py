@@ -15,7 +15,7 @@ from lidar_fg.io.dataset import ATTACK_FRAME_COLUMNS, DatasetWriter, load_datase
 from lidar_fg.io.frames import read_frame
 from lidar_fg.io.tables import read_table
 from lidar_fg.sim import ATTACK_KINDS, AttackSpec, apply_attacks, attack_dataset, parse_attack_spec, simulate
-from lidar_fg.sim.meshes import rot_z
+from lidar_fg.geometry import rot_z
 from lidar_fg.types import Frame, ScannerInfo
 
 N = 12

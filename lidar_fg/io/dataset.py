@@ -25,7 +25,7 @@ import numpy as np
 from lidar_fg.errors import InputError
 from lidar_fg.io.frames import FRAME_EXTENSIONS, read_frame, write_frame
 from lidar_fg.io.nav import read_ahrs_csv, read_gnss_csv, write_ahrs_csv, write_gnss_csv
-from lidar_fg.io.tables import read_table, write_table
+from lidar_fg.io.tables import json_default, read_table, write_table
 from lidar_fg.types import AhrsSeries, Frame, GnssSeries, Recording, ScannerInfo
 
 TRUTH_COLUMNS = ("frame", "stamp", "t_true", "offset_true", "x", "y", "z", "qx", "qy", "qz", "qw", "attack")
@@ -294,7 +294,7 @@ class DatasetWriter:
     def close(self) -> Path:
         d = {"name": self.name, **({"crs": self.crs} if self.crs else {}), "scanners": list(self.scanners)}
         d.update({k: v for k, v in self.meta.items() if k not in d})
-        (self.root / "dataset.json").write_text(json.dumps(d, indent=2, default=_json_default) + "\n")
+        (self.root / "dataset.json").write_text(json.dumps(d, indent=2, default=json_default) + "\n")
         return self.root
 
     def __enter__(self) -> DatasetWriter:
@@ -303,13 +303,3 @@ class DatasetWriter:
     def __exit__(self, exc_type, *_) -> None:
         if exc_type is None:
             self.close()
-
-
-def _json_default(o: object) -> object:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -1,4 +1,4 @@
-"""Strict CSV tables with fixed columns (sync.csv, integrity.csv, truth, GNSS, AHRS).
+"""Strict CSV tables with fixed columns (sync.csv, integrity.csv, truth, GNSS, AHRS), and JSON values.
 
 Floats are written in their shortest round-trip form, NaN as ``nan``; readers name the file,
 line and column of anything they cannot parse.
@@ -16,7 +16,8 @@ import numpy as np
 from lidar_fg.errors import InputError
 
 
-def _fmt(v: object) -> str:
+def format_value(v: object) -> str:
+    """One CSV cell: booleans lower-case, floats in shortest round-trip form, NaN as ``nan``, None empty."""
     if isinstance(v, bool | np.bool_):
         return str(bool(v)).lower()
     if isinstance(v, int | np.integer):
@@ -37,7 +38,7 @@ def write_table(path: str | Path, columns: Sequence[str], rows: Iterable[Sequenc
             values = [row[c] for c in columns] if isinstance(row, Mapping) else list(row)
             if len(values) != len(columns):
                 raise ValueError(f"{path}: row has {len(values)} values for {len(columns)} columns")
-            w.writerow([_fmt(v) for v in values])
+            w.writerow([format_value(v) for v in values])
     return path
 
 
@@ -107,3 +108,14 @@ def _is_float(v: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+def json_default(o: object) -> object:
+    """``json.dumps(default=...)`` for numpy arrays and scalars and paths."""
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

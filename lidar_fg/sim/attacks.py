@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from lidar_fg.errors import ConfigError, InputError
-from lidar_fg.geometry import T_from_xyz_quat, invert, make_T, transform_points
+from lidar_fg.geometry import T_from_xyz_quat, heading, invert, make_T, rot_z, transform_points, unit_sphere
 from lidar_fg.io.dataset import ATTACK_FRAME_COLUMNS, Dataset, load_dataset
 from lidar_fg.io.frames import read_frame, write_frame
-from lidar_fg.sim.meshes import _unit_sphere, rot_z
+from lidar_fg.io.tables import json_default
 from lidar_fg.types import Frame
 
 log = logging.getLogger(__name__)
@@ -313,14 +313,14 @@ def _save_npz(path: Path, **arrays) -> None:
 
 
 def _write_csv(path: Path, header: list[str], rows: Iterable[list]) -> None:
-    from lidar_fg.io.tables import _fmt
+    from lidar_fg.io.tables import format_value
 
     def w(p: Path) -> None:
         with p.open("w", newline="") as fh:
             cw = csv.writer(fh, lineterminator="\n")
             cw.writerow(header)
             for r in rows:
-                cw.writerow([v if isinstance(v, str) else _fmt(v) for v in r])
+                cw.writerow([v if isinstance(v, str) else format_value(v) for v in r])
 
     path.parent.mkdir(parents=True, exist_ok=True)
     _atomic(path, w)
@@ -528,7 +528,7 @@ class _Ctx:
         if resolved:
             p = self.truth_dir / "attacks.json"
             old = json.loads(p.read_text()).get("attacks", []) if p.is_file() else []
-            text = json.dumps({"attacks": old + resolved}, indent=2, default=_json_default) + "\n"
+            text = json.dumps({"attacks": old + resolved}, indent=2, default=json_default) + "\n"
             _atomic(p, lambda q: q.write_text(text))
 
     def n_existing_attacks(self) -> int:
@@ -541,22 +541,7 @@ class _Ctx:
             raise InputError("invalid JSON", p) from None
 
 
-def _json_default(o: object) -> object:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 # ------------------------------------------------------------------------------------------------ helpers
-def _heading(T: np.ndarray) -> float:
-    """Yaw (rad, world) of the sensor's +x axis projected on the horizontal plane."""
-    return float(np.arctan2(T[1, 0], T[0, 0]))
-
-
 def _sample_fields(like: Frame, n: int, rng: np.random.Generator, period: float
                    ) -> tuple[np.ndarray | None, np.ndarray | None, dict[str, np.ndarray]]:
     """Per-point fields for ``n`` new points of frame ``like``: t uniform over its t range, intensity and
@@ -612,7 +597,7 @@ def tree_cloud(n: int, height: float, rng: np.random.Generator) -> tuple[np.ndar
     """A Point-E-like tree: ``n`` points uniform over the surface of a tapered trunk and a lumpy ellipsoid
     canopy, base centre at the origin, top exactly at ``height``. Returns the points and the shape drawn."""
     H = float(height)
-    v, tri = _unit_sphere(16)
+    v, tri = unit_sphere(16)
     crown_r = H * rng.uniform(0.24, 0.32)
     crown_v = H * rng.uniform(0.26, 0.34)
     # lumps: a few Gaussian bumps on the sphere of directions, plus fine jitter
@@ -699,7 +684,7 @@ def _plan(spec: AttackSpec, ctx: _Ctx, stamps_ns: list[int], index: int) -> _Pla
         ctx.require_pose(spec, "tree (a world-fixed object)")
         if p["x"] is None:
             T = ctx.pose(start, p["frame"])
-            h = _heading(T) + np.radians(p["bearing"])
+            h = heading(T) + np.radians(p["bearing"])
             info["x"], info["y"] = (float(T[0, 3] + p["distance"] * np.cos(h)),
                                     float(T[1, 3] + p["distance"] * np.sin(h)))
             info["position_from"] = f"distance/bearing from the target at frame {start}"
@@ -872,7 +857,7 @@ def _level_rotation(ctx: _Ctx, k: int) -> np.ndarray:
     if ctx.poses is None:
         return np.eye(3)
     R_ws = ctx.poses[k][:3, :3]
-    return R_ws.T @ rot_z(_heading(ctx.poses[k]))
+    return R_ws.T @ rot_z(heading(ctx.poses[k]))
 
 
 def _apply_fake_object(pl: _Plan, ctx: _Ctx, rng: np.random.Generator, each: _Each) -> None:

@@ -6,9 +6,10 @@ Every mesh carries a per-triangle reflectivity (0..1), used by the return model 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
+
+from lidar_fg.geometry import rot_z, unit_sphere
 
 
 @dataclass
@@ -47,11 +48,6 @@ class Mesh:
             np.concatenate([m.triangles + o for m, o in zip(meshes, offsets, strict=True)]),
             np.concatenate([m.reflectivity for m in meshes]),
         )
-
-
-def rot_z(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def rot_y(a: float) -> np.ndarray:
@@ -93,18 +89,10 @@ def cylinder(radius: float, height: float, base=(0.0, 0.0, 0.0), n: int = 12, re
     return Mesh(v, np.concatenate([side, caps]), refl)
 
 
-@lru_cache(maxsize=8)
-def _unit_sphere(resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    import open3d as o3d
-
-    m = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=resolution)
-    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64)
-
-
 def ellipsoid(radii, center=(0.0, 0.0, 0.0), resolution: int = 6, refl: float = 0.4,
               jitter: float = 0.0, rng: np.random.Generator | None = None) -> Mesh:
     """Ellipsoid; ``jitter`` > 0 perturbs vertices radially (lumpy foliage clumps, rocks)."""
-    v, t = _unit_sphere(resolution)
+    v, t = unit_sphere(resolution)
     v = v * np.asarray(radii, dtype=np.float64)
     if jitter > 0 and rng is not None:
         v = v * (1.0 + rng.uniform(-jitter, jitter, (len(v), 1)))
@@ -113,7 +101,7 @@ def ellipsoid(radii, center=(0.0, 0.0, 0.0), resolution: int = 6, refl: float = 
 
 def capsule(radius: float, length: float, resolution: int = 6, refl: float = 0.4) -> Mesh:
     """Capsule along z from z=0 down to z=-length (a hanging limb: origin at the joint)."""
-    v, t = _unit_sphere(resolution)
+    v, t = unit_sphere(resolution)
     v = v * radius
     half = length / 2 - radius
     v = v + np.where(v[:, 2:3] >= 0, [0, 0, half], [0, 0, -half])
