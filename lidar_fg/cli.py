@@ -111,7 +111,7 @@ def cmd_attack(args: argparse.Namespace) -> int:
 
 
 def _print_attacks(out: Path) -> None:
-    from lidar_fg.io.dataset import read_truth
+    from lidar_fg.io.truth import read_truth
 
     af = read_truth(out / "truth").attack_frames()
     n = len(af["frame"])

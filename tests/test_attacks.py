@@ -10,12 +10,12 @@ import pytest
 
 from lidar_fg.cli import main
 from lidar_fg.errors import ConfigError, InputError
-from lidar_fg.geometry import T_from_xyz_quat, invert, make_T, transform_points
-from lidar_fg.io.dataset import ATTACK_FRAME_COLUMNS, DatasetWriter, load_dataset, read_truth
+from lidar_fg.geometry import T_from_xyz_quat, invert, make_T, rot_z, transform_points
+from lidar_fg.io.dataset import DatasetWriter, load_dataset
 from lidar_fg.io.frames import read_frame
 from lidar_fg.io.tables import read_table
+from lidar_fg.io.truth import ATTACK_FRAME_COLUMNS, read_truth
 from lidar_fg.sim import ATTACK_KINDS, AttackSpec, apply_attacks, attack_dataset, parse_attack_spec, simulate
-from lidar_fg.geometry import rot_z
 from lidar_fg.types import Frame, ScannerInfo
 
 N = 12

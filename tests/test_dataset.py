@@ -9,7 +9,8 @@ import pytest
 from conftest import make_frame
 
 from lidar_fg.errors import InputError
-from lidar_fg.io.dataset import TRUTH_COLUMNS, DatasetWriter, load_dataset
+from lidar_fg.io.dataset import DatasetWriter, load_dataset
+from lidar_fg.io.truth import TRUTH_COLUMNS
 from lidar_fg.types import AhrsSeries, GnssSeries, Recording, ScannerInfo
 
 T_REF = np.array([[0, -1, 0, -10000.5], [1, 0, 0, -35000.25], [0, 0, 1, 12.0], [0, 0, 0, 1.0]])

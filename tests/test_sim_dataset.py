@@ -10,7 +10,8 @@ import pytest
 
 from lidar_fg.errors import LidarFgError
 from lidar_fg.geometry import T_from_xyz_quat
-from lidar_fg.io.dataset import TRUTH_COLUMNS, load_dataset, read_truth
+from lidar_fg.io.dataset import load_dataset
+from lidar_fg.io.truth import TRUTH_COLUMNS, read_truth
 from lidar_fg.sim import SCENARIOS, ScenarioConfig, simulate
 from lidar_fg.sim.clocks import TargetClock
 

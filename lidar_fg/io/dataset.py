@@ -1,4 +1,4 @@
-"""Dataset folders (DESIGN.md section 6): reading, writing, and the simulator's ``truth/``.
+"""Dataset folders (``docs/formats.md``): reading and writing; ``truth/`` is read by :mod:`lidar_fg.io.truth`.
 
 ```
 DATASET/
@@ -20,29 +20,12 @@ from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
 
-import numpy as np
-
 from lidar_fg.errors import InputError
 from lidar_fg.io.frames import FRAME_EXTENSIONS, read_frame, write_frame
 from lidar_fg.io.nav import read_ahrs_csv, read_gnss_csv, write_ahrs_csv, write_gnss_csv
-from lidar_fg.io.tables import json_default, read_table, write_table
+from lidar_fg.io.tables import json_default
+from lidar_fg.io.truth import Truth, read_json, read_truth, write_truth
 from lidar_fg.types import AhrsSeries, Frame, GnssSeries, Recording, ScannerInfo
-
-TRUTH_COLUMNS = ("frame", "stamp", "t_true", "offset_true", "x", "y", "z", "qx", "qy", "qz", "qw", "attack")
-#: truth/attack_frames.csv (written by lidar_fg.sim.attacks; see docs/attacks.md)
-ATTACK_FRAME_COLUMNS = ("frame", "stamp", "attack", "n_injected", "n_removed", "time_shift")
-
-
-def _read_json(path: Path) -> dict:
-    if not path.is_file():
-        raise InputError("file not found", path)
-    try:
-        d = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"invalid JSON ({e})", path) from None
-    if not isinstance(d, dict):
-        raise InputError("expected a JSON object", path)
-    return d
 
 
 def _frame_files(frames_dir: Path) -> tuple[list[int], list[Path]]:
@@ -67,65 +50,6 @@ def _frame_files(frames_dir: Path) -> tuple[list[int], list[Path]]:
 
 def _load_file_frame(paths: list[Path], stamps: list[int], i: int) -> Frame:
     return read_frame(paths[i], stamps[i])
-
-
-@dataclass
-class Truth:
-    """Simulator ground truth: per target frame columns of ``truth/frames.csv``, the attack list, and
-    (read on demand) per-point actor labels, actor tracks and reference frame times."""
-
-    frames: dict[str, np.ndarray]
-    attacks: list[dict] = field(default_factory=list)
-    root: Path | None = None
-
-    def __len__(self) -> int:
-        return len(self.frames["frame"])
-
-    def labels(self, scanner: str, stamp_ns: int) -> np.ndarray:
-        """Per-point actor id of one frame (0 static, > 0 actor), in the frame file's point order."""
-        path = self._path("labels", scanner, f"{stamp_ns}.npz")
-        with np.load(path) as d:
-            return d["label"]
-
-    def attack_frames(self) -> dict[str, np.ndarray]:
-        """Per target frame: ``frame, stamp, attack`` ('+'-joined kinds or 'none'), ``n_injected, n_removed,
-        time_shift`` (s) from ``truth/attack_frames.csv``; without that file, from ``frames.csv`` (zeros)."""
-        if self.root is not None and (self.root / "attack_frames.csv").is_file():
-            return read_table(self.root / "attack_frames.csv", ATTACK_FRAME_COLUMNS[:2] + ATTACK_FRAME_COLUMNS[3:],
-                              text_columns=["attack"])
-        n = len(self)
-        attack = self.frames.get("attack", np.asarray(["none"] * n, dtype=object))
-        return {"frame": self.frames["frame"], "stamp": self.frames["stamp"], "attack": attack,
-                "n_injected": np.zeros(n, np.int64), "n_removed": np.zeros(n, np.int64), "time_shift": np.zeros(n)}
-
-    def attack_labels(self, scanner: str, stamp_ns: int, n_points: int | None = None) -> dict[str, np.ndarray] | None:
-        """``injected`` (bool per point of the frame file) and ``removed`` ((M, 3) sensor frame) of an attacked
-        frame (``truth/attack_labels/<scanner>/<stamp_ns>.npz``). For a frame without that file (not attacked):
-        None, or all-False / empty when ``n_points`` is given."""
-        p = None if self.root is None else self.root / "attack_labels" / scanner / f"{stamp_ns}.npz"
-        if p is None or not p.is_file():
-            if n_points is None:
-                return None
-            return {"injected": np.zeros(int(n_points), bool), "removed": np.zeros((0, 3))}
-        with np.load(p) as d:
-            return {"injected": d["injected"].astype(bool), "removed": d["removed"].reshape(-1, 3)}
-
-    def actors(self) -> dict[str, np.ndarray]:
-        """Actor tracks: ``times`` (reference clock), ``ids``, ``kind``, ``positions`` (A, T, 3), ``yaw``,
-        ``visible``, ``sizes``, ``rig_id``."""
-        with np.load(self._path("actors.npz")) as d:
-            return {k: d[k] for k in d.files}
-
-    def reference_frames(self) -> dict[str, np.ndarray]:
-        return read_table(self._path("reference_frames.csv"), ["frame", "stamp", "t_true"])
-
-    def _path(self, *parts: str) -> Path:
-        if self.root is None:
-            raise InputError("truth has no folder to read from")
-        p = self.root.joinpath(*parts)
-        if not p.exists():
-            raise InputError("missing ground-truth file", p)
-        return p
 
 
 @dataclass
@@ -174,7 +98,7 @@ def load_dataset(root: str | Path) -> Dataset:
     root = Path(root)
     if not root.is_dir():
         raise InputError("dataset folder not found", root)
-    meta = _read_json(root / "dataset.json")
+    meta = read_json(root / "dataset.json")
     names = meta.get("scanners")
     if not isinstance(names, list) or not names:
         raise InputError("'scanners' must be a non-empty list of scanner names", root / "dataset.json")
@@ -185,7 +109,7 @@ def load_dataset(root: str | Path) -> Dataset:
         if not name:
             raise InputError(f"bad scanner entry {entry!r}", root / "dataset.json")
         sdir = root / name
-        sj = _read_json(sdir / "scanner.json")
+        sj = read_json(sdir / "scanner.json")
         try:
             info = ScannerInfo.from_dict(name, sj)
         except KeyError as e:
@@ -205,19 +129,6 @@ def load_dataset(root: str | Path) -> Dataset:
             where=sdir / "frames",
         )
     return Dataset(root=root, name=meta.get("name", root.name), recordings=recordings, crs=crs, meta=meta)
-
-
-def read_truth(truth_dir: str | Path) -> Truth:
-    """``truth/``; a folder with only ``attack_frames.csv`` (an attacked real recording) gives its columns."""
-    truth_dir = Path(truth_dir)
-    if not (truth_dir / "frames.csv").is_file() and (truth_dir / "attack_frames.csv").is_file():
-        cols = read_table(truth_dir / "attack_frames.csv", ATTACK_FRAME_COLUMNS[:2] + ATTACK_FRAME_COLUMNS[3:],
-                          text_columns=["attack"])
-    else:
-        cols = read_table(truth_dir / "frames.csv", TRUTH_COLUMNS[:-1], text_columns=["attack"])
-    attacks_path = truth_dir / "attacks.json"
-    attacks = _read_json(attacks_path).get("attacks", []) if attacks_path.is_file() else []
-    return Truth(cols, attacks, truth_dir)
 
 
 class DatasetWriter:
@@ -285,11 +196,8 @@ class DatasetWriter:
         return write_ahrs_csv(self.root / scanner / "ahrs.csv", ahrs)
 
     def write_truth(self, rows: Iterable[Mapping], attacks: Iterable[Mapping] = ()) -> Path:
-        """Write ``truth/frames.csv`` (columns :data:`TRUTH_COLUMNS`) and ``truth/attacks.json``."""
-        tdir = self.root / "truth"
-        write_table(tdir / "frames.csv", TRUTH_COLUMNS, rows)
-        (tdir / "attacks.json").write_text(json.dumps({"attacks": list(attacks)}, indent=2, default=float) + "\n")
-        return tdir
+        """Write ``truth/frames.csv`` (columns :data:`~lidar_fg.io.truth.TRUTH_COLUMNS`) and ``truth/attacks.json``."""
+        return write_truth(self.root / "truth", rows, attacks)
 
     def close(self) -> Path:
         d = {"name": self.name, **({"crs": self.crs} if self.crs else {}), "scanners": list(self.scanners)}

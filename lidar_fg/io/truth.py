@@ -1,0 +1,137 @@
+"""Ground truth of a dataset folder (``truth/``): the one reader and writer of its tables.
+
+```
+truth/frames.csv                          per target frame: stamp, t_true, offset_true, pose, attack (simulator)
+truth/attacks.json                        {"attacks": [...]} resolved attack specs
+truth/attack_frames.csv                   per target frame: attack kinds ('+'-joined or 'none'), points
+                                          injected/removed, time shift (attack injectors, docs/attacks.md)
+truth/attack_labels/<scanner>/<stamp_ns>.npz, truth/labels/<scanner>/<stamp_ns>.npz, actors.npz, reference_frames.csv
+```
+Truth is never read by ``sync`` or ``detect``; ``eval``, ``report`` and the benchmarks score against it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lidar_fg.errors import InputError
+from lidar_fg.io.tables import read_table, write_table
+
+TRUTH_COLUMNS = ("frame", "stamp", "t_true", "offset_true", "x", "y", "z", "qx", "qy", "qz", "qw", "attack")
+#: truth/attack_frames.csv (written by lidar_fg.attacks; see docs/attacks.md)
+ATTACK_FRAME_COLUMNS = ("frame", "stamp", "attack", "n_injected", "n_removed", "time_shift")
+
+
+
+NO_ATTACK = "none"
+
+
+def attack_kinds(attack: str | None) -> list[str]:
+    """The kinds of an ``attack`` cell ('tree+delay' -> ['tree', 'delay']; 'none', '' or None -> [])."""
+    a = (attack or "").strip()
+    return [] if a in ("", NO_ATTACK) else a.split("+")
+
+
+def read_attack_frames(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of ``truth/attack_frames.csv`` (:data:`ATTACK_FRAME_COLUMNS`; ``attack`` as text, ``frame`` integers)."""
+    cols = read_table(path, ATTACK_FRAME_COLUMNS[:2] + ATTACK_FRAME_COLUMNS[3:], text_columns=["attack"])
+    if cols["frame"].size and cols["frame"].dtype.kind != "i":
+        raise InputError("column 'frame' must hold integers", path)
+    return cols
+
+
+def write_truth(truth_dir: str | Path, rows: Iterable[Mapping], attacks: Iterable[Mapping] = ()) -> Path:
+    """Write ``truth/frames.csv`` (columns :data:`TRUTH_COLUMNS`) and ``truth/attacks.json``."""
+    tdir = Path(truth_dir)
+    write_table(tdir / "frames.csv", TRUTH_COLUMNS, rows)
+    (tdir / "attacks.json").write_text(json.dumps({"attacks": list(attacks)}, indent=2, default=float) + "\n")
+    return tdir
+
+
+def read_json(path: Path) -> dict:
+    """A JSON object from ``path``; :class:`InputError` naming the file when missing, invalid or not an object."""
+    if not path.is_file():
+        raise InputError("file not found", path)
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"invalid JSON ({e})", path) from None
+    if not isinstance(d, dict):
+        raise InputError("expected a JSON object", path)
+    return d
+
+
+
+@dataclass
+class Truth:
+    """Simulator ground truth: per target frame columns of ``truth/frames.csv``, the attack list, and
+    (read on demand) per-point actor labels, actor tracks and reference frame times."""
+
+    frames: dict[str, np.ndarray]
+    attacks: list[dict] = field(default_factory=list)
+    root: Path | None = None
+
+    def __len__(self) -> int:
+        return len(self.frames["frame"])
+
+    def labels(self, scanner: str, stamp_ns: int) -> np.ndarray:
+        """Per-point actor id of one frame (0 static, > 0 actor), in the frame file's point order."""
+        path = self._path("labels", scanner, f"{stamp_ns}.npz")
+        with np.load(path) as d:
+            return d["label"]
+
+    def attack_frames(self) -> dict[str, np.ndarray]:
+        """Per target frame: ``frame, stamp, attack`` ('+'-joined kinds or 'none'), ``n_injected, n_removed,
+        time_shift`` (s) from ``truth/attack_frames.csv``; without that file, from ``frames.csv`` (zeros)."""
+        if self.root is not None and (self.root / "attack_frames.csv").is_file():
+            return read_attack_frames(self.root / "attack_frames.csv")
+        n = len(self)
+        attack = self.frames.get("attack", np.asarray(["none"] * n, dtype=object))
+        return {"frame": self.frames["frame"], "stamp": self.frames["stamp"], "attack": attack,
+                "n_injected": np.zeros(n, np.int64), "n_removed": np.zeros(n, np.int64), "time_shift": np.zeros(n)}
+
+    def attack_labels(self, scanner: str, stamp_ns: int, n_points: int | None = None) -> dict[str, np.ndarray] | None:
+        """``injected`` (bool per point of the frame file) and ``removed`` ((M, 3) sensor frame) of an attacked
+        frame (``truth/attack_labels/<scanner>/<stamp_ns>.npz``). For a frame without that file (not attacked):
+        None, or all-False / empty when ``n_points`` is given."""
+        p = None if self.root is None else self.root / "attack_labels" / scanner / f"{stamp_ns}.npz"
+        if p is None or not p.is_file():
+            if n_points is None:
+                return None
+            return {"injected": np.zeros(int(n_points), bool), "removed": np.zeros((0, 3))}
+        with np.load(p) as d:
+            return {"injected": d["injected"].astype(bool), "removed": d["removed"].reshape(-1, 3)}
+
+    def actors(self) -> dict[str, np.ndarray]:
+        """Actor tracks: ``times`` (reference clock), ``ids``, ``kind``, ``positions`` (A, T, 3), ``yaw``,
+        ``visible``, ``sizes``, ``rig_id``."""
+        with np.load(self._path("actors.npz")) as d:
+            return {k: d[k] for k in d.files}
+
+    def reference_frames(self) -> dict[str, np.ndarray]:
+        return read_table(self._path("reference_frames.csv"), ["frame", "stamp", "t_true"])
+
+    def _path(self, *parts: str) -> Path:
+        if self.root is None:
+            raise InputError("truth has no folder to read from")
+        p = self.root.joinpath(*parts)
+        if not p.exists():
+            raise InputError("missing ground-truth file", p)
+        return p
+
+
+def read_truth(truth_dir: str | Path) -> Truth:
+    """``truth/``; a folder with only ``attack_frames.csv`` (an attacked real recording) gives its columns."""
+    truth_dir = Path(truth_dir)
+    if not (truth_dir / "frames.csv").is_file() and (truth_dir / "attack_frames.csv").is_file():
+        cols = read_attack_frames(truth_dir / "attack_frames.csv")
+    else:
+        cols = read_table(truth_dir / "frames.csv", TRUTH_COLUMNS[:-1], text_columns=["attack"])
+    attacks_path = truth_dir / "attacks.json"
+    attacks = read_json(attacks_path).get("attacks", []) if attacks_path.is_file() else []
+    return Truth(cols, attacks, truth_dir)
