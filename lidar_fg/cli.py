@@ -19,26 +19,10 @@ log = logging.getLogger("lidar_fg")
 
 # ------------------------------------------------------------------------------------------------ commands
 def cmd_info(args: argparse.Namespace) -> int:
-    from lidar_fg.io.dataset import load_dataset
+    from lidar_fg.io.dataset import describe_dataset, load_dataset
 
-    ds = load_dataset(args.dataset)
-    print(describe_dataset(ds))
+    print(describe_dataset(load_dataset(args.dataset)))
     return 0
-
-
-def describe_dataset(ds) -> str:
-    """A short human-readable summary of a dataset (reads the first frame of each scanner)."""
-    lines = [f"dataset {ds.name!r} at {ds.root} (crs: {ds.crs or 'local'})"]
-    for rec in ds.recordings.values():
-        lines.append(f"  {rec!r}")
-        if len(rec):
-            f = rec[0]
-            rate = (len(rec) - 1) / (rec.stamps[-1] - rec.stamps[0]) if len(rec) > 1 else float("nan")
-            lines.append(f"    first frame: {f!r}; measured rate {rate:.2f} Hz")
-    truth = ds.truth()
-    if truth is not None:
-        lines.append(f"  truth: {len(truth)} target frames, {len(truth.attacks)} attacks")
-    return "\n".join(lines)
 
 
 def cmd_import(args: argparse.Namespace) -> int:
@@ -100,7 +84,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_attack(args: argparse.Namespace) -> int:
-    from lidar_fg.sim.attacks import attack_dataset
+    from lidar_fg.attacks import attack_dataset
 
     out = attack_dataset(
         args.source, Path(args.out), args.attack, seed=args.seed, overwrite=args.overwrite, progress=not args.quiet
@@ -137,7 +121,7 @@ def cmd_sync(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from lidar_fg.evaluate import evaluate_run, format_eval
+    from lidar_fg.metrics.evaluate import evaluate_run, format_eval
 
     res = evaluate_run(args.dataset, args.out)
     print(format_eval(res))
@@ -162,21 +146,21 @@ def cmd_detect(args: argparse.Namespace) -> int:
     for k, v in paths.items():
         print(f"  {k:14s} {v}")
     if args.report:
-        from lidar_fg.integrity.report import write_report
+        from lidar_fg.report import write_report
 
         print(f"  {'report':14s} {write_report(args.out, args.dataset)}")
     return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from lidar_fg.integrity.report import write_report
+    from lidar_fg.report import write_report
 
     print(f"wrote {write_report(args.out, args.dataset)}")
     return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from lidar_fg.bench import all_benchmarks, run
+    from lidar_fg.bench.runner import all_benchmarks, run
 
     if args.list:
         for name, b in all_benchmarks().items():

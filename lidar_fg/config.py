@@ -1,7 +1,10 @@
 """Config objects: dataclasses with defaults that dump to and load from JSON, saved with every run.
 
 Subclass :class:`Config` with ``@dataclass``; nested configs are dataclass fields of Config type.
-Unknown keys on load are an error (a typo must not silently fall back to a default).
+Unknown keys on load are an error (a typo must not silently fall back to a default), and every value is
+checked against its field's type and, for string options, against the class's :attr:`Config.choices` when
+the config is built, so a bad config fails with :class:`~lidar_fg.errors.ConfigError` (CLI exit code 3)
+before any work starts. A subclass with its own ``__post_init__`` calls ``super().__post_init__()``.
 """
 
 from __future__ import annotations
@@ -10,14 +13,37 @@ import dataclasses
 import json
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, ClassVar, Self
+
+import numpy as np
 
 from lidar_fg.errors import ConfigError
 
 
 @dataclasses.dataclass
 class Config:
+    #: the allowed values of string fields (and of the elements of ``tuple[str, ...]`` fields), by field name
+    choices: ClassVar[Mapping[str, tuple[str, ...]]] = {}
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the field when a value has the wrong type or is not an option."""
+        hints = typing.get_type_hints(type(self))
+        name = type(self).__name__
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not _is_instance(v, hints[f.name]):
+                raise ConfigError(f"{name}.{f.name} must be {_type_text(hints[f.name])}, got {v!r}")
+        for field_name, options in self.choices.items():
+            v = getattr(self, field_name)
+            for item in v if isinstance(v, tuple) else (v,):
+                if item not in options:
+                    raise ConfigError(f"{name}.{field_name}: unknown option {item!r}; options: {', '.join(options)}")
+
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for f in dataclasses.fields(self):
@@ -40,7 +66,7 @@ class Config:
             if sub is not None and isinstance(value, dict):
                 kwargs[name] = sub.from_dict(value)
             elif typing.get_origin(typ) is tuple and isinstance(value, list):
-                kwargs[name] = tuple(value)
+                kwargs[name] = _as_tuples(value)
             else:
                 kwargs[name] = value
         return cls(**kwargs)
@@ -61,6 +87,8 @@ class Config:
             return cls.from_dict(json.loads(path.read_text()))
         except (OSError, json.JSONDecodeError) as e:
             raise ConfigError(f"{path}: cannot load config ({e})") from None
+        except ConfigError as e:
+            raise ConfigError(f"{path}: {e}") from None
 
 
 def _config_type(typ: Any) -> type[Config] | None:
@@ -71,3 +99,39 @@ def _config_type(typ: Any) -> type[Config] | None:
             if isinstance(a, type) and issubclass(a, Config):
                 return a
     return None
+
+
+def _as_tuples(value: object) -> object:
+    """JSON lists (nested too) as tuples, as tuple-typed fields hold them."""
+    return tuple(_as_tuples(v) for v in value) if isinstance(value, list | tuple) else value
+
+
+def _is_instance(v: object, typ: Any) -> bool:
+    """``v`` fits the field annotation ``typ`` (bool, int, float, str, Config, ``X | None``, tuples)."""
+    origin = typing.get_origin(typ)
+    if origin in (typing.Union, types.UnionType):
+        return any(_is_instance(v, a) for a in typing.get_args(typ))
+    if typ is type(None):
+        return v is None
+    if origin is tuple:
+        args = typing.get_args(typ)
+        if not isinstance(v, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_is_instance(x, args[0]) for x in v)
+        return len(v) == len(args) and all(_is_instance(x, a) for x, a in zip(v, args, strict=True))
+    if typ is float:
+        return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool | np.bool_)
+    if typ is int:
+        return isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+    if typ is bool:
+        return isinstance(v, bool | np.bool_)
+    if isinstance(typ, type):
+        return isinstance(v, typ)
+    return True  # an annotation this checker does not know: accepted
+
+
+def _type_text(typ: Any) -> str:
+    if isinstance(typ, type) and typing.get_origin(typ) is None:
+        return "a number" if typ is float else "an integer" if typ is int else typ.__name__
+    return str(typ).replace("typing.", "")

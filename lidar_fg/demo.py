@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from lidar_fg.io.dataset import load_dataset
+from lidar_fg.io.dataset import describe_dataset, load_dataset
 from lidar_fg.io.outputs import write_summary
 
 
@@ -46,8 +46,7 @@ def _plot_stages(ref, init, path: Path) -> Path:
 
 def run_demo(out: Path, frames: int = 60, seed: int = 1, echo=print) -> dict[str, Path]:
     """Simulate the default scenario into ``out/dataset`` and run the available stages on it."""
-    from lidar_fg.cli import describe_dataset
-    from lidar_fg.pipeline.evaluate import evaluate_initial_pose, evaluate_motion, evaluate_rig
+    from lidar_fg.metrics.pipeline import evaluate_initial_pose, evaluate_motion, evaluate_rig
     from lidar_fg.pipeline.run import PipelineConfig, build_reference_model, initialise_target
     from lidar_fg.sim import simulate
 
@@ -84,7 +83,7 @@ def run_demo(out: Path, frames: int = 60, seed: int = 1, echo=print) -> dict[str
         f"xy error median {r.get('rig_xy_error_median_m', float('nan')):.3f} m; "
         f"initial target position error median {r['init_t_error_median_m']:.2f} m"
     )
-    from lidar_fg.evaluate import evaluate_run, format_eval
+    from lidar_fg.metrics.evaluate import evaluate_run, format_eval
     from lidar_fg.sync import synchronise, write_outputs
 
     for method in ("fg", "paper"):
@@ -93,9 +92,9 @@ def run_demo(out: Path, frames: int = 60, seed: int = 1, echo=print) -> dict[str
         paths = write_outputs(out / f"sync_{method}", run)
         outputs[f"sync_{method}"] = paths["sync"]
         echo(format_eval(evaluate_run(ds_path, out / f"sync_{method}")))
+    from lidar_fg.attacks import attack_dataset
     from lidar_fg.integrity import detect, write_detect_outputs
-    from lidar_fg.integrity.report import write_report
-    from lidar_fg.sim.attacks import attack_dataset
+    from lidar_fg.report import write_report
 
     a, b = frames // 3, 2 * frames // 3
     echo(f"[demo] lidar-fg attack: a 4096-point tree 12 m from the target in frames {a}..{b - 1}")

@@ -29,16 +29,16 @@ from lidar_fg.config import Config
 class RegistrationConfig(Config):
     backend: str = "small_gicp"  # or "open3d"
     voxel_size: float = 0.2  # downsampling of both clouds
-    num_neighbors: int = 20  # for covariances; 10 is too few for dense spinning scans (DESIGN.md section 9)
+    # neighbours for the covariances; 10 is too few for dense spinning scans (in a probe the covariances became
+    # lines along a ring; 20-40 fixed it)
+    num_neighbors: int = 20
     max_correspondence_distance: float = 1.0
     max_iterations: int = 30
     num_threads: int = 2
     inflation: float = 1.0  # information divided by this (residual correlation), see module docstring
     min_inliers: int = 50
 
-    def __post_init__(self) -> None:
-        if self.backend not in ("small_gicp", "open3d"):
-            raise ValueError(f"RegistrationConfig.backend must be small_gicp or open3d, got {self.backend!r}")
+    choices = {"backend": ("small_gicp", "open3d")}
 
 
 @dataclass

@@ -29,6 +29,18 @@ from lidar_fg.estimation import (
     SmootherConfig,
 )
 from lidar_fg.geometry import invert, orthonormalised
+from lidar_fg.guarantee import (
+    OffsetLikelihood,
+    SequenceResult,
+    SimilarityConfig,
+    TargetPose,
+    TimeSimilarity,
+    prepare_map,
+    register_relative,
+    register_target_frame,
+    run_sequence,
+    twist_between,
+)
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
@@ -41,18 +53,6 @@ from lidar_fg.pipeline.run import (
     initialise_target,
 )
 from lidar_fg.progress import progress as progress_bar
-from lidar_fg.similarity import (
-    OffsetLikelihood,
-    SequenceResult,
-    SimilarityConfig,
-    TargetPose,
-    TimeSimilarity,
-    prepare_map,
-    register_relative,
-    register_target_frame,
-    run_sequence,
-    twist_between,
-)
 from lidar_fg.timing import Timings
 from lidar_fg.types import FrameStatus
 
@@ -79,6 +79,8 @@ class SyncConfig(Config):
     # docs/sync.md (the raw NEES ranges 50-16,000 across scenarios: one scalar cannot be honest everywhere).
     map_inflation: float = 4900.0
     odom_inflation: float = 570.0
+
+    choices = {"variant": ("frame", "continuous")}
 
 
 @dataclass

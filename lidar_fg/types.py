@@ -25,7 +25,7 @@ CLOCKS = ("gnss", "ntp", "free")
 
 
 class FrameStatus(StrEnum):
-    """Per-frame status of a synchronisation output row (DESIGN.md section 6)."""
+    """Per-frame status of a synchronisation output row (``docs/formats.md``)."""
 
     OK = "ok"
     UNVERIFIABLE = "unverifiable"

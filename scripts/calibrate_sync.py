@@ -20,9 +20,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from lidar_fg.geometry import T_from_xyz_quat, invert
+from lidar_fg.guarantee import run_sequence
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.pipeline.run import build_reference_model, gnss_in_map, initialise_target
-from lidar_fg.similarity import run_sequence
 from lidar_fg.sync import SyncConfig, navigation, smooth_sequence
 
 

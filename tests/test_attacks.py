@@ -1,4 +1,4 @@
-"""Attack injectors (lidar_fg.sim.attacks) checked against the truth they write and the clean dataset."""
+"""Attack injectors (lidar_fg.attacks) checked against the truth they write and the clean dataset."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lidar_fg.attacks import ATTACK_KINDS, AttackSpec, apply_attacks, attack_dataset, parse_attack_spec
 from lidar_fg.cli import main
 from lidar_fg.errors import ConfigError, InputError
 from lidar_fg.geometry import T_from_xyz_quat, invert, make_T, rot_z, transform_points
@@ -15,7 +16,7 @@ from lidar_fg.io.dataset import DatasetWriter, load_dataset
 from lidar_fg.io.frames import read_frame
 from lidar_fg.io.tables import read_table
 from lidar_fg.io.truth import ATTACK_FRAME_COLUMNS, read_truth
-from lidar_fg.sim import ATTACK_KINDS, AttackSpec, apply_attacks, attack_dataset, parse_attack_spec, simulate
+from lidar_fg.sim import simulate
 from lidar_fg.types import Frame, ScannerInfo
 
 N = 12

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from conftest import make_frame
 
-from lidar_fg.bench.registry import BenchContext, run, to_markdown
+from lidar_fg.bench.registry import BenchContext, to_markdown
+from lidar_fg.bench.runner import run
 from lidar_fg.cli import main
 from lidar_fg.config import Config
 from lidar_fg.errors import ConfigError
@@ -36,6 +37,57 @@ def test_config_round_trip_and_unknown_keys(tmp_path):
     assert back == c and isinstance(back.inner, Inner) and back.window == (-0.5, 0.5)
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['voxl'\]"):
         Outer.from_dict({"inner": {"voxl": 1}})
+
+
+@dataclass
+class Choosy(Config):
+    mode: str = "a"
+    names: tuple[str, ...] = ("p",)
+    sigma: float | None = None
+    count: int = 1
+    flag: bool = False
+
+    choices = {"mode": ("a", "b"), "names": ("p", "q")}
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"mode": "c"}, r"Choosy.mode: unknown option 'c'; options: a, b"),
+        ({"names": ["p", "r"]}, r"Choosy.names: unknown option 'r'"),
+        ({"sigma": "fast"}, r"Choosy.sigma must be float \| None, got 'fast'"),
+        ({"count": 1.5}, r"Choosy.count must be an integer, got 1.5"),
+        ({"count": True}, r"Choosy.count must be an integer"),
+        ({"flag": 1}, r"Choosy.flag must be bool, got 1"),
+        ({"names": "p"}, r"Choosy.names must be tuple\[str, ...\]"),
+    ],
+)
+def test_config_values_checked_when_built(values, message):
+    with pytest.raises(ConfigError, match=message):
+        Choosy.from_dict(values)
+    with pytest.raises(ConfigError, match=message):  # built in code, too
+        Choosy(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+    ok = Choosy.from_dict({"mode": "b", "names": ["q", "p"], "sigma": 2, "count": 3, "flag": True})
+    assert ok.names == ("q", "p") and ok.sigma == 2
+
+
+def test_cli_bad_config_is_exit_3_before_any_work(tmp_path, capsys):
+    from lidar_fg.integrity import DetectConfig
+    from lidar_fg.sync import SyncConfig
+
+    root = _dataset(tmp_path / "ds")
+    bad = SyncConfig().to_dict()
+    bad["pipeline"]["locate"]["method"] = "magic"
+    (tmp_path / "sync.json").write_text(json.dumps(bad))
+    assert main(["sync", str(root), "--out", str(tmp_path / "o"), "--config", str(tmp_path / "sync.json")]) == 3
+    err = capsys.readouterr().err
+    assert "sync.json" in err and "LocateConfig.method: unknown option 'magic'" in err
+    assert not (tmp_path / "o").exists()
+    bad = DetectConfig().to_dict()
+    bad["integrity"]["alpha"] = "0.01"
+    (tmp_path / "detect.json").write_text(json.dumps(bad))
+    assert main(["detect", str(root), "--out", str(tmp_path / "o"), "--config", str(tmp_path / "detect.json")]) == 3
+    assert "IntegrityConfig.alpha must be a number, got '0.01'" in capsys.readouterr().err
 
 
 def _dataset(root):

@@ -1,4 +1,4 @@
-"""Smoother and online synchroniser against synthetic truth (lidar_fg.estimation.synthetic).
+"""Smoother and online synchroniser against synthetic truth (lidar_fg.sim.synthetic).
 
 Tolerances come from measured runs (3 seeds x walk/car/fixed, 300 frames, 2-5 ms matches, 2 ms jitter,
 3 cm / 0.1 deg map registration): offset RMSE 1.1-1.8 ms, position RMSE 1.1-1.6 cm, offset NEES 0.6-1.05,
@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from lidar_fg.estimation import OnlineConfig, OnlineSynchronizer, Smoother
-from lidar_fg.estimation.synthetic import SyntheticConfig, evaluate, make_sequence
 from lidar_fg.io.outputs import SyncRow
+from lidar_fg.metrics.estimation import evaluate_estimates
+from lidar_fg.sim.synthetic import SyntheticConfig, make_sequence
 
 
 @pytest.fixture(scope="module", params=["walk", "car", "fixed"])
@@ -29,7 +30,7 @@ def test_recovers_offsets_and_poses(runs, mode: str) -> None:
     seq, smoothed, online, _ = runs
     est = smoothed.frames if mode == "offline" else online
     assert [e.frame for e in est] == list(range(len(seq.frames)))
-    m = evaluate(est, seq, skip=10)
+    m = evaluate_estimates(est, seq, skip=10)
     assert m["offset_rmse_ms"] < 3.0, m
     assert m["offset_p95_ms"] < 6.0, m
     assert m["position_rmse_m"] < 0.03, m
@@ -40,7 +41,7 @@ def test_recovers_offsets_and_poses(runs, mode: str) -> None:
 def test_sigmas_are_honest(runs, mode: str) -> None:
     """NEES of the offset (1 dof) and of the pose (per dof) close to 1 with correct input covariances."""
     seq, smoothed, online, _ = runs
-    m = evaluate(smoothed.frames if mode == "offline" else online, seq, skip=10)
+    m = evaluate_estimates(smoothed.frames if mode == "offline" else online, seq, skip=10)
     assert 0.5 < m["offset_nees"] < 1.6, m
     assert 0.5 < m["pose_nees_per_dof"] < 1.6, m
 

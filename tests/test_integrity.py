@@ -10,6 +10,7 @@ import pytest
 from scipy.stats import nbinom
 
 from lidar_fg.cli import main
+from lidar_fg.guarantee import OffsetLikelihood
 from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
 from lidar_fg.integrity.detect import TEST_COLUMNS
 from lidar_fg.integrity.spatial import _scan_gap
@@ -17,7 +18,6 @@ from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, GapNull, N
 from lidar_fg.integrity.temporal import cusum, duplicate_tests, frame_digest, glr_at
 from lidar_fg.io.outputs import read_integrity_csv
 from lidar_fg.io.tables import read_table
-from lidar_fg.similarity import OffsetLikelihood
 
 
 # ------------------------------------------------------------------------------------------------ statistics
@@ -183,7 +183,7 @@ def test_detect_writes_one_row_per_frame_and_flags_the_tree(detected):
     tree = truth["attack"] == "tree"
     assert tree.sum() == 15
     spoofed = rows["verdict"] == "spoofed"
-    assert spoofed[tree].mean() >= 0.9  # DESIGN target 99 %: measured by the benchmark on 150+ frames
+    assert spoofed[tree].mean() >= 0.9  # target 99 % (docs/design.md section 8): the benchmark measures 150+ frames
     assert spoofed[~tree].mean() <= 0.1  # clean frames (alpha = 0.01; 30 frames here)
     tests = read_table(out / "tests.csv", TEST_COLUMNS, text_columns=["test"])
     assert set(tests["test"]) <= set(TESTS)

@@ -19,42 +19,54 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidar_fg.bench import integrity_real_bench as irb
+from lidar_fg.bench.integrity_real_bench import analyse
+from lidar_fg.calib import refine_extrinsic
+from lidar_fg.integrity.folds import Case, calibration_folds, single_frame_config, sync_case
+from lidar_fg.io.pjlab import (
+    NO_TIME_STAMP_NS,
+    TARGETS,
+    hesai_dir,
+    list_scenes,
+    pjlab_root,
+    read_hesai_scene,
+    read_scene,
+    write_pair_dataset,
+)
 
-ROOT = irb.pjlab_root()
-HESAI = irb.hesai_dir(ROOT)
+ROOT = pjlab_root()
+HESAI = hesai_dir(ROOT)
 needs_data = pytest.mark.skipif(ROOT is None, reason="real recordings ../shared/data/real/pjlab are absent")
 needs_hesai = pytest.mark.skipif(HESAI is None, reason="real recordings ../shared/data/real/pjlab are absent")
 
 
 @pytest.fixture(scope="module")
 def scene_runs(tmp_path_factory):
+    from lidar_fg.attacks import attack_dataset
     from lidar_fg.integrity.detect import calibrate, detect, gather_evidence
-    from lidar_fg.sim.attacks import attack_dataset
 
     tmp = tmp_path_factory.mktemp("pjlab")
-    scenes = [irb.read_scene(p) for p in irb.list_scenes(ROOT)]
+    scenes = [read_scene(p) for p in list_scenes(ROOT)]
     test, others = scenes[0], scenes[1:]
     rig = others[0]  # the rig's extrinsics, refined on another scene
-    ex = {tg: irb.refine_extrinsic(rig.frames["top"].points, rig.frames[tg].points, rig.rough[tg]).T
-          for tg in irb.TARGETS}
-    cfg = irb.detect_config(cheap_reference=True)
+    ex = {tg: refine_extrinsic(rig.frames["top"].points, rig.frames[tg].points, rig.rough[tg]).T
+          for tg in TARGETS}
+    cfg = single_frame_config(cheap_reference=True)
     evidence = []  # clean left and right frames of the other scenes: 4 frames (the global null needs 3)
     for sc in others:
-        for tg in irb.TARGETS:
-            path = irb.write_pair_dataset(tmp / sc.name / tg, sc, tg, ex[tg])
-            _, sync = irb.sync_case(irb.Case(sc.name, tg, "none", path), cfg)
+        for tg in TARGETS:
+            path = write_pair_dataset(tmp / sc.name / tg, sc, tg, ex[tg])
+            _, sync = sync_case(Case(sc.name, tg, "none", path), cfg)
             evidence += gather_evidence(sync, cfg.integrity)
     cal = calibrate(evidence, None, cfg.integrity)
-    clean = irb.write_pair_dataset(tmp / test.name / "clean", test, "left", ex["left"])
+    clean = write_pair_dataset(tmp / test.name / "clean", test, "left", ex["left"])
     spec = {"kind": "tree", "start": 0, "end": 1, "points": 4096, "distance": 12.0, "bearing": 60.0}
     tree = attack_dataset(clean, tmp / test.name / "tree", [spec], seed=0)
     out = {}
     for kind, path in (("none", clean), ("tree", tree)):
-        case = irb.Case(test.name, "left", kind, path, None if kind == "none" else spec)
-        ds, sync = irb.sync_case(case, cfg)
+        case = Case(test.name, "left", kind, path, None if kind == "none" else spec)
+        ds, sync = sync_case(case, cfg)
         run = detect(ds, cfg, sync_run=sync, calibration=cal)
-        out[kind] = (ds, run, irb.analyse(case, ds, run))
+        out[kind] = (ds, run, analyse(case, ds, run))
     return out
 
 
@@ -94,43 +106,43 @@ HESAI_PEDESTRIAN = {"kind": "fake_object", "start": 0, "end": 1, "points": 60, "
 
 @pytest.fixture(scope="module")
 def hesai_runs(tmp_path_factory):
+    from lidar_fg.attacks import attack_dataset
     from lidar_fg.integrity.detect import calibrate, detect, gather_evidence
-    from lidar_fg.sim.attacks import attack_dataset
 
     tmp = tmp_path_factory.mktemp("hesai")
-    sc = irb.read_hesai_scene(HESAI)
+    sc = read_hesai_scene(HESAI)
     top = sc.frames[sc.reference].points
     # the full reference model: its ground planes explain the ground the QTs see near the rig, below the
     # Pandar64's field of view (without them qt_201's clean frame has a k = 6 of 12 free-space cluster)
-    cfg = irb.detect_config()
+    cfg = single_frame_config()
     cases = []
     for tg in sc.targets:
-        ex = irb.refine_extrinsic(top, sc.frames[tg].points, sc.rough[tg])
-        cases.append(irb.Case(sc.name, tg, "none", irb.write_pair_dataset(tmp / tg, sc, tg, ex.T), family="hesai"))
+        ex = refine_extrinsic(top, sc.frames[tg].points, sc.rough[tg])
+        cases.append(Case(sc.name, tg, "none", write_pair_dataset(tmp / tg, sc, tg, ex.T), family="hesai"))
     clean = next(c for c in cases if c.target == HESAI_TARGET)
-    ped = irb.Case(sc.name, HESAI_TARGET, "fake_object",
-                   attack_dataset(clean.path, tmp / "pedestrian", [HESAI_PEDESTRIAN], seed=3010), HESAI_PEDESTRIAN,
-                   family="hesai")
-    folds = irb.calibration_folds([*cases, ped], "per_family")
+    ped = Case(sc.name, HESAI_TARGET, "fake_object",
+               attack_dataset(clean.path, tmp / "pedestrian", [HESAI_PEDESTRIAN], seed=3010), HESAI_PEDESTRIAN,
+               family="hesai")
+    folds = calibration_folds([*cases, ped], "per_family")
     judged, pool = folds[f"{sc.name}/{HESAI_TARGET}"]
     evidence = []
     for c in cases:
         if c.name in pool:
-            evidence += gather_evidence(irb.sync_case(c, cfg)[1], cfg.integrity)
+            evidence += gather_evidence(sync_case(c, cfg)[1], cfg.integrity)
     cal = calibrate(evidence, None, cfg.integrity)
     out = {"pool": pool, "judged": judged, "cases": cases}
     for case in (clean, ped):
-        ds, sync = irb.sync_case(case, cfg)
+        ds, sync = sync_case(case, cfg)
         run = detect(ds, cfg, sync_run=sync, calibration=cal)
-        out[case.kind] = (ds, run, irb.analyse(case, ds, run))
+        out[case.kind] = (ds, run, analyse(case, ds, run))
     return out
 
 
 @needs_hesai
 def test_hesai_scene_reads_without_time_and_calibrates_leave_one_target_out(hesai_runs):
-    sc = irb.read_hesai_scene(HESAI)
+    sc = read_hesai_scene(HESAI)
     assert sc.reference == "p64" and sc.targets == ("qt_201", "qt_202", "qt_203", "qt_204")
-    assert all(f.stamp_ns == irb.NO_TIME_STAMP_NS and f.t is None for f in sc.frames.values())
+    assert all(f.stamp_ns == NO_TIME_STAMP_NS and f.t is None for f in sc.frames.values())
     others = {f"{sc.name}/{tg}/clean" for tg in sc.targets if tg != HESAI_TARGET}
     assert set(hesai_runs["pool"]) == others  # the held-out target's frames never enter its nulls
     assert f"{sc.name}/{HESAI_TARGET}/clean" in hesai_runs["judged"]
@@ -156,16 +168,16 @@ def test_hesai_fake_pedestrian_is_detected_where_the_truth_puts_it(hesai_runs):
 
 # ------------------------------------------------------------------------------------------------ no data
 def test_calibration_folds_never_judge_a_case_with_its_own_frames():
-    C = irb.Case
+    C = Case
     cases = [C(s, tg, "none", Path("."), family="real_world") for s in ("a", "b", "c") for tg in ("left", "right")]
     cases += [C("h", tg, "none", Path("."), family="hesai") for tg in ("q1", "q2", "q3", "q4")]
     spec = {"distance": 6.0, "bearing": 0.0}
     cases += [C("a", "left", "tree", Path("."), spec, family="real_world"),
               C("h", "q2", "tree", Path("."), spec, family="hesai")]
-    pooled = irb.calibration_folds(cases, "pooled")
+    pooled = calibration_folds(cases, "pooled")
     assert set(pooled) == {"a", "b", "c", "h"}
     assert len(pooled["h"][1]) == 6 and len(pooled["a"][1]) == 8  # 4 real_world + 4 hesai frames
-    per = irb.calibration_folds(cases, "per_family")
+    per = calibration_folds(cases, "per_family")
     assert set(per) == {"a", "b", "c", "h/q1", "h/q2", "h/q3", "h/q4"}
     assert per["a"][1] == ["b/left/clean", "b/right/clean", "c/left/clean", "c/right/clean"]
     assert per["h/q2"][0] == ["h/q2/clean", "h/q2/tree@6m,0deg"]
@@ -178,7 +190,9 @@ def test_calibration_folds_never_judge_a_case_with_its_own_frames():
 
 
 def test_benchmark_skips_cleanly_without_the_data(monkeypatch, tmp_path):
-    from lidar_fg.bench.registry import BenchContext, all_benchmarks
+    from lidar_fg.bench import integrity_real_bench as irb
+    from lidar_fg.bench.registry import BenchContext
+    from lidar_fg.bench.runner import all_benchmarks
 
     monkeypatch.setattr(irb, "pjlab_root", lambda: None)
     out = all_benchmarks()["integrity.pjlab"].func(BenchContext(tmp=tmp_path))

@@ -256,7 +256,7 @@ def test_global_registration_on_a_simulated_playground(tmp_path):
     """The fixed target of a small simulated playground (8 frames, seed 1: FPFH + RANSAC gave 15.6 m / 21.9 deg
     on 40 frames) located against the reference's map, checked against the simulator's truth."""
     from lidar_fg.io import load_dataset
-    from lidar_fg.pipeline.evaluate import evaluate_initial_pose
+    from lidar_fg.metrics.pipeline import evaluate_initial_pose
     from lidar_fg.pipeline.run import build_reference_model, initialise_target
     from lidar_fg.sim import simulate
 

@@ -1,5 +1,5 @@
-"""``lidar_fg.integrity.report``: metric helpers against hand-computed values, and the HTML report of a
-synthetic ``detect`` output folder (numbers in the page recomputed here from the same rows)."""
+"""``lidar_fg.metrics.rates`` (the metric helpers) against hand-computed values, and ``lidar_fg.report``: the
+HTML report of a synthetic ``detect`` output folder (numbers in the page recomputed here from the same rows)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ from scipy.stats import chi2
 
 from lidar_fg.errors import InputError
 from lidar_fg.io.outputs import (
+    TEST_COLUMNS,
     IntegrityRow,
     SyncRow,
     write_integrity_csv,
@@ -22,8 +23,11 @@ from lidar_fg.io.outputs import (
     write_sync_csv,
 )
 from lidar_fg.io.tables import write_table
+from lidar_fg.io.truth import ATTACK_FRAME_COLUMNS, attack_kinds
+from lidar_fg.report.figures import FIGURES
 
-report = importlib.import_module("lidar_fg.integrity.report")
+report = importlib.import_module("lidar_fg.report")
+rates = importlib.import_module("lidar_fg.metrics.rates")
 
 N = 80
 TESTS = ("global_chi2", "free_space", "missing_return", "time_nis", "time_cusum", "duplicate")
@@ -42,7 +46,7 @@ ALPHA = 0.01
     ],
 )
 def test_rate_with_ci_matches_published_wilson_intervals(k, n, low, high):
-    r = report.rate_with_ci(k, n)
+    r = rates.rate_with_ci(k, n)
     assert (r.k, r.n) == (k, n)
     assert r.rate == pytest.approx(k / n)
     assert r.low == pytest.approx(low, abs=6e-5)
@@ -50,60 +54,60 @@ def test_rate_with_ci_matches_published_wilson_intervals(k, n, low, high):
 
 
 def test_rate_with_ci_edge_cases():
-    r = report.rate_with_ci(0, 0)
+    r = rates.rate_with_ci(0, 0)
     assert math.isnan(r.rate) and (r.low, r.high) == (0.0, 1.0)
     assert str(r) == "0/0 (no frames)"
-    assert str(report.rate_with_ci(1, 10)) == "1/10 = 10.0% [1.8, 40.4]%"
-    wider = report.rate_with_ci(5, 10, confidence=0.99)
+    assert str(rates.rate_with_ci(1, 10)) == "1/10 = 10.0% [1.8, 40.4]%"
+    wider = rates.rate_with_ci(5, 10, confidence=0.99)
     assert wider.low < 0.2366 and wider.high > 0.7634
     for k, n in ((3, 2), (-1, 5)):
         with pytest.raises(ValueError):
-            report.rate_with_ci(k, n)
+            rates.rate_with_ci(k, n)
 
 
 def test_roc_curve_hand_computed():
     scores = [0.9, 0.8, 0.7, 0.6, 0.55, 0.4]
     labels = [1, 1, 0, 1, 0, 0]
-    fpr, tpr, thr = report.roc_curve(scores, labels)
+    fpr, tpr, thr = rates.roc_curve(scores, labels)
     np.testing.assert_allclose(fpr, [0, 0, 0, 1 / 3, 1 / 3, 2 / 3, 1])
     np.testing.assert_allclose(tpr, [0, 1 / 3, 2 / 3, 2 / 3, 1, 1, 1])
     assert thr[0] == np.inf
     np.testing.assert_allclose(thr[1:], scores)
     # Mann-Whitney: of the 3 x 3 (pos, neg) pairs, 8 have the positive ranked higher
-    assert report.auc(fpr, tpr) == pytest.approx(8 / 9)
-    assert report.roc_auc(scores, labels) == pytest.approx(8 / 9)
+    assert rates.auc(fpr, tpr) == pytest.approx(8 / 9)
+    assert rates.roc_auc(scores, labels) == pytest.approx(8 / 9)
 
 
 def test_roc_ties_are_one_diagonal_step():
-    fpr, tpr, _ = report.roc_curve([2.0, 1.0, 1.0, 1.0, 0.0], [1, 1, 0, 0, 0])
+    fpr, tpr, _ = rates.roc_curve([2.0, 1.0, 1.0, 1.0, 0.0], [1, 1, 0, 0, 0])
     np.testing.assert_allclose(fpr, [0, 0, 2 / 3, 1])
     np.testing.assert_allclose(tpr, [0, 0.5, 1, 1])
     # pairs: pos 2.0 beats all 3 negatives; pos 1.0 ties two (1/2 each) and beats one -> (3 + 2) / 6
-    assert report.roc_auc([2.0, 1.0, 1.0, 1.0, 0.0], [1, 1, 0, 0, 0]) == pytest.approx(5 / 6)
-    assert report.roc_auc([1.0, 1.0], [1, 0]) == pytest.approx(0.5)
+    assert rates.roc_auc([2.0, 1.0, 1.0, 1.0, 0.0], [1, 1, 0, 0, 0]) == pytest.approx(5 / 6)
+    assert rates.roc_auc([1.0, 1.0], [1, 0]) == pytest.approx(0.5)
 
 
 def test_auc_separable_is_one_and_random_is_half():
     rng = np.random.default_rng(3)
     y = rng.random(4000) < 0.3
-    assert report.roc_auc(np.where(y, 5.0, 0.0) + rng.random(4000), y) == 1.0
-    assert report.roc_auc(np.where(y, 0.0, 5.0) + rng.random(4000), y) == 0.0
-    assert report.roc_auc(rng.random(4000), y) == pytest.approx(0.5, abs=0.03)
+    assert rates.roc_auc(np.where(y, 5.0, 0.0) + rng.random(4000), y) == 1.0
+    assert rates.roc_auc(np.where(y, 0.0, 5.0) + rng.random(4000), y) == 0.0
+    assert rates.roc_auc(rng.random(4000), y) == pytest.approx(0.5, abs=0.03)
 
 
 def test_roc_rejects_one_class_and_nan():
     with pytest.raises(ValueError, match="positives and negatives"):
-        report.roc_curve([0.1, 0.2], [1, 1])
+        rates.roc_curve([0.1, 0.2], [1, 1])
     with pytest.raises(ValueError, match="NaN"):
-        report.roc_curve([0.1, np.nan], [1, 0])
+        rates.roc_curve([0.1, np.nan], [1, 0])
     with pytest.raises(ValueError, match="non-decreasing"):
-        report.auc([0.0, 1.0, 0.5], [0.0, 1.0, 1.0])
+        rates.auc([0.0, 1.0, 0.5], [0.0, 1.0, 1.0])
 
 
 def test_frame_scores_and_attack_kinds():
-    np.testing.assert_allclose(report.frame_scores([1.0, 0.01, 0.0, np.nan]), [0.0, 2.0, 300.0, -1.0])
-    assert report.attack_kinds("inject+time_shift") == {"inject", "time_shift"}
-    assert report.attack_kinds("none") == set() and report.attack_kinds("") == set()
+    np.testing.assert_allclose(rates.frame_scores([1.0, 0.01, 0.0, np.nan]), [0.0, 2.0, 300.0, -1.0])
+    assert attack_kinds("inject+time_shift") == ["inject", "time_shift"]
+    assert attack_kinds("none") == [] and attack_kinds("") == [] and attack_kinds(None) == []
 
 
 # ------------------------------------------------------------------------------------------------ synthetic run
@@ -175,7 +179,7 @@ def make_run(
                     pv = float(chi2.sf(stat, dof))
                 rej = int(np.isfinite(pv) and pv <= alpha)
                 trows.append((i, name, stat, dof, pv, alpha, thr, rej, 1000 + i))
-        write_table(out / "tests.csv", report.TESTS_COLUMNS, trows)
+        write_table(out / "tests.csv", TEST_COLUMNS, trows)
 
     sus = []
     if suspects:
@@ -199,7 +203,7 @@ def make_run(
         shift = np.where([("time_shift" in a) for a in attack], 0.03, 0.0)
         rows = [(i, float(stamp[i]), attack[i], 4096 if "inject" in attack[i] else 0, 0, float(shift[i]))
                 for i in range(N)]  # fmt: skip
-        write_table(ds / "truth" / "attack_frames.csv", report.ATTACK_FRAMES_COLUMNS, rows)
+        write_table(ds / "truth" / "attack_frames.csv", ATTACK_FRAME_COLUMNS, rows)
 
     if summary:
         counts = {v: int((verdict == v).sum()) for v in ("clean", "spoofed", "unverifiable")}
@@ -236,8 +240,8 @@ def test_report_is_self_contained_with_all_figures(full_run):
     page, out = full_run["page"], full_run["out"]
     assert full_run["html"] == out / "report.html"
     assert 'src="http' not in page and "<script" not in page and 'href="http' not in page
-    assert page.count("data:image/png;base64,") == len(report.FIGURES) == 5
-    for name in report.FIGURES:
+    assert page.count("data:image/png;base64,") == len(FIGURES) == 5
+    for name in FIGURES:
         png = out / "figures" / f"{name}.png"
         assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert png.stat().st_size > 10_000
@@ -350,14 +354,14 @@ def test_bad_tests_csv_is_an_input_error(tmp_path):
     out = tmp_path / "out"
     write_integrity_csv(out / "integrity.csv", [IntegrityRow(i, "clean", 0.5) for i in range(3)])
     row = (0, "global_chi2", 1.0, 1.0, 0.3, 0.01, 6.6, 0, 10)
-    write_table(out / "tests.csv", report.TESTS_COLUMNS, [row, row])
+    write_table(out / "tests.csv", TEST_COLUMNS, [row, row])
     with pytest.raises(InputError, match="more than one row for frame 0") as e:
         report.load_report_inputs(out)
     assert e.value.path == out / "tests.csv"
-    write_table(out / "tests.csv", report.TESTS_COLUMNS, [(5, *row[1:])])
+    write_table(out / "tests.csv", TEST_COLUMNS, [(5, *row[1:])])
     with pytest.raises(InputError, match=r"0\.\.2"):
         report.load_report_inputs(out)
-    write_table(out / "tests.csv", report.TESTS_COLUMNS, [(0, *row[1:7], "maybe", 10)])
+    write_table(out / "tests.csv", TEST_COLUMNS, [(0, *row[1:7], "maybe", 10)])
     with pytest.raises(InputError, match="'rejected'"):
         report.load_report_inputs(out)
 
@@ -366,7 +370,7 @@ def test_rejected_column_accepts_booleans(tmp_path):
     out = tmp_path / "out"
     write_integrity_csv(out / "integrity.csv", [IntegrityRow(i, "clean", 0.5) for i in range(3)])
     rows = [(i, "free_space", 1.0 + i, 1.0, 0.5, 0.01, 6.6, rej, 10) for i, rej in enumerate((True, False, True))]
-    write_table(out / "tests.csv", report.TESTS_COLUMNS, rows)
+    write_table(out / "tests.csv", TEST_COLUMNS, rows)
     inp = report.load_report_inputs(out)
     np.testing.assert_array_equal(inp.tests["free_space"].rejected, [True, False, True])
     m = report.compute_metrics(inp)

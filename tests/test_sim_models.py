@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lidar_fg.attacks import parse_attack_spec
 from lidar_fg.errors import ConfigError
-from lidar_fg.sim import default_config, parse_attack_spec
+from lidar_fg.sim import default_config
 from lidar_fg.sim.clocks import ClockConfig, TargetClock
 from lidar_fg.sim.core import _timeline
 from lidar_fg.sim.meshes import box

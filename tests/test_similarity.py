@@ -8,22 +8,22 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from lidar_fg.paper import PaperConfig, PaperTimeGuarantee
-from lidar_fg.registration import RegistrationConfig
-from lidar_fg.similarity import (
+from lidar_fg.guarantee import (
     OffsetLikelihood,
+    PaperConfig,
+    PaperTimeGuarantee,
     TargetPose,
     TimeConfig,
     TimeSimilarity,
     deskew,
-    evaluate_offsets,
-    evaluate_poses,
     nearest_frame,
     remap_degenerate,
     run_sequence,
     summarise,
     twists_from_poses,
 )
+from lidar_fg.metrics.guarantee import evaluate_offsets, evaluate_poses
+from lidar_fg.registration import RegistrationConfig
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""Estimation core on synthetic sequences (lidar_fg.estimation.synthetic): online per-frame update time
+"""Estimation core on synthetic sequences (lidar_fg.sim.synthetic): online per-frame update time
 (iSAM2 fixed-lag, median / p95), offline batch smoothing time, offset RMSE and NEES of offset and pose.
 
 The synthetic measurements carry their true covariances, so NEES ~ 1 says the estimator's sigmas are honest
@@ -8,7 +8,8 @@ from __future__ import annotations
 
 from lidar_fg.bench.registry import BenchContext, benchmark
 from lidar_fg.estimation import OnlineSynchronizer, Smoother
-from lidar_fg.estimation.synthetic import SyntheticConfig, evaluate, make_sequence
+from lidar_fg.metrics.estimation import evaluate_estimates
+from lidar_fg.sim.synthetic import SyntheticConfig, make_sequence
 
 
 def run_sequence(ctx: BenchContext, cfg: SyntheticConfig, skip: int = 10) -> dict:
@@ -24,8 +25,9 @@ def run_sequence(ctx: BenchContext, cfg: SyntheticConfig, skip: int = 10) -> dic
     return {
         "frames": len(seq.frames),
         "outliers": int(seq.outlier.sum()),
-        "offline": evaluate(smoothed.frames, seq, skip) | {"seconds": smoothed.seconds, "steps": smoothed.n_steps},
-        "online": evaluate(online, seq, skip)
+        "offline": evaluate_estimates(smoothed.frames, seq, skip)
+        | {"seconds": smoothed.seconds, "steps": smoothed.n_steps},
+        "online": evaluate_estimates(online, seq, skip)
         | {"steps": sync.tracker.n_steps, "restarts": sync.n_restarts, "variables_at_end": sync.n_variables},
     }
 

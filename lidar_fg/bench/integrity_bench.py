@@ -1,13 +1,13 @@
 """Integrity on simulated scenarios: attacks injected into clean runs, ``detect`` at alpha = 0.01 and the
-metrics of :mod:`lidar_fg.integrity.evaluate` (false alarms on clean frames, detection per attack, AUC,
-latency, localisation) against the DESIGN.md section 8 targets."""
+metrics of :mod:`lidar_fg.metrics.integrity` (false alarms on clean frames, detection per attack, AUC,
+latency, localisation) against the targets of ``docs/design.md`` section 8."""
 
 from __future__ import annotations
 
 from lidar_fg.bench.registry import BenchContext, benchmark
 from lidar_fg.integrity import detect, write_detect_outputs
-from lidar_fg.integrity.evaluate import evaluate_integrity
 from lidar_fg.io.dataset import load_dataset
+from lidar_fg.metrics.integrity import evaluate_integrity
 
 TARGETS = {
     "false_alarm_rate": [0.002, 0.02],
@@ -53,8 +53,8 @@ def sweep_sets(n: int) -> dict[str, list[str]]:
 
 
 def run_scenario(ctx: BenchContext, scenario: str, frames: int, seed: int, sets=attack_sets) -> dict:
+    from lidar_fg.attacks import attack_dataset
     from lidar_fg.sim import simulate
-    from lidar_fg.sim.attacks import attack_dataset
 
     clean = simulate(scenario, out=ctx.tmp / scenario, frames=frames, seed=seed, progress=False)
     out: dict = {"scenario": scenario, "seed": seed, "frames": frames, "targets": TARGETS}

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from lidar_fg.bench.registry import BenchContext, benchmark
 from lidar_fg.io.dataset import load_dataset
-from lidar_fg.pipeline.evaluate import evaluate_initial_pose, evaluate_motion, evaluate_rig
+from lidar_fg.metrics.pipeline import evaluate_initial_pose, evaluate_motion, evaluate_rig
 from lidar_fg.pipeline.preprocess import preprocess_target
 from lidar_fg.pipeline.run import PipelineConfig, build_reference_model, initialise_target
 

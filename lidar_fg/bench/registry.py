@@ -16,13 +16,9 @@ describing the machine.
 
 from __future__ import annotations
 
-import fnmatch
 import os
 import platform
 import subprocess
-import tempfile
-import time
-import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -53,10 +49,8 @@ def benchmark(name: str, description: str = "") -> Callable:
     return deco
 
 
-def all_benchmarks() -> dict[str, Benchmark]:
-    """All benchmarks, importing the modules that define them."""
-    from lidar_fg.bench import entries  # noqa: F401  (registers on import)
-
+def registered() -> dict[str, Benchmark]:
+    """The benchmarks registered so far (by the modules imported), by name."""
     return dict(sorted(_REGISTRY.items()))
 
 
@@ -89,52 +83,6 @@ def machine_line() -> str:
         f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB, {platform.system()} {platform.release()}, "
         f"Python {platform.python_version()}, numpy {np.__version__}"
     )
-
-
-def run(
-    patterns: list[str] | None = None, out: Path | None = None, quick: bool = False, echo: Callable[[str], None] = print
-) -> dict:
-    """Run the benchmarks whose names match any glob in ``patterns``; write ``bench.json`` and ``bench.md``."""
-    benches = all_benchmarks()
-    chosen = [b for n, b in benches.items() if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
-    if not chosen:
-        raise ValueError(f"no benchmark matches {patterns}; known: {', '.join(benches)}")
-    results = {
-        "machine": machine_line(),
-        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        "code": code_state(),
-        "quick": quick,
-        "benchmarks": {},
-    }
-    for b in chosen:
-        echo(f"[bench] {b.name}: {b.description}")
-        with tempfile.TemporaryDirectory(prefix="lidar_fg_bench_") as tmp:
-            ctx = BenchContext(tmp=Path(tmp), quick=quick)
-            t0 = time.perf_counter()
-            try:
-                metrics, error = b.func(ctx) or {}, None
-            except Exception as e:  # a failing benchmark is reported, the others still run
-                metrics, error = {}, f"{type(e).__name__}: {e}"
-                echo(traceback.format_exc())
-            entry = {
-                "description": b.description,
-                "wall_s": time.perf_counter() - t0,
-                "timings": ctx.summary(),
-                "metrics": metrics,
-            }
-            if error:
-                entry["error"] = error
-            results["benchmarks"][b.name] = entry
-    md = to_markdown(results)
-    echo(md)
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        from lidar_fg.io.outputs import write_summary
-
-        write_summary(out / "bench.json", results)
-        (out / "bench.md").write_text(md)
-        echo(f"[bench] wrote {out / 'bench.json'} and {out / 'bench.md'}")
-    return results
 
 
 def code_state() -> str:

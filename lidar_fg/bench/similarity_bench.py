@@ -10,10 +10,11 @@ import numpy as np
 
 from lidar_fg.bench.registry import BenchContext, benchmark
 from lidar_fg.geometry import T_from_xyz_quat, invert, make_T, rotation_angle_deg
+from lidar_fg.guarantee import SimilarityConfig, run_sequence
 from lidar_fg.io.dataset import load_dataset
-from lidar_fg.pipeline.evaluate import evaluate_initial_pose
+from lidar_fg.metrics.guarantee import evaluate_offsets, evaluate_poses, figure15
+from lidar_fg.metrics.pipeline import evaluate_initial_pose
 from lidar_fg.pipeline.run import PipelineConfig, build_reference_model, initialise_target
-from lidar_fg.similarity import SimilarityConfig, evaluate_offsets, evaluate_poses, figure15, run_sequence
 
 REAL_PAIR = Path("/work/shared/data/real/small_gicp")
 

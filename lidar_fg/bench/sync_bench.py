@@ -1,11 +1,11 @@
 """End-to-end synchronisation on simulated scenarios: fg offline, fg online and the paper's method in the
-same process on the same data, evaluated against truth (DESIGN.md section 8 targets)."""
+same process on the same data, evaluated against truth (targets: ``docs/design.md`` section 8)."""
 
 from __future__ import annotations
 
 from lidar_fg.bench.registry import BenchContext, benchmark
-from lidar_fg.evaluate import evaluate_run
 from lidar_fg.io.dataset import load_dataset
+from lidar_fg.metrics.evaluate import evaluate_run
 from lidar_fg.sync import SyncConfig, synchronise, write_outputs
 
 TARGETS = {

@@ -1,4 +1,5 @@
-"""Factor-graph estimation (DESIGN.md section 4): factors, batch smoother, online iSAM2 synchroniser, Kalman clock.
+"""Factor-graph estimation (``docs/design.md`` section 4): factors, batch smoother, online iSAM2 synchroniser,
+Kalman clock.
 
     from lidar_fg.estimation import OnlineSynchronizer, Smoother, FrameMeasurements, Navigation
     sync = OnlineSynchronizer(nav=Navigation(gnss=gnss_map, lever_arm_sensor=lever, ahrs=ahrs))

@@ -2,7 +2,7 @@
 
 It predicts the offset of the next frame (and so the search window of the similarity stage) and gates
 time matches by their normalised innovation squared (NIS) against a chi-square threshold. The factor
-graph is the estimator of record (DESIGN.md section 9); this filter serves prediction and gating.
+graph is the estimator of record (``docs/design.md`` section 4); this filter serves prediction and gating.
 
 Model (the same as the graph's, :mod:`lidar_fg.estimation.factors`): the bias follows an integrated
 random walk; a match measures the frame offset ``bias + jitter`` with variance ``sigma^2 + jitter^2``.

@@ -1,6 +1,6 @@
 """The per-frame result of both modes and the status rule.
 
-Status (``sync.csv``, DESIGN.md section 6), decided on the evidence that entered the frame:
+Status (``sync.csv``, ``docs/formats.md``), decided on the evidence that entered the frame:
 
 * ``ok``: the frame is tied to the trusted reference by an accepted time match or a rig observation;
 * ``rejected``: the frame's time match was rejected as an outlier (NIS gate) and nothing else from the

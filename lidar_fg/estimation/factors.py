@@ -1,4 +1,4 @@
-"""Every factor of the estimation model (DESIGN.md section 4), built in one place for both modes.
+"""Every factor of the estimation model (``docs/design.md`` section 4), built in one place for both modes.
 
 Variables per target frame ``k`` (``gtsam.symbol_shorthand`` keys):
 
@@ -51,7 +51,7 @@ PPM = 1e-6  # unit of the drift variables D(k)
 
 @dataclass
 class FactorConfig(Config):
-    """Noise and robustness parameters of the factors (defaults: the simulator's sensors, DESIGN.md 7)."""
+    """Noise and robustness parameters of the factors (defaults: the simulator's sensors, docs/simulator.md)."""
 
     estimate_drift: bool = True
     clock_bias_rw: float = 1e-4  # s/sqrt(s): random walk of the clock bias (without drift, raise it)
@@ -85,10 +85,7 @@ class FactorConfig(Config):
     initial_pose_sigma_trans: float = 100.0  # m: pose prior on the first frame (the initial alignment)
     initial_pose_sigma_rot_deg: float = 90.0
 
-    def __post_init__(self) -> None:
-        for name in ("time_match_kernel", "gnss_kernel", "rig_kernel"):
-            if getattr(self, name) not in KERNELS:
-                raise ValueError(f"FactorConfig.{name} must be one of {KERNELS}, got {getattr(self, name)!r}")
+    choices = {"time_match_kernel": KERNELS, "gnss_kernel": KERNELS, "rig_kernel": KERNELS}
 
 
 def _robust(kind: str, k: float, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:

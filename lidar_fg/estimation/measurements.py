@@ -1,6 +1,6 @@
 """What the estimator consumes: one :class:`FrameMeasurements` per target frame plus :class:`Navigation`.
 
-Frames and conventions (DESIGN.md section 4):
+Frames and conventions (``docs/design.md`` section 4):
 
 * map frame = world shifted by a fixed origin (m); every pose is ``T_map_sensor`` (4x4).
 * ``stamp`` is the frame's stamp on the *target* clock (s); the true (reference / GNSS) time of the

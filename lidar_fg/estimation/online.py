@@ -51,6 +51,8 @@ class OnlineConfig(Config):
     # rooftop / playground unchanged (13.9 / 31.6 ms). `lidar-fg sync /tmp/st --mode online` + `lidar-fg eval`
     rig_buffer: int = 256  # buffered reference observations at most
 
+    choices = {"factorization": ("QR", "CHOLESKY")}
+
 
 class OnlineSynchronizer:
     """Push target frames (and optionally reference rig observations); get one estimate per frame."""

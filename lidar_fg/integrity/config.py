@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lidar_fg.config import Config
-from lidar_fg.sync import SyncConfig
+from lidar_fg.sync import MODES, SyncConfig
 
 TESTS = ("global_chi2", "free_space", "missing_return", "time_nis", "time_cusum", "duplicate")
 
@@ -42,6 +42,8 @@ class IntegrityConfig(Config):
     trim_p: float = 1e-3  # calibration: frames/clusters below this p under the current fit are left out
     seed: int = 0
 
+    choices = {"tests": TESTS}
+
 
 @dataclass
 class DetectConfig(Config):
@@ -50,3 +52,5 @@ class DetectConfig(Config):
     sync: SyncConfig = field(default_factory=SyncConfig)
     integrity: IntegrityConfig = field(default_factory=IntegrityConfig)
     mode: str = "offline"  # sync mode: "offline" | "online"
+
+    choices = {"mode": MODES}

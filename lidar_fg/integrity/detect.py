@@ -46,7 +46,7 @@ from lidar_fg.integrity.temporal import (
     time_tests,
 )
 from lidar_fg.io.dataset import Dataset
-from lidar_fg.io.outputs import IntegrityRow, write_integrity_csv, write_summary, write_suspects
+from lidar_fg.io.outputs import TEST_COLUMNS, IntegrityRow, write_integrity_csv, write_summary, write_suspects
 from lidar_fg.io.tables import write_table
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.sync import SyncRun, navigation, synchronise, write_outputs
@@ -54,7 +54,6 @@ from lidar_fg.timing import Timings
 
 log = logging.getLogger(__name__)
 
-TEST_COLUMNS = ("frame", "test", "statistic", "dof", "p_value", "alpha", "threshold", "rejected", "n_points")
 CONTENT_TESTS = ("global_chi2", "free_space", "missing_return", "time_nis", "time_cusum")
 
 

@@ -30,9 +30,9 @@ import numpy as np
 from scipy.stats import chi2
 
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
+from lidar_fg.guarantee.likelihood import OffsetLikelihood
 from lidar_fg.integrity.config import IntegrityConfig
 from lidar_fg.integrity.stats import ScaledChi2Null, TestResult
-from lidar_fg.similarity import OffsetLikelihood
 
 
 @dataclass

@@ -131,6 +131,21 @@ def load_dataset(root: str | Path) -> Dataset:
     return Dataset(root=root, name=meta.get("name", root.name), recordings=recordings, crs=crs, meta=meta)
 
 
+def describe_dataset(ds: Dataset) -> str:
+    """A short human-readable summary of a dataset (reads the first frame of each scanner)."""
+    lines = [f"dataset {ds.name!r} at {ds.root} (crs: {ds.crs or 'local'})"]
+    for rec in ds.recordings.values():
+        lines.append(f"  {rec!r}")
+        if len(rec):
+            f = rec[0]
+            rate = (len(rec) - 1) / (rec.stamps[-1] - rec.stamps[0]) if len(rec) > 1 else float("nan")
+            lines.append(f"    first frame: {f!r}; measured rate {rate:.2f} Hz")
+    truth = ds.truth()
+    if truth is not None:
+        lines.append(f"  truth: {len(truth)} target frames, {len(truth.attacks)} attacks")
+    return "\n".join(lines)
+
+
 class DatasetWriter:
     """Writes a dataset folder scanner by scanner; ``close()`` (or the context manager) writes dataset.json.
 

@@ -176,7 +176,7 @@ def _check_ply(path: Path, data: bytes) -> int:
 
 
 # ----------------------------------------------------------------------------------------------- readers
-def _split_fields(path: Path, xyz: np.ndarray, fields: dict[str, np.ndarray], stamp_ns: int) -> Frame:
+def frame_from_fields(path: Path, xyz: np.ndarray, fields: dict[str, np.ndarray], stamp_ns: int) -> Frame:
     """Build a Frame from raw xyz + named per-point fields; drop and count non-finite points."""
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     n = len(xyz)
@@ -227,17 +227,17 @@ def _read_o3d(path: Path, stamp_ns: int) -> Frame:
             a = np.frombuffer(data, dtype=_pcd_dtype(path, h), count=n, offset=h["body_start"])
             xyz = np.column_stack([a["x"], a["y"], a["z"]])
             fields = {k: a[k].copy() for k in a.dtype.names if k not in ("x", "y", "z") and not k.startswith("_pad")}
-            return _split_fields(path, xyz, fields, stamp_ns)
+            return frame_from_fields(path, xyz, fields, stamp_ns)
     else:
         n = _check_ply(path, data)
     if n == 0:
-        return _split_fields(path, np.zeros((0, 3)), {}, stamp_ns)
+        return frame_from_fields(path, np.zeros((0, 3)), {}, stamp_ns)
     pc = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in pc.point or len(pc.point.positions) != n:
         got = len(pc.point.positions) if "positions" in pc.point else 0
         raise InputError(f"corrupt file: header declares {n} points, Open3D read {got}", path)
     fields = {k: _squeeze(v.numpy()) for k, v in pc.point.items() if k != "positions"}
-    return _split_fields(path, pc.point.positions.numpy(), fields, stamp_ns)
+    return frame_from_fields(path, pc.point.positions.numpy(), fields, stamp_ns)
 
 
 def _read_npz(path: Path, stamp_ns: int) -> Frame:
@@ -253,7 +253,7 @@ def _read_npz(path: Path, stamp_ns: int) -> Frame:
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise InputError(f"'{key}' must be N x 3, got shape {xyz.shape}", path)
     fields = {k: v for k, v in arrays.items() if v.ndim >= 1 and len(v) == len(xyz)}
-    return _split_fields(path, xyz, fields, stamp_ns)
+    return frame_from_fields(path, xyz, fields, stamp_ns)
 
 
 def _read_kitti_bin(path: Path, stamp_ns: int) -> Frame:
@@ -261,7 +261,7 @@ def _read_kitti_bin(path: Path, stamp_ns: int) -> Frame:
     if len(raw) % 16:
         raise InputError(f"KITTI .bin size {len(raw)} is not a multiple of 16 bytes (x y z intensity float32)", path)
     a = np.frombuffer(raw, dtype="<f4").reshape(-1, 4)
-    return _split_fields(path, a[:, :3], {"intensity": a[:, 3].copy()}, stamp_ns)
+    return frame_from_fields(path, a[:, :3], {"intensity": a[:, 3].copy()}, stamp_ns)
 
 
 def _read_las(path: Path, stamp_ns: int) -> Frame:
@@ -277,7 +277,7 @@ def _read_las(path: Path, stamp_ns: int) -> Frame:
         fields[dim] = np.asarray(las[dim])
     if "gps_time" in las.point_format.dimension_names:
         fields["gps_time"] = np.asarray(las.gps_time)
-    return _split_fields(path, xyz, fields, stamp_ns)
+    return frame_from_fields(path, xyz, fields, stamp_ns)
 
 
 _READERS = {

@@ -1,6 +1,6 @@
 """Importers: ROS bags (``sensor_msgs/PointCloud2``) and folders of PCD/PLY files into dataset folders.
 
-Both write one scanner with :class:`~lidar_fg.io.dataset.DatasetWriter` (DESIGN.md section 6) and build
+Both write one scanner with :class:`~lidar_fg.io.dataset.DatasetWriter` (``docs/formats.md``) and build
 frames with the reader conventions of :mod:`lidar_fg.io.frames`: points with NaN/inf coordinates or time
 are dropped and counted in ``Frame.n_invalid``; ``intensity`` is taken from ``intensity`` (else
 ``reflectivity``, ...); every other per-point field is kept in ``Frame.extra``.
@@ -46,7 +46,7 @@ import numpy as np
 
 from lidar_fg.errors import InputError
 from lidar_fg.io.dataset import DatasetWriter
-from lidar_fg.io.frames import FRAME_EXTENSIONS, _split_fields, read_frame
+from lidar_fg.io.frames import FRAME_EXTENSIONS, frame_from_fields, read_frame
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.types import Frame, ScannerInfo
 
@@ -143,7 +143,7 @@ def _build_frame(where: Path, xyz: np.ndarray, fields: dict[str, np.ndarray], st
         else:
             del fields[name]
             fields["t"] = t
-    return _split_fields(where, xyz, fields, stamp_ns)
+    return frame_from_fields(where, xyz, fields, stamp_ns)
 
 
 # ----------------------------------------------------------------------------------------------- PointCloud2

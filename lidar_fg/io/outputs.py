@@ -1,7 +1,8 @@
-"""Output files of ``lidar-fg sync`` / ``detect`` with the exact columns of DESIGN.md section 6.
+"""Output files of ``lidar-fg sync`` / ``detect`` with the exact columns of ``docs/formats.md``.
 
 ``sync.csv`` and ``integrity.csv`` have exactly one row per target frame, in frame order; numbers
-that were not estimated are NaN. Readers check the columns and the one-row-per-frame rule.
+that were not estimated are NaN. Readers check the columns and the one-row-per-frame rule. ``tests.csv``
+(one row per frame and test that ran), ``suspects.json`` and ``reference_map.npz`` have readers here too.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from lidar_fg.types import FrameStatus
 
 NAN = float("nan")
 VERDICTS = ("clean", "spoofed", "unverifiable")
+TEST_COLUMNS = ("frame", "test", "statistic", "dof", "p_value", "alpha", "threshold", "rejected", "n_points")
 
 
 @dataclass
@@ -144,3 +146,114 @@ def write_summary(path: str | Path, summary: Mapping) -> Path:
 def write_suspects(path: str | Path, suspects: Sequence[Mapping]) -> Path:
     """``suspects.json``: flagged clusters (frame, test, p_value, centroid, bbox, n_points)."""
     return write_summary(path, {"suspects": list(suspects)})
+
+
+# ------------------------------------------------------------------------------------------------ detect outputs
+@dataclass
+class TestSeries:
+    """One test of ``tests.csv`` as per-frame arrays (NaN / False where the test has no row or did not run)."""
+
+    name: str
+    statistic: np.ndarray
+    dof: np.ndarray
+    p_value: np.ndarray
+    alpha: np.ndarray
+    threshold: np.ndarray
+    rejected: np.ndarray
+    n_points: np.ndarray
+
+    @property
+    def ran(self) -> np.ndarray:
+        return np.isfinite(self.p_value) | np.isfinite(self.statistic)
+
+    @property
+    def nominal_alpha(self) -> float:
+        """The test's alpha (the median over frames when it varies, e.g. alpha / number of tests run)."""
+        a = self.alpha[np.isfinite(self.alpha)]
+        return float(np.median(a)) if a.size else math.nan
+
+    def alpha_text(self) -> str:
+        a = self.alpha[np.isfinite(self.alpha)]
+        if not a.size:
+            return "–"
+        if np.ptp(a) <= 1e-12 * a.max():
+            return f"{a[0]:g}"
+        return f"{np.median(a):.3g} (median; {a.min():.3g}–{a.max():.3g})"
+
+
+
+def _parse_flag(v: str, path: Path, lineno: int) -> float:
+    s = v.strip().lower()
+    if s in ("1", "1.0", "true"):
+        return 1.0
+    if s in ("0", "0.0", "false"):
+        return 0.0
+    if s in ("", "nan"):
+        return math.nan
+    raise InputError(f"column 'rejected': cannot parse {v!r} as 0/1 (data row {lineno})", path)
+
+
+def read_tests_csv(path: str | Path, n_frames: int, order: Sequence[str] = ()) -> dict[str, TestSeries]:
+    """``tests.csv`` -> {test: TestSeries} over frames 0..n_frames-1, the tests named in ``order`` first, then
+    the others in file order."""
+    path = Path(path)
+    cols = read_table(path, TEST_COLUMNS, text_columns=["test", "rejected"])
+    frames = np.asarray(cols["frame"])
+    if frames.size and (frames.dtype.kind != "i" or frames.min() < 0 or frames.max() >= n_frames):
+        raise InputError(
+            f"frame numbers must be integers in 0..{n_frames - 1} (integrity.csv has {n_frames} rows)", path
+        )
+    names = list(dict.fromkeys(str(t) for t in cols["test"]))
+    names = [t for t in order if t in names] + [t for t in names if t not in order]
+    rejected = np.array([_parse_flag(v, path, i + 1) for i, v in enumerate(cols["rejected"])])
+    out: dict[str, TestSeries] = {}
+    for name in names:
+        rows = np.flatnonzero(cols["test"] == name)
+        f = frames[rows]
+        if np.unique(f).size != f.size:
+            dup = int(f[np.flatnonzero(np.bincount(f) > 1)[0]]) if f.size else -1
+            raise InputError(f"test {name!r} has more than one row for frame {dup}", path)
+
+        def col(c: str, rows: np.ndarray = rows, f: np.ndarray = f) -> np.ndarray:
+            a = np.full(n_frames, np.nan)
+            a[f] = np.asarray(cols[c], dtype=float)[rows]
+            return a
+
+        rej = np.zeros(n_frames, dtype=bool)
+        rej[f] = rejected[rows] == 1.0
+        out[name] = TestSeries(
+            name, col("statistic"), col("dof"), col("p_value"), col("alpha"), col("threshold"), rej, col("n_points")
+        )
+    return out
+
+
+
+def read_json_file(path: Path) -> object:
+    """Any JSON value from ``path`` (:class:`InputError` naming the file when unreadable)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot read JSON ({e})", path) from None
+
+
+def read_suspects(path: Path) -> list[dict]:
+    """``suspects.json``: the list of flagged clusters."""
+    d = read_json_file(path)
+    sus = d.get("suspects") if isinstance(d, Mapping) else None
+    if not isinstance(sus, list) or not all(isinstance(s, Mapping) for s in sus):
+        raise InputError('expected {"suspects": [{...}, ...]}', path)
+    return [dict(s) for s in sus]
+
+
+def read_reference_map(path: Path) -> np.ndarray:
+    """``reference_map.npz``: the finite (M, 3) map points."""
+    try:
+        with np.load(path) as d:
+            if "points" not in d.files:
+                raise InputError(f"no 'points' array (keys: {d.files})", path)
+            pts = np.asarray(d["points"], dtype=float)
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot read NPZ ({e})", path) from None
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"'points' must be (M, 3), got {pts.shape}", path)
+    return pts[np.isfinite(pts).all(1)]

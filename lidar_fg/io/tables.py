@@ -102,6 +102,30 @@ def read_table(
     return out
 
 
+def read_text_table(path: str | Path) -> tuple[list[str], list[list[str]]]:
+    """The header (stripped) and rows of a CSV as text, cells as written (for edits that keep the other
+    cells byte-identical, see :func:`write_table`); blank lines are skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found", path)
+    header: list[str] | None = None
+    rows: list[list[str]] = []
+    with path.open(newline="") as fh:
+        reader = csv.reader(fh)
+        for row in reader:
+            if not row or all(not x.strip() for x in row):
+                continue
+            if header is None:
+                header = [h.strip() for h in row]
+            elif len(row) != len(header):
+                raise InputError(f"line {reader.line_num}: {len(row)} values for {len(header)} columns", path)
+            else:
+                rows.append(row)
+    if header is None:
+        raise InputError("empty CSV file (no header)", path)
+    return header, rows
+
+
 def _is_float(v: str) -> bool:
     try:
         float(v)

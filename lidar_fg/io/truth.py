@@ -32,9 +32,9 @@ NO_ATTACK = "none"
 
 
 def attack_kinds(attack: str | None) -> list[str]:
-    """The kinds of an ``attack`` cell ('tree+delay' -> ['tree', 'delay']; 'none', '' or None -> [])."""
-    a = (attack or "").strip()
-    return [] if a in ("", NO_ATTACK) else a.split("+")
+    """The kinds of an ``attack`` cell, in order ('tree+delay' -> ['tree', 'delay']; 'none', '' or None -> [])."""
+    kinds = [k.strip() for k in str(attack or "").split("+")]
+    return [k for k in kinds if k and k.lower() != NO_ATTACK]
 
 
 def read_attack_frames(path: str | Path) -> dict[str, np.ndarray]:
@@ -135,3 +135,37 @@ def read_truth(truth_dir: str | Path) -> Truth:
     attacks_path = truth_dir / "attacks.json"
     attacks = read_json(attacks_path).get("attacks", []) if attacks_path.is_file() else []
     return Truth(cols, attacks, truth_dir)
+
+
+def frame_truth(truth_dir: Path, n_frames: int, notes: list[str]) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Per target frame 0..n_frames-1: the attack text (None where truth has no row) and the true offset (NaN
+    where unknown), each None when the truth has none; what is missing or ignored is appended to ``notes``."""
+    tdir = Path(truth_dir)
+    af_path, fr_path = tdir / "attack_frames.csv", tdir / "frames.csv"
+    no_truth = f"No ground truth in {tdir} (truth/attack_frames.csv): detection rates and ROC need truth."
+    if not af_path.is_file() and not fr_path.is_file():
+        notes.append(no_truth)
+        return None, None
+    truth = read_truth(tdir)
+    offset: np.ndarray | None = None
+    if "offset_true" in truth.frames:
+        offset = np.full(n_frames, np.nan)
+        f = truth.frames["frame"]
+        ok = (f >= 0) & (f < n_frames)
+        offset[f[ok].astype(int)] = truth.frames["offset_true"][ok]
+    if not af_path.is_file():
+        if "attack" not in truth.frames:
+            notes.append(no_truth)
+            return None, offset
+        notes.append(f"Truth attacks read from {fr_path} (no truth/attack_frames.csv).")
+    af = truth.attack_frames()
+    f = np.asarray(af["frame"]).astype(int)
+    ok = (f >= 0) & (f < n_frames)
+    if af_path.is_file() and (~ok).any():
+        notes.append(f"{int((~ok).sum())} truth rows of {af_path.name} are outside frames 0..{n_frames - 1}; ignored.")
+    attack = np.full(n_frames, None, dtype=object)
+    attack[f[ok]] = af["attack"][ok]
+    missing = int(sum(a is None for a in attack))
+    if missing:
+        notes.append(f"Truth has no row for {missing} of {n_frames} frames; they are left out of truth metrics.")
+    return attack, offset

@@ -43,9 +43,7 @@ class BaseMapConfig(Config):
     elevation_margin: float = 0.15
     ground_quantile: float = 0.1
 
-    def __post_init__(self) -> None:
-        if self.method not in ("voxel_temporal", "elevation_grid"):
-            raise ValueError(f"BaseMapConfig.method must be voxel_temporal or elevation_grid, got {self.method!r}")
+    choices = {"method": ("voxel_temporal", "elevation_grid")}
 
 
 def pack_keys(ijk: np.ndarray) -> np.ndarray:

@@ -52,6 +52,8 @@ class LocateConfig(Config):
     refine_max_distance: float = 1.0
     seed: int = 0
 
+    choices = {"method": ("bev", "fpfh_ransac")}
+
 
 @dataclass
 class RigObservation(ClusterSeries):

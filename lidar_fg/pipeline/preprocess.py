@@ -91,35 +91,66 @@ def range_mask(points_sensor: np.ndarray, min_range: float, max_range: float) ->
     return (r2 >= min_range**2) & (r2 <= max_range**2)
 
 
-def fit_ground_plane(points: np.ndarray, cfg: PreprocessConfig) -> GroundPlane | None:
-    """RANSAC for the largest plane below the sensor whose normal is within the tilt limit, refit by SVD."""
-    below = points[points[:, 2] < -0.3]
-    if len(below) < 50:
-        return None
-    rng = np.random.default_rng(cfg.seed)
-    sample = below[rng.choice(len(below), min(len(below), cfg.ground_sample), replace=False)]
-    tri = sample[rng.integers(0, len(sample), size=(cfg.ground_iterations, 3))]
+def ransac_plane(points: np.ndarray, rng: np.random.Generator, distance: float = 0.08, iterations: int = 200,
+                 sample_size: int = 4000, max_tilt_deg: float | None = 30.0, orient: str = "up",
+                 hypotheses_from: str = "sample", min_inliers: int = 30) -> tuple[np.ndarray, float] | None:
+    """Largest plane ``normal . p + d = 0`` of ``points``: RANSAC on ``iterations`` random triangles scored
+    by their inliers (within ``distance``) among ``sample_size`` random points, refit by SVD on all inliers.
+    None when no hypothesis is valid or the best has fewer than ``min_inliers`` inliers.
+
+    * ``hypotheses_from``: ``"sample"``: the sample is drawn, then the triangles from it; ``"all"``: the
+      triangles are drawn from all points, then the sample;
+    * ``orient``: ``"up"``: normals towards +z; ``"origin"``: the origin on the normal's side (``d >= 0``);
+    * ``max_tilt_deg``: only hypotheses within this of +z with the origin above them (``orient="up"``; None:
+      every hypothesis)."""
+    if orient not in ("up", "origin") or (max_tilt_deg is not None and orient != "up"):
+        raise ValueError(f"orient {orient!r} with max_tilt_deg {max_tilt_deg!r}: one of 'up', 'origin' (no tilt)")
+    if hypotheses_from == "sample":
+        sample = points[rng.choice(len(points), min(len(points), sample_size), replace=False)]
+        tri = sample[rng.integers(0, len(sample), size=(iterations, 3))]
+    elif hypotheses_from == "all":
+        tri = points[rng.integers(0, len(points), size=(iterations, 3))]
+        sample = points[rng.choice(len(points), min(len(points), sample_size), replace=False)]
+    else:
+        raise ValueError(f"hypotheses_from {hypotheses_from!r}: one of 'sample', 'all'")
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     norm = np.linalg.norm(n, axis=1)
     ok = norm > 1e-9
     n = n[ok] / norm[ok, None]
-    n *= np.sign(n[:, 2:3] + 1e-12)  # up
+    if orient == "up":
+        n *= np.sign(n[:, 2:3] + 1e-12)
     d = -np.einsum("ij,ij->i", n, tri[ok, 0])
-    cos_max = np.cos(np.radians(cfg.ground_max_tilt_deg))
-    valid = (n[:, 2] >= cos_max) & (d > 0)  # sensor above the plane
-    if not valid.any():
-        return None
-    n, d = n[valid], d[valid]
+    if max_tilt_deg is not None:
+        valid = (n[:, 2] >= np.cos(np.radians(max_tilt_deg))) & (d > 0)  # sensor above the plane
+        if not valid.any():
+            return None
+        n, d = n[valid], d[valid]
     dist = np.abs(sample @ n.T + d)  # (S, H)
-    best = int(np.argmax((dist < cfg.ground_distance).sum(axis=0)))
-    inl = np.abs(below @ n[best] + d[best]) < cfg.ground_distance
-    if inl.sum() < 30:
+    best = int(np.argmax((dist < distance).sum(axis=0)))
+    inl = np.abs(points @ n[best] + d[best]) < distance
+    if inl.sum() < min_inliers:
         return None
-    P = below[inl]
+    P = points[inl]
     c = P.mean(axis=0)
     normal = np.linalg.svd(P - c, full_matrices=False)[2][2]
-    normal *= np.sign(normal[2])
+    if orient == "up":
+        normal *= np.sign(normal[2])
+        return normal, -float(normal @ c)
     dd = -float(normal @ c)
+    return (-normal, -dd) if dd < 0 else (normal, dd)
+
+
+def fit_ground_plane(points: np.ndarray, cfg: PreprocessConfig) -> GroundPlane | None:
+    """RANSAC for the largest plane below the sensor whose normal is within the tilt limit, refit by SVD
+    (:func:`ransac_plane`)."""
+    below = points[points[:, 2] < -0.3]
+    if len(below) < 50:
+        return None
+    plane = ransac_plane(below, np.random.default_rng(cfg.seed), cfg.ground_distance, cfg.ground_iterations,
+                         cfg.ground_sample, cfg.ground_max_tilt_deg)
+    if plane is None:
+        return None
+    normal, dd = plane
     inl = np.abs(below @ normal + dd) < cfg.ground_distance
     rms = float(np.sqrt(np.mean((below[inl] @ normal + dd) ** 2)))
     return GroundPlane(normal, dd, int(inl.sum()), rms)

@@ -3,14 +3,12 @@
 >>> from lidar_fg.sim import simulate
 >>> simulate("rooftop", out="data/rooftop", frames=300, seed=0)   # doctest: +SKIP
 
-See ``docs/simulator.md`` (and ``docs/attacks.md`` for the attack injectors). Frame stamps mark the START of
-each sweep (first ray); per-point ``t`` is the time since that ray; truth ``t_true`` is the reference-clock
-time of the same instant.
+See ``docs/simulator.md`` (and ``docs/attacks.md`` for the attack injectors, :mod:`lidar_fg.attacks`). Frame
+stamps mark the START of each sweep (first ray); per-point ``t`` is the time since that ray; truth ``t_true``
+is the reference-clock time of the same instant.
 """
 
-from lidar_fg.sim.attacks import ATTACK_KINDS, AttackSpec, apply_attacks, attack_dataset, parse_attack_spec
 from lidar_fg.sim.core import simulate
 from lidar_fg.sim.scenarios import SCENARIOS, LayoutConfig, ScenarioConfig, default_config
 
-__all__ = ["ATTACK_KINDS", "SCENARIOS", "AttackSpec", "LayoutConfig", "ScenarioConfig", "apply_attacks",
-           "attack_dataset", "default_config", "parse_attack_spec", "simulate"]
+__all__ = ["SCENARIOS", "LayoutConfig", "ScenarioConfig", "default_config", "simulate"]

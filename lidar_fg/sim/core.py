@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from lidar_fg.attacks import AttackSpec, apply_attacks, check_attacks
 from lidar_fg.errors import ConfigError
 from lidar_fg.geometry import make_T, rot_z, xyz_quat_from_T
 from lidar_fg.io.dataset import DatasetWriter
 from lidar_fg.io.tables import write_table
-from lidar_fg.sim.attacks import AttackSpec, apply_attacks, check_attacks
 from lidar_fg.sim.clocks import TargetClock, sweep_times, to_ns
 from lidar_fg.sim.navigation import simulate_ahrs, simulate_gnss
 from lidar_fg.sim.raycast import SweepResult, cast_sweep

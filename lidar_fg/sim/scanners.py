@@ -57,6 +57,8 @@ class ScannerConfig(Config):
     dropout: float = 0.02
     intensity_sigma: float = 0.03
 
+    choices = {"model": MODELS}
+
 
 def default_scanner(model: str) -> ScannerConfig:
     if model == "vlp32c":

@@ -15,6 +15,7 @@ import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.errors import ConfigError
+from lidar_fg.io.frames import FRAME_EXTENSIONS
 from lidar_fg.sim import meshes as mk
 from lidar_fg.sim.actors import (
     Actor,
@@ -31,7 +32,7 @@ from lidar_fg.sim.clocks import ClockConfig
 from lidar_fg.sim.meshes import Mesh
 from lidar_fg.sim.navigation import AhrsConfig, GnssConfig
 from lidar_fg.sim.scanners import ScannerConfig, default_scanner
-from lidar_fg.sim.scene import Ground, StaticScene, _smooth_noise
+from lidar_fg.sim.scene import Ground, StaticScene, smooth_noise
 
 SCENARIOS = ("rooftop", "playground", "street")
 
@@ -81,6 +82,8 @@ class ScenarioConfig(Config):
     track_dt_s: float = 0.01
     frame_format: str = "npz"
     write_intensity: bool = True
+
+    choices = {"scenario": SCENARIOS, "frame_format": tuple(e.lstrip(".") for e in FRAME_EXTENSIONS)}
 
 
 def default_config(scenario: str) -> ScenarioConfig:
@@ -504,7 +507,7 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
     road = (gy >= y_r0) & (gy <= y_r1)
     camber = np.where(road, -0.02 * np.abs(gy - (y_r0 + y_r1) / 2), -0.02 * (y_r1 - y_r0) / 2)
     curb = np.where(road, 0.0, 0.14)
-    und = 0.06 * _smooth_noise(rng, gx.shape, 12.0)
+    und = 0.06 * smooth_noise(rng, gx.shape, 12.0)
     Z = slope * gx + camber + curb + und + 0.004 * rng.normal(size=gx.shape)
     ground = Ground(xs, ys, Z)
     refl = np.where(road[:-1, :-1], 0.15, 0.3) * (1 + 0.15 * rng.normal(size=(len(ys) - 1, len(xs) - 1)))

@@ -13,7 +13,7 @@ import numpy as np
 from lidar_fg.sim.meshes import Mesh, heightfield
 
 
-def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], scale_cells: float) -> np.ndarray:
+def smooth_noise(rng: np.random.Generator, shape: tuple[int, int], scale_cells: float) -> np.ndarray:
     """Zero-mean, unit-std band-limited noise (Gaussian filtered white noise)."""
     from scipy.ndimage import gaussian_filter
 
@@ -40,7 +40,7 @@ class Ground:
         y = ymin + spacing * np.arange(ny)
         X, Y = np.meshgrid(x, y)
         Z = z0 + slope[0] * X + slope[1] * Y
-        Z = Z + undulation * _smooth_noise(rng, (ny, nx), 15.0 / spacing) + roughness * rng.normal(size=(ny, nx))
+        Z = Z + undulation * smooth_noise(rng, (ny, nx), 15.0 / spacing) + roughness * rng.normal(size=(ny, nx))
         return cls(x, y, Z)
 
     def z_at(self, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
@@ -69,7 +69,7 @@ class Ground:
         r = refl
         if rng is not None:  # patchy reflectivity (wet spots, markings, gravel)
             ny, nx = self.Z.shape
-            r = np.clip(refl * (1 + 0.25 * _smooth_noise(rng, (ny - 1, nx - 1), 3.0)), 0.05, 0.9)
+            r = np.clip(refl * (1 + 0.25 * smooth_noise(rng, (ny - 1, nx - 1), 3.0)), 0.05, 0.9)
         return heightfield(self.x, self.y, self.Z, r)
 
 

@@ -1,6 +1,7 @@
 """Synthetic harness: ground-truth trajectories, a target clock and noisy measurements with known covariances.
 
-Used by the tests and the benchmark until the real pipeline feeds the estimator. Everything is drawn
+The estimator's tests and benchmark feed it these instead of the pipeline's (errors against the truth:
+:func:`lidar_fg.metrics.estimation.evaluate_estimates`). Everything is drawn
 from a seed. The clock is the simulator's (:class:`lidar_fg.sim.clocks.TargetClock`): ``offset_true =
 offset(t_k) - e_k`` with white stamping jitter ``e_k``, drift, NTP steps. Measurements follow the models
 the factors assume, with the covariances they are given, so the NEES checks whether the estimator's
@@ -23,9 +24,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lidar_fg.config import Config
-from lidar_fg.estimation.estimate import FrameEstimate
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
-from lidar_fg.geometry import invert, rotation_angle_deg, rpy_from_T
+from lidar_fg.geometry import invert, rpy_from_T
 from lidar_fg.sim.clocks import TargetClock
 from lidar_fg.sim.navigation import gauss_markov
 from lidar_fg.types import AhrsSeries, GnssSeries
@@ -70,9 +70,7 @@ class SyntheticConfig(Config):
     outages: tuple[tuple[int, int], ...] = ()  # [first, last) frame ranges without reference data
     drop_rate: float = 0.0
 
-    def __post_init__(self) -> None:
-        if self.motion not in MOTIONS:
-            raise ValueError(f"SyntheticConfig.motion must be one of {MOTIONS}, got {self.motion!r}")
+    choices = {"motion": MOTIONS}
 
 
 class Trajectory:
@@ -227,41 +225,3 @@ def make_sequence(cfg: SyntheticConfig | None = None) -> SyntheticSequence:
         ahrs = AhrsSeries(sa[keep], rpy[keep], np.full(int(keep.sum()), cfg.ahrs_sigma_yaw_deg))
     nav = Navigation(gnss=gnss, lever_arm_sensor=lever, ahrs=ahrs)
     return SyntheticSequence(cfg, frames, nav, clock, traj, t_true, offset_true, T_true, outlier, in_outage, ref_times)
-
-
-def evaluate(estimates: list[FrameEstimate], seq: SyntheticSequence, skip: int = 0,
-             mask: np.ndarray | None = None) -> dict:
-    """Offset RMSE / p95 (ms), offset NEES, position RMSE (m), rotation RMSE (deg), pose NEES per dof.
-
-    ``skip`` leaves out the first frames (convergence); ``mask`` selects frames further.
-    """
-    n = len(seq.frames)
-    sel = np.zeros(n, dtype=bool)
-    sel[skip:] = True
-    if mask is not None:
-        sel &= mask
-    idx = np.flatnonzero(sel)
-    off = np.array([estimates[i].offset for i in idx])
-    sig = np.array([estimates[i].offset_sigma for i in idx])
-    err = off - seq.offset_true[idx]
-    pos_err, rot_err, pose_nees = [], [], []
-    for i in idx:
-        e = estimates[i]
-        T_err = invert(e.T_map_sensor) @ seq.T_true[i]
-        pos_err.append(np.linalg.norm(T_err[:3, 3]))
-        rot_err.append(rotation_angle_deg(T_err[:3, :3]))
-        if e.pose_covariance is not None:
-            xi = gtsam.Pose3.Logmap(gtsam.Pose3(T_err))
-            pose_nees.append(float(xi @ np.linalg.solve(e.pose_covariance, xi)) / 6.0)
-    status = [estimates[i].status.value for i in idx]
-    return {
-        "frames": int(len(idx)),
-        "offset_rmse_ms": float(np.sqrt(np.mean(err**2)) * 1e3),
-        "offset_p95_ms": float(np.percentile(np.abs(err), 95) * 1e3),
-        "offset_nees": float(np.mean((err / sig) ** 2)),
-        "offset_sigma_median_ms": float(np.median(sig) * 1e3),
-        "position_rmse_m": float(np.sqrt(np.mean(np.square(pos_err)))),
-        "rotation_rmse_deg": float(np.sqrt(np.mean(np.square(rot_err)))),
-        "pose_nees_per_dof": float(np.mean(pose_nees)) if pose_nees else float("nan"),
-        "ok_fraction": status.count("ok") / max(len(status), 1),
-    }

@@ -3,26 +3,38 @@
 Everything is recomputed from ``OUT/integrity.csv``, ``OUT/suspects.json``, ``OUT/sync.csv`` and
 ``DATASET/truth/`` (``attack_frames.csv``, ``attacks.json``, ``attack_labels/``):
 
-* false alarm rate on clean frames (truth ``none``) with its Wilson 95 % interval;
+* false alarm rate on clean frames (truth ``none``) with its Wilson 95 % interval, and at other levels;
 * per injected attack (one entry per spec of ``attacks.json``, so sizes and distances are told apart):
   detection rate over its frames, unverifiable frames, AUC of the frame score (``-log10 p``) against the
   clean frames, detection latency (frames from the attack's first frame to the first ``spoofed`` one) and,
   for attacks that add or delete points, the localisation: the IoU of the points inside the flagged
   suspects' boxes with the injected points (``removal``: the removed points inside the boxes / all).
+
+Rates, scores and AUCs are those of :mod:`lidar_fg.metrics.rates` (the report uses the same).
 """
 
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from lidar_fg.errors import InputError
 from lidar_fg.geometry import T_from_xyz_quat, transform_points
-from lidar_fg.integrity.report import rate_with_ci, roc_auc
 from lidar_fg.io.dataset import load_dataset
-from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv
+from lidar_fg.io.outputs import VERDICTS, TestSeries, read_integrity_csv, read_sync_csv
+from lidar_fg.io.truth import attack_kinds
+from lidar_fg.metrics.rates import (
+    detection_auc,
+    detections,
+    false_alarm_rate_at,
+    false_alarms,
+    frame_scores,
+    rate_with_ci,
+)
 
 POINT_KINDS = ("tree", "fake_object", "removal")
 PARAMS = ("points", "distance", "bearing", "height", "object", "delay", "lag", "rate", "mode", "yaw", "shift")
@@ -53,11 +65,12 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
         raise InputError(f"{len(rows['frame'])} rows for {n} target frames", out / "integrity.csv")
     af = truth.attack_frames()
     attack = np.asarray(af["attack"])
-    spoofed = rows["verdict"] == "spoofed"
-    p = np.where(np.isfinite(rows["p_value"]), rows["p_value"], 1.0)
-    score = -np.log10(np.clip(p, 1e-300, 1.0))
-    clean = attack == "none"
-    far = rate_with_ci(int((spoofed & clean).sum()), int(clean.sum()))
+    verdict = rows["verdict"]
+    spoofed = verdict == "spoofed"
+    score = frame_scores(rows["p_value"])
+    kinds = [set(attack_kinds(a)) for a in attack]
+    clean = np.array([not k for k in kinds], bool)
+    far = false_alarms(verdict, clean)
     suspects = (
         json.loads((out / "suspects.json").read_text()).get("suspects", []) if (out / "suspects.json").is_file() else []
     )
@@ -69,7 +82,7 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
     for a in truth.attacks:
         k0, k1 = int(a["start"]), int(a["end"])
         idx = np.arange(k0, k1)
-        idx = idx[np.array([a["kind"] in attack[i].split("+") for i in idx], bool)] if len(idx) else idx
+        idx = idx[np.array([a["kind"] in kinds[i] for i in idx], bool)] if len(idx) else idx
         if not len(idx):
             continue
         det = spoofed[idx]
@@ -82,9 +95,7 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
             "detection_rate": float(det.mean()),
             "unverifiable": int((rows["verdict"][idx] == "unverifiable").sum()),
             "latency_frames": int(first[0]) if len(first) else None,
-            "auc": roc_auc(np.r_[score[idx], score[clean]], np.r_[np.ones(len(idx), bool), np.zeros(clean.sum(), bool)])
-            if clean.any()
-            else float("nan"),
+            "auc": detection_auc(score, np.isin(np.arange(n), idx), clean),
         }
         if a["kind"] in POINT_KINDS and sync is not None:
             entry["iou"] = _localisation(ds, truth, sync, idx, boxes, a["kind"])
@@ -96,11 +107,11 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
             entry["frames_unchanged"] = int(np.sum(changed == 0))
         per_attack.append(entry)
     by_kind: dict[str, dict] = {}
-    for e in per_attack:
-        d = by_kind.setdefault(e["kind"], {"frames": 0, "detected": 0, "latency_frames": []})
-        d["frames"] += e["frames"]
-        d["detected"] += e["detected"]
-        d["latency_frames"].append(e["latency_frames"])
+    for e in per_attack:  # every frame of the kind once (attacks of one kind may overlap), as the report counts
+        if e["kind"] not in by_kind:
+            det = detections(verdict, np.array([e["kind"] in k for k in kinds], bool))
+            by_kind[e["kind"]] = {"frames": det.n, "detected": det.k, "latency_frames": []}
+        by_kind[e["kind"]]["latency_frames"].append(e["latency_frames"])
     for d in by_kind.values():
         d["detection_rate"] = d["detected"] / max(d["frames"], 1)
     res = {
@@ -110,10 +121,7 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
         "false_alarm_rate": far.rate,
         "false_alarm_ci95": [far.low, far.high],
         # calibration: the share of clean frames whose family-wise p-value is below other levels
-        "false_alarm_rate_at": {
-            str(a): float(np.mean(p[clean] <= a)) if clean.any() else float("nan")
-            for a in (0.001, 0.01, 0.05, 0.1, 0.2)
-        },
+        "false_alarm_rate_at": false_alarm_rate_at(rows["p_value"], verdict, clean),
         "per_attack": per_attack,
         "per_kind": by_kind,
     }
@@ -168,3 +176,72 @@ def format_integrity(res: dict) -> str:
     if any(e.get("frames_unchanged") for e in res["per_attack"]):
         lines.append("  (points: median injected / removed points per attacked frame; 0: the attack changed nothing)")
     return "\n".join(lines)
+
+
+def clean_frames(attack: np.ndarray | None, verdict: np.ndarray) -> np.ndarray:
+    """Frames taken as clean: truth ``none`` when there is truth (``attack`` per frame, None where truth has no
+    row), else the verdict ``clean``."""
+    if attack is not None:
+        return np.array([a is not None and not attack_kinds(a) for a in attack], dtype=bool)
+    return np.asarray(verdict) == "clean"
+
+
+def kinds_present(attack: np.ndarray | None) -> list[str]:
+    """The attack kinds in a per-frame truth column, sorted."""
+    if attack is None:
+        return []
+    return sorted(set().union(*(set(attack_kinds(a)) for a in attack if a is not None)))
+
+
+def attacked_frames(attack: np.ndarray, kind: str) -> np.ndarray:
+    """Frames whose truth includes ``kind``."""
+    return np.array([kind in attack_kinds(a) for a in attack], dtype=bool)
+
+
+def frame_metrics(verdict: np.ndarray, p_value: np.ndarray, attack: np.ndarray | None, tests: Mapping[str, TestSeries],
+                  alpha: float, family_alpha: Mapping | None = None) -> dict:
+    """Verdict counts, per-test and per-frame false alarms and detections (:class:`Rate`), and AUCs per attack
+    kind, of one detect run; ``attack`` is the per-frame truth (None without truth)."""
+    v = np.asarray(verdict, dtype=object)
+    verified = v != "unverifiable"
+    clean = clean_frames(attack, v)
+    fam = family_alpha if isinstance(family_alpha, Mapping) else {}
+    kinds = kinds_present(attack)
+    m: dict = {
+        "n_frames": len(v),
+        "alpha": alpha,
+        "counts": {k: int((v == k).sum()) for k in VERDICTS},
+        "clean_source": "truth" if attack is not None else "verdict",
+        "n_clean": int(clean.sum()),
+        "kinds": kinds,
+        "tests": {},
+    }
+    for name, t in tests.items():
+        test_alpha = t.nominal_alpha
+        if not math.isfinite(test_alpha) and isinstance(fam.get(name), int | float):
+            test_alpha = float(fam[name])
+        ran = t.ran
+        row = {
+            "alpha": test_alpha,
+            "alpha_text": t.alpha_text() if np.isfinite(t.alpha).any()
+            else format(test_alpha, "g") if math.isfinite(test_alpha) else "–",
+            "n_run": int(ran.sum()),
+            "n_flagged": int((t.rejected & ran).sum()),
+            "false_alarm": rate_with_ci(int((t.rejected & ran & clean).sum()), int((ran & clean).sum())),
+            "detection": {},
+        }
+        for kind in kinds:
+            pos = attacked_frames(attack, kind) & ran
+            row["detection"][kind] = rate_with_ci(int((t.rejected & pos).sum()), int(pos.sum()))
+        m["tests"][name] = row
+    if attack is not None:
+        m["false_alarm"] = false_alarms(v, clean)
+        m["detection"], m["unverifiable_attacked"], m["auc"] = {}, {}, {}
+        scores = frame_scores(p_value)
+        for kind in kinds:
+            pos = attacked_frames(attack, kind)
+            m["detection"][kind] = detections(v, pos)
+            m["unverifiable_attacked"][kind] = int((pos & ~verified).sum())
+            if pos.any() and clean.any():
+                m["auc"][kind] = detection_auc(scores, pos, clean)
+    return m

@@ -1,4 +1,4 @@
-"""``lidar-fg eval DATASET OUT``: sync outputs against the simulator's truth (DESIGN.md section 8).
+"""``lidar-fg eval DATASET OUT``: sync (and detect) outputs against the dataset's truth (``docs/sync.md``).
 
 Everything is recomputed from ``OUT/sync.csv`` (plus ``OUT/estimates.npz`` for pose NEES) and
 ``DATASET/truth/``: offset RMSE / p95 after convergence, frames to converge, correct frame assignment,
@@ -13,9 +13,10 @@ import numpy as np
 
 from lidar_fg.errors import InputError
 from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg
+from lidar_fg.guarantee.sequence import nearest_frame
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.io.outputs import read_sync_csv, write_summary
-from lidar_fg.similarity import nearest_frame
+from lidar_fg.metrics.integrity import evaluate_integrity, format_integrity
 
 CONVERGED_MS = 10.0  # a frame is converged when its offset error stays below this from then on
 
@@ -97,18 +98,15 @@ def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
         "nees_pose_per_dof_mean": float(np.nanmean(nees_pose)) if np.isfinite(nees_pose).any() else float("nan"),
     }
     if (out / "integrity.csv").is_file():  # a detect run: the integrity metrics too
-        from lidar_fg.integrity.evaluate import evaluate_integrity
-
         res["integrity"] = evaluate_integrity(ds.root, out)
     write_summary(out / "eval.json", res)
     return res
 
 
 def format_eval(res: dict) -> str:
+    """The text ``lidar-fg eval`` prints for the result of :func:`evaluate_run`."""
     text = _format_sync(res)
     if "integrity" in res:
-        from lidar_fg.integrity.evaluate import format_integrity
-
         text += "\n" + format_integrity(res["integrity"])
     return text
 

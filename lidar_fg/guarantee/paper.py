@@ -1,9 +1,9 @@
 """The paper's time guarantee (seed paper, section d) as the ``paper`` baseline: G-ICP of the
 position-guaranteed target frame against every reference frame in the search window (the whole
 reference frame in the map frame), pick the reference frame with the smallest G-ICP RMSE and assign its
-time. The output is an :class:`~lidar_fg.similarity.OffsetLikelihood` of variant ``paper`` (curve = RMSE
+time. The output is an :class:`~lidar_fg.guarantee.likelihood.OffsetLikelihood` of variant ``paper`` (curve = RMSE
 per candidate frame, offset = the chosen frame's time minus the stamp), so that both modes are evaluated
-by the same function.
+by the same function (``lidar_fg.metrics.guarantee``); see ``docs/similarity.md``.
 """
 
 from __future__ import annotations
@@ -14,13 +14,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lidar_fg.config import Config
+from lidar_fg.guarantee.likelihood import OffsetLikelihood
+from lidar_fg.guarantee.position import TargetPose
 from lidar_fg.pipeline.run import ReferenceModel
 from lidar_fg.registration import PreparedCloud, RegistrationConfig, prepare, register
-from lidar_fg.similarity import OffsetLikelihood, TargetPose
 
 
 @dataclass
 class PaperConfig(Config):
+    """The paper baseline: G-ICP against every reference frame in the search window."""
+
     registration: RegistrationConfig = field(
         default_factory=lambda: RegistrationConfig(voxel_size=0.2, max_correspondence_distance=1.0, max_iterations=20)
     )

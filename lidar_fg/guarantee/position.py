@@ -1,0 +1,109 @@
+"""Position guarantee (stage d): G-ICP of each target frame against the reference base map, solution
+remapping along degenerate directions, and frame-to-frame relative poses; see ``docs/similarity.md``.
+
+The pose of a registered target frame is ``T_map_sensor`` at the stamp instant (the start of the sweep,
+docs/simulator.md): the sweep is deskewed to its start with a constant-velocity twist.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from lidar_fg.geometry import invert, transform_points
+from lidar_fg.guarantee.config import PoseConfig
+from lidar_fg.guarantee.deskew import deskew
+from lidar_fg.pipeline.preprocess import preprocess_target
+from lidar_fg.pipeline.run import ReferenceModel
+from lidar_fg.registration import PreparedCloud, RegistrationResult, prepare, register
+from lidar_fg.types import Frame
+
+
+@dataclass
+class TargetPose:
+    """A target frame registered against the reference base map (map frame, pose at the stamp instant)."""
+
+    frame: int
+    stamp: float
+    T_map_sensor: np.ndarray
+    result: RegistrationResult
+    points_sensor: np.ndarray = field(repr=False)  # preprocessed and deskewed, sensor frame at the stamp
+    t: np.ndarray | None = field(repr=False)  # per-point time since the stamp, s
+    index: np.ndarray = field(repr=False)  # into the raw frame's points
+    seconds: float = 0.0
+
+    @property
+    def points_map(self) -> np.ndarray:
+        return transform_points(self.T_map_sensor, self.points_sensor)
+
+    def __repr__(self) -> str:
+        r = self.result
+        return (
+            f"TargetPose(frame={self.frame}, t={np.round(self.T_map_sensor[:3, 3], 3).tolist()}, "
+            f"fitness={r.fitness:.3f}, rmse={r.inlier_rmse:.3f} m, {len(self.points_sensor)} points, "
+            f"{self.seconds * 1e3:.1f} ms)"
+        )
+
+
+def prepare_map(ref: ReferenceModel, cfg: PoseConfig | None = None) -> PreparedCloud:
+    """The reference static map (base map + filled ground) prepared once for G-ICP."""
+    cfg = cfg or PoseConfig()
+    return prepare(ref.map_points, cfg.registration)
+
+
+def register_target_frame(
+    map_cloud: PreparedCloud,
+    frame: Frame,
+    T_map_sensor_init: np.ndarray,
+    cfg: PoseConfig | None = None,
+    twist: np.ndarray | None = None,
+) -> TargetPose:
+    """G-ICP of one target frame against the prepared base map from its initial pose.
+
+    ``twist`` (body [omega, v] per second) deskews the sweep to its start; the returned pose is
+    ``T_map_sensor`` at the stamp instant.
+    """
+    cfg = cfg or PoseConfig()
+    t0 = time.perf_counter()
+    prep = preprocess_target(frame, cfg.preprocess, level=False)
+    pts, t = prep.points, prep.t
+    if cfg.deskew and twist is not None and t is not None and np.any(twist):
+        pts = deskew(pts, t, twist)
+    res = register(map_cloud, pts, T_map_sensor_init, cfg.registration)
+    if cfg.second_pass and res.ok:
+        moved = np.linalg.norm(res.T_target_source[:3, 3] - T_map_sensor_init[:3, 3])
+        if moved > cfg.registration.voxel_size / 2:
+            res2 = register(map_cloud, pts, res.T_target_source, cfg.registration)
+            if res2.ok and res2.fitness >= res.fitness - 1e-3:
+                res = res2
+    T = res.T_target_source
+    if cfg.degenerate_ratio > 0 and res.ok:
+        T = remap_degenerate(T_map_sensor_init, T, res.information, cfg.degenerate_ratio, cfg.lever_m)
+    return TargetPose(frame.index, frame.stamp, T, res, pts, t, prep.index, time.perf_counter() - t0)
+
+
+def remap_degenerate(T_init: np.ndarray, T_reg: np.ndarray, information: np.ndarray, ratio: float, lever: float):
+    """Keep ``T_init`` along the weak directions of ``information`` (body frame, [rot, trans]); take the
+    registration's correction only along the well-constrained ones (Zhang et al. 2016, solution remapping)."""
+    S = np.diag([lever] * 3 + [1.0] * 3)  # rotation (rad) * lever ~ displacement (m)
+    Si = np.linalg.inv(S)
+    w, V = np.linalg.eigh(Si @ information @ Si)
+    good = V[:, w >= ratio * w.max()]
+    D = invert(T_init) @ T_reg
+    delta = np.concatenate([Rotation.from_matrix(D[:3, :3]).as_rotvec(), D[:3, 3]])
+    d = Si @ (good @ (good.T @ (S @ delta)))
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(d[:3]).as_matrix()
+    out[:3, 3] = d[3:]
+    return T_init @ out
+
+
+def register_relative(prev: TargetPose, curr: TargetPose, cfg: PoseConfig | None = None) -> RegistrationResult:
+    """Frame-to-frame G-ICP: ``T_target_source`` of the result is ``T_prev_curr`` (sensor at the stamps),
+    initialised from the two map registrations; the information is the factor's."""
+    cfg = cfg or PoseConfig()
+    T_prev_curr_init = invert(prev.T_map_sensor) @ curr.T_map_sensor
+    return register(prev.points_sensor, curr.points_sensor, T_prev_curr_init, cfg.registration)

@@ -1,0 +1,88 @@
+"""Stage d over a whole target recording: register every frame, relative poses, the persistence filter,
+then each mode's offset likelihood (``frame``, ``continuous``, ``paper``); see ``docs/similarity.md``."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lidar_fg.guarantee.config import SimilarityConfig
+from lidar_fg.guarantee.deskew import twists_from_poses
+from lidar_fg.guarantee.likelihood import OffsetLikelihood
+from lidar_fg.guarantee.paper import PaperConfig, PaperTimeGuarantee
+from lidar_fg.guarantee.position import TargetPose, prepare_map, register_relative, register_target_frame
+from lidar_fg.guarantee.time_similarity import TimeSimilarity
+from lidar_fg.pipeline.run import ReferenceModel
+from lidar_fg.registration import RegistrationResult
+
+
+@dataclass
+class SequenceResult:
+    """Per target frame: the registered pose, the relative pose to the previous frame, and the offset
+    likelihoods of each mode (``frame``, ``continuous``, ``paper``)."""
+
+    frames: np.ndarray  # target frame indices processed
+    poses: list[TargetPose]
+    relative: list[RegistrationResult | None]
+    likelihoods: dict[str, list[OffsetLikelihood]]
+    timings: dict[str, list[float]] = field(default_factory=dict)
+
+    def offsets(self, mode: str) -> np.ndarray:
+        return np.array([lk.offset for lk in self.likelihoods[mode]])
+
+    def __repr__(self) -> str:
+        ms = {k: f"{1e3 * np.median(v):.1f} ms" for k, v in self.timings.items() if v}
+        return f"SequenceResult({len(self.frames)} frames, modes={list(self.likelihoods)}, median {ms})"
+
+
+def run_sequence(
+    ref: ReferenceModel,
+    target,
+    T_map_sensor_init: np.ndarray,
+    cfg: SimilarityConfig | None = None,
+    frames: np.ndarray | None = None,
+    modes: tuple[str, ...] = ("frame", "continuous", "paper"),
+    rig_track_ids: list[int] | None = None,
+    paper_cfg: PaperConfig | None = None,
+) -> SequenceResult:
+    """Stage d over a target recording: register every frame against the base map (deskewed with the
+    twist of the initial poses), relative poses, the persistence filter, then each mode's likelihood."""
+    cfg = cfg or SimilarityConfig()
+    frames = np.arange(len(target)) if frames is None else np.asarray(frames)
+    map_cloud = prepare_map(ref, cfg.pose)
+    twists = twists_from_poses(T_map_sensor_init, target.stamps)
+    timings: dict[str, list[float]] = {"registration": [], "relative": []}
+    poses, rel = [], []
+    for k in frames:
+        p = register_target_frame(map_cloud, target[int(k)], T_map_sensor_init[int(k)], cfg.pose, twists[int(k)])
+        timings["registration"].append(p.seconds)
+        r = None
+        if cfg.relative and poses and poses[-1].frame == p.frame - 1:
+            t0 = time.perf_counter()
+            r = register_relative(poses[-1], p, cfg.pose)
+            timings["relative"].append(time.perf_counter() - t0)
+        poses.append(p)
+        rel.append(r)
+    sim = TimeSimilarity(ref, cfg.time, rig_track_ids)
+    for p in poses:
+        sim.observe(p)
+    paper = PaperTimeGuarantee(ref, paper_cfg) if "paper" in modes else None
+    liks: dict[str, list[OffsetLikelihood]] = {m: [] for m in modes}
+    for p in poses:
+        for m in modes:
+            t0 = time.perf_counter()
+            lk = paper.assign(p, (-cfg.time.window_s, cfg.time.window_s)) if m == "paper" else sim.curve(p, m)
+            timings.setdefault(f"similarity.{m}", []).append(time.perf_counter() - t0)
+            liks[m].append(lk)
+    return SequenceResult(frames, poses, rel, liks, timings)
+
+
+def nearest_frame(ref_times: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index of the reference frame whose stamp is nearest to each time (-1 for NaN)."""
+    t = np.asarray(t, float)
+    i = np.clip(np.searchsorted(ref_times, t), 1, len(ref_times) - 1)
+    left = np.abs(t - ref_times[i - 1]) <= np.abs(ref_times[i] - t)
+    out = np.where(left, i - 1, i)
+    return np.where(np.isfinite(t), out, -1)
