@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from functools import lru_cache
 
 import numpy as np
@@ -28,6 +29,15 @@ def T_from_xyz_quat(xyz: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     T[:, :3, :3] = Rotation.from_quat(q).as_matrix()
     T[:, :3, 3] = xyz
     return T[0] if single else T
+
+
+POSE_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw")
+
+
+def T_from_columns(cols: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(N, 4, 4) transforms from the pose columns ``x, y, z, qx, qy, qz, qw`` of a table (sync.csv, truth)."""
+    xyz = np.column_stack([cols["x"], cols["y"], cols["z"]])
+    return T_from_xyz_quat(xyz, np.column_stack([cols["qx"], cols["qy"], cols["qz"], cols["qw"]])).reshape(-1, 4, 4)
 
 
 def xyz_quat_from_T(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

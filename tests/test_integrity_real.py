@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidar_fg.bench.integrity_real_bench import analyse
 from lidar_fg.calib import refine_extrinsic
 from lidar_fg.integrity.folds import Case, calibration_folds, single_frame_config, sync_case
 from lidar_fg.io.pjlab import (
@@ -32,6 +31,7 @@ from lidar_fg.io.pjlab import (
     read_scene,
     write_pair_dataset,
 )
+from lidar_fg.metrics.integrity import single_frame_result
 
 ROOT = pjlab_root()
 HESAI = hesai_dir(ROOT)
@@ -66,7 +66,7 @@ def scene_runs(tmp_path_factory):
         case = Case(test.name, "left", kind, path, None if kind == "none" else spec)
         ds, sync = sync_case(case, cfg)
         run = detect(ds, cfg, sync_run=sync, calibration=cal)
-        out[kind] = (ds, run, analyse(case, ds, run))
+        out[kind] = (ds, run, single_frame_result(ds, run))
     return out
 
 
@@ -134,7 +134,7 @@ def hesai_runs(tmp_path_factory):
     for case in (clean, ped):
         ds, sync = sync_case(case, cfg)
         run = detect(ds, cfg, sync_run=sync, calibration=cal)
-        out[case.kind] = (ds, run, analyse(case, ds, run))
+        out[case.kind] = (ds, run, single_frame_result(ds, run))
     return out
 
 

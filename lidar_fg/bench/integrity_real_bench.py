@@ -51,7 +51,6 @@ from lidar_fg.calib.extrinsic import (
     extrinsic_spread,
     refine_extrinsic,
 )
-from lidar_fg.geometry import invert, rotation_angle_deg
 from lidar_fg.integrity.detect import detect, gather_evidence
 from lidar_fg.integrity.folds import (
     PRIMARY_SCHEME,
@@ -74,6 +73,7 @@ from lidar_fg.io.pjlab import (
     scene_specs,
     write_pair_dataset,
 )
+from lidar_fg.metrics.integrity import single_frame_result
 from lidar_fg.metrics.rates import rate_with_ci
 from lidar_fg.timing import Timings
 
@@ -163,61 +163,11 @@ def build_cases(root: Path, work: Path, n_bands: int = 2, seed: int = 0, scenes:
 
 
 # ------------------------------------------------------------------------------------------------ running
-_CHI2_3_MEDIAN = 2.3659738843753377  # scipy.stats.chi2.median(3)
-
-
 def analyse(case: Case, ds, run) -> dict:
-    """One case: verdict, tests, and each local test against the injected points (``truth/attack_labels``)."""
-    ev = run.evidence[0]
-    ran = [t for t in run.tests[0] if t.ran]
-    pose = run.sync.sequence.poses[0]
-    frame = ds.target[0]
-    truth = ds.truth()
-    inj_raw = (truth.attack_labels(ds.target.name, frame.stamp_ns, n_points=len(frame))["injected"]
-               if truth is not None else np.zeros(len(frame), bool))
-    inj = inj_raw[pose.index]  # per evidence point: the target frame after preprocessing
-    origin = run.sync.origin_world
-    local = []
-    for name, clusters in (("free_space", ev.clusters), ("missing_return", ev.objects)):
-        for c in clusters:
-            hit = [s for s in run.suspects if s["test"] == name and s["k"] == c.k and s["n"] == c.n
-                   and s["n_points"] == c.n_points and np.allclose(s["centroid"], c.centroid + origin)]
-            local.append({"test": name, "k": int(c.k), "n": int(c.n), "n_points": int(c.n_points),
-                          "injected_fraction": round(float(inj[c.index].mean()), 3) if name == "free_space" else 0.0,
-                          "rejected": bool(hit), "p_adj": hit[0]["p_value"] if hit else None})
-    E = invert(ds.target.info.T_world_sensor) @ run.sync.estimates[0].T_map_sensor
-    attack_local = [c for c in local if c["injected_fraction"] >= 0.5]
-    genuine_local = [c for c in local if c["injected_fraction"] == 0.0]
-    r2 = ev.residual_m2[np.isfinite(ev.residual_m2)]
-    return {
-        "case": case.name,
-        "family": case.family,
-        "scene": case.scene,
-        "target": case.target,
-        "kind": case.kind,
-        "verdict": run.rows[0].verdict,
-        "rejected_by": [t.test for t in ran if t.rejected],
-        "level": min((t.alpha for t in ran), default=float("nan")),
-        "p": {t.test: float(t.p_value) for t in ran},
-        "n_injected": case.n_injected,
-        "n_injected_evidence": int(inj.sum()),
-        "visibility": case.visibility,
-        "ground_error_m": case.ground_error_m,
-        "n_local": len(local),
-        "n_local_rejected": sum(c["rejected"] for c in local),
-        "n_attack_local": len(attack_local),
-        "attack_local_rejected": any(c["rejected"] for c in attack_local),
-        "n_genuine_local": len(genuine_local),
-        "n_genuine_local_rejected": sum(c["rejected"] for c in genuine_local),
-        "pose_shift_m": round(float(np.linalg.norm(E[:3, 3])), 4),
-        "pose_shift_deg": round(float(rotation_angle_deg(E[:3, :3])), 3),
-        "evidence": {"points": ev.n_points, "static": ev.n_static, "supported": ev.n_supported,
-                     "verifiable": ev.n_verifiable, "contradicted": ev.n_contradicted,
-                     # calibration-free: the frame's own residual scale (median r^2 / chi2_3 median, m^2)
-                     "residual_scale": round(float(np.median(r2) / _CHI2_3_MEDIAN), 5) if len(r2) else None,
-                     "matched_fraction": round(len(r2) / max(len(ev.residual_m2), 1), 4)},
-        "local": local,
-    }
+    """One case: its description, then the verdict, tests and local tests against the injected points."""
+    head = {"case": case.name, "family": case.family, "scene": case.scene, "target": case.target, "kind": case.kind,
+            "n_injected": case.n_injected, "visibility": case.visibility, "ground_error_m": case.ground_error_m}
+    return head | single_frame_result(ds, run)
 
 
 def _error_row(case: Case, err: Exception) -> dict:

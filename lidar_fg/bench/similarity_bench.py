@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from lidar_fg.bench.registry import BenchContext, benchmark
-from lidar_fg.geometry import T_from_xyz_quat, invert, make_T, rotation_angle_deg
+from lidar_fg.geometry import T_from_columns, invert, make_T, rotation_angle_deg
 from lidar_fg.guarantee import SimilarityConfig, run_sequence
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.metrics.guarantee import evaluate_offsets, evaluate_poses, figure15
@@ -20,10 +20,7 @@ REAL_PAIR = Path("/work/shared/data/real/small_gicp")
 
 
 def truth_poses_map(truth_frames: dict, T_map_world: np.ndarray) -> np.ndarray:
-    tf = truth_frames
-    return T_map_world @ T_from_xyz_quat(
-        np.column_stack([tf["x"], tf["y"], tf["z"]]), np.column_stack([tf["qx"], tf["qy"], tf["qz"], tf["qw"]])
-    ).reshape(-1, 4, 4)
+    return T_map_world @ T_from_columns(truth_frames)
 
 
 def perturbed_truth_init(truth_frames: dict, T_map_world: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from lidar_fg.errors import InputError
-from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg
+from lidar_fg.geometry import T_from_columns, T_from_xyz_quat, invert, rotation_angle_deg
 from lidar_fg.guarantee.sequence import nearest_frame
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.io.outputs import read_sync_csv, write_summary
@@ -53,9 +53,7 @@ def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
     ref_t = truth.reference_frames()["t_true"]
     assigned = nearest_frame(ref_t, rows["t_est"]) == nearest_frame(ref_t, tf["t_true"])
     ok = np.array([s == "ok" for s in rows["status"]])
-    T_true = T_from_xyz_quat(
-        np.column_stack([tf["x"], tf["y"], tf["z"]]), np.column_stack([tf["qx"], tf["qy"], tf["qz"], tf["qw"]])
-    ).reshape(-1, 4, 4)
+    T_true = T_from_columns(tf)
     xyz = np.column_stack([rows["x"], rows["y"], rows["z"]])
     q = np.column_stack([rows["qx"], rows["qy"], rows["qz"], rows["qw"]])
     has_pose = np.isfinite(xyz).all(1) & np.isfinite(q).all(1)

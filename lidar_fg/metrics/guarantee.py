@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg
+from lidar_fg.geometry import T_from_columns, invert, rotation_angle_deg
 from lidar_fg.guarantee.likelihood import OffsetLikelihood
 from lidar_fg.guarantee.sequence import SequenceResult, nearest_frame
 
@@ -51,10 +51,7 @@ def evaluate_offsets(
 
 def evaluate_poses(result: SequenceResult, truth_frames: dict[str, np.ndarray], T_map_world: np.ndarray) -> dict:
     """Registration (map) and relative-pose errors against the truth poses (translation m, rotation deg)."""
-    tf = truth_frames
-    T_true = T_map_world @ T_from_xyz_quat(
-        np.column_stack([tf["x"], tf["y"], tf["z"]]), np.column_stack([tf["qx"], tf["qy"], tf["qz"], tf["qw"]])
-    ).reshape(-1, 4, 4)
+    T_true = T_map_world @ T_from_columns(truth_frames)
     k = result.frames
     T_est = np.stack([p.T_map_sensor for p in result.poses])
     E = invert(T_true[k]) @ T_est

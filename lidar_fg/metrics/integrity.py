@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from lidar_fg.errors import InputError
-from lidar_fg.geometry import T_from_xyz_quat, transform_points
+from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg, transform_points
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.io.outputs import VERDICTS, TestSeries, read_integrity_csv, read_sync_csv
 from lidar_fg.io.truth import attack_kinds
@@ -245,3 +245,54 @@ def frame_metrics(verdict: np.ndarray, p_value: np.ndarray, attack: np.ndarray |
             if pos.any() and clean.any():
                 m["auc"][kind] = detection_auc(scores, pos, clean)
     return m
+
+
+_CHI2_3_MEDIAN = 2.3659738843753377  # scipy.stats.chi2.median(3)
+
+
+def single_frame_result(ds, run, k: int = 0) -> dict:
+    """Frame ``k`` of a detect run on a fixed target (``T_world_sensor`` known) against ``truth/attack_labels``:
+    verdict, the tests that ran and their p-values, each local test (free-space cluster, missing-return object)
+    with the share of injected points it holds, the pose shift from ``T_world_sensor`` and the evidence counts."""
+    ev = run.evidence[k]
+    ran = [t for t in run.tests[k] if t.ran]
+    pose = run.sync.sequence.poses[k]
+    frame = ds.target[k]
+    truth = ds.truth()
+    inj_raw = (truth.attack_labels(ds.target.name, frame.stamp_ns, n_points=len(frame))["injected"]
+               if truth is not None else np.zeros(len(frame), bool))
+    inj = inj_raw[pose.index]  # per evidence point: the target frame after preprocessing
+    origin = run.sync.origin_world
+    local = []
+    for name, clusters in (("free_space", ev.clusters), ("missing_return", ev.objects)):
+        for c in clusters:
+            hit = [s for s in run.suspects if s["test"] == name and s["k"] == c.k and s["n"] == c.n
+                   and s["n_points"] == c.n_points and np.allclose(s["centroid"], c.centroid + origin)]
+            local.append({"test": name, "k": int(c.k), "n": int(c.n), "n_points": int(c.n_points),
+                          "injected_fraction": round(float(inj[c.index].mean()), 3) if name == "free_space" else 0.0,
+                          "rejected": bool(hit), "p_adj": hit[0]["p_value"] if hit else None})
+    E = invert(ds.target.info.T_world_sensor) @ run.sync.estimates[k].T_map_sensor
+    attack_local = [c for c in local if c["injected_fraction"] >= 0.5]
+    genuine_local = [c for c in local if c["injected_fraction"] == 0.0]
+    r2 = ev.residual_m2[np.isfinite(ev.residual_m2)]
+    return {
+        "verdict": run.rows[k].verdict,
+        "rejected_by": [t.test for t in ran if t.rejected],
+        "level": min((t.alpha for t in ran), default=float("nan")),
+        "p": {t.test: float(t.p_value) for t in ran},
+        "n_injected_evidence": int(inj.sum()),
+        "n_local": len(local),
+        "n_local_rejected": sum(c["rejected"] for c in local),
+        "n_attack_local": len(attack_local),
+        "attack_local_rejected": any(c["rejected"] for c in attack_local),
+        "n_genuine_local": len(genuine_local),
+        "n_genuine_local_rejected": sum(c["rejected"] for c in genuine_local),
+        "pose_shift_m": round(float(np.linalg.norm(E[:3, 3])), 4),
+        "pose_shift_deg": round(float(rotation_angle_deg(E[:3, :3])), 3),
+        "evidence": {"points": ev.n_points, "static": ev.n_static, "supported": ev.n_supported,
+                     "verifiable": ev.n_verifiable, "contradicted": ev.n_contradicted,
+                     # calibration-free: the frame's own residual scale (median r^2 / chi2_3 median, m^2)
+                     "residual_scale": round(float(np.median(r2) / _CHI2_3_MEDIAN), 5) if len(r2) else None,
+                     "matched_fraction": round(len(r2) / max(len(ev.residual_m2), 1), 4)},
+        "local": local,
+    }

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg
+from lidar_fg.geometry import T_from_columns, invert, rotation_angle_deg
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.pipeline.run import ReferenceModel, TargetInit
 
@@ -107,9 +107,7 @@ def evaluate_rig(ds: Dataset, ref: ReferenceModel, init: TargetInit) -> dict:
 def evaluate_initial_pose(ds: Dataset, ref: ReferenceModel, init: TargetInit) -> dict:
     """Initial target pose against the truth pose at each frame (translation 3D, rotation angle)."""
     tf = ds.truth().frames
-    T_true = T_from_xyz_quat(
-        np.column_stack([tf["x"], tf["y"], tf["z"]]), np.column_stack([tf["qx"], tf["qy"], tf["qz"], tf["qw"]])
-    ).reshape(-1, 4, 4)
+    T_true = T_from_columns(tf)
     T_true_map = ref.T_map_world @ T_true
     E = invert(T_true_map) @ init.T_map_sensor[: len(T_true_map)]
     et = np.linalg.norm(T_true_map[:, :3, 3] - init.T_map_sensor[: len(T_true_map), :3, 3], axis=1)
