@@ -1,13 +1,12 @@
-"""The dataset an attack edits: the (first) target's frames, labels, truth tables and poses; all writes go here.
+"""The dataset an attack edits: the (first) target's frames, labels, truth tables and poses.
 
 Files are replaced (written to a temporary file and renamed), never written into, so an attacked copy may
-hard-link its frames to the clean dataset (:func:`lidar_fg.attacks.apply.attack_dataset`). The truth
-written is described in ``docs/attacks.md``.
+hard-link its frames to the clean dataset (:func:`lidar_fg.attacks.apply.attack_dataset`). Truth is read
+and written through :mod:`lidar_fg.io.truth`; what is written is described in ``docs/attacks.md``.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -20,8 +19,20 @@ from lidar_fg.errors import InputError
 from lidar_fg.geometry import T_from_xyz_quat
 from lidar_fg.io.dataset import Dataset, load_dataset
 from lidar_fg.io.frames import read_frame, write_frame
-from lidar_fg.io.tables import json_default, read_text_table, write_table
-from lidar_fg.io.truth import ATTACK_FRAME_COLUMNS, Truth, attack_kinds, read_attack_frames, read_json
+from lidar_fg.io.tables import atomic_write, read_text_table
+from lidar_fg.io.truth import (
+    Truth,
+    append_attacks,
+    attack_kinds,
+    attack_label_path,
+    existing_attacks,
+    label_path,
+    read_attack_frames,
+    rewrite_frames_table,
+    write_attack_frames,
+    write_attack_labels,
+    write_labels,
+)
 from lidar_fg.types import Frame
 
 #: actor label written for injected points when truth/labels/<target>/<stamp>.npz is rewritten
@@ -29,25 +40,6 @@ ATTACK_LABEL = -1
 
 #: wraps an attack's frame loop (a progress bar)
 FrameLoop = Callable[[Iterable[int]], Iterable[int]]
-
-
-def atomic_write(path: Path, write: Callable[[Path], object]) -> None:
-    """Write through a temporary file in the same folder and rename it over ``path`` (never writes into a
-    hard-linked file, see :func:`~lidar_fg.attacks.apply.attack_dataset`). The temporary name starts with
-    '.', which dataset readers skip, and keeps the extension, which frame writers use to pick the format."""
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def save_npz(path: Path, **arrays) -> None:
-    """``np.savez_compressed`` through :func:`atomic_write` (the folder is created)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda p: np.savez_compressed(p, **arrays))
 
 
 @dataclass
@@ -90,8 +82,7 @@ class AttackContext:
         self.period = float(np.median(d)) if len(d) else 1.0 / self.info.rate_hz
         self.truth_dir = self.root / "truth"
         self.truth = Truth({}, root=self.truth_dir)  # per-point label files
-        self.labels_dir = self.truth_dir / "labels" / self.name
-        self.alabels_dir = self.truth_dir / "attack_labels" / self.name
+        self.labels_dir = label_path(self.truth_dir, self.name, 0).parent
         refs = self.ds.references
         self.ref_name = refs[0].name if refs else None
         self.ref_stamps_ns = [int(s) for s in refs[0].stamps_ns] if refs else []
@@ -186,13 +177,13 @@ class AttackContext:
 
     def label_file(self, scanner: str, stamp_ns: int) -> np.ndarray | None:
         """Per-point actor labels of one frame of any scanner, None when absent."""
-        if not (self.truth_dir / "labels" / scanner / f"{stamp_ns}.npz").is_file():
+        if not label_path(self.truth_dir, scanner, stamp_ns).is_file():
             return None
         return self.truth.labels(scanner, stamp_ns)
 
     def write_labels(self, k: int, label: np.ndarray) -> None:
         """Replace the actor labels of target frame k (int32)."""
-        save_npz(self.labels_dir / f"{self.stamps_ns[k]}.npz", label=np.asarray(label, np.int32))
+        write_labels(self.truth_dir, self.name, self.stamps_ns[k], np.asarray(label, np.int32))
 
     def rewrite_labels(self, k: int, fn: Callable[[np.ndarray], np.ndarray]) -> None:
         """Replace the actor labels of target frame k by ``fn(labels)`` when it has labels."""
@@ -208,7 +199,7 @@ class AttackContext:
             ft = FrameTruth(d["injected"], d["removed"])
             if len(ft.injected) != n_points:
                 raise InputError(f"{len(ft.injected)} labels for {n_points} points of the frame",
-                                 self.alabels_dir / f"{self.stamps_ns[k]}.npz")
+                                 attack_label_path(self.truth_dir, self.name, self.stamps_ns[k]))
             self.ftruth[k] = ft
         return ft
 
@@ -238,9 +229,9 @@ class AttackContext:
             return
         self.renamed.setdefault(k, old)
         moves = [(self.path(k), self.frames_dir / f"{new_ns}{self.exts[k]}")]
-        for d in (self.labels_dir, self.alabels_dir):
-            if (d / f"{old}.npz").is_file():
-                moves.append((d / f"{old}.npz", d / f"{new_ns}.npz"))
+        for path_of in (label_path, attack_label_path):
+            if path_of(self.truth_dir, self.name, old).is_file():
+                moves.append((path_of(self.truth_dir, self.name, old), path_of(self.truth_dir, self.name, new_ns)))
         for a, b in moves:
             if b.exists():
                 raise InputError(f"cannot rename to existing {b.name}", b.parent)
@@ -258,12 +249,11 @@ class AttackContext:
                 continue
             self.n_injected[k] = int(ft.injected.sum())
             self.n_removed[k] = len(ft.removed)
-            save_npz(self.alabels_dir / f"{self.stamps_ns[k]}.npz", injected=ft.injected,
-                     removed=np.asarray(ft.removed, np.float64).reshape(-1, 3))
+            write_attack_labels(self.truth_dir, self.name, self.stamps_ns[k], ft.injected, ft.removed)
         attack = ["+".join(k) if k else "none" for k in self.kinds]
         rows = [[k, self.stamps_ns[k] * 1e-9, attack[k], int(self.n_injected[k]), int(self.n_removed[k]),
                  round(float(self.time_shift[k]), 9)] for k in range(self.N)]
-        atomic_write(self.af_path, lambda p: write_table(p, ATTACK_FRAME_COLUMNS, rows))
+        write_attack_frames(self.truth_dir, rows)
         if self.fcsv is not None:
             header, frows = self.fcsv
             if "attack" not in header:
@@ -279,16 +269,10 @@ class AttackContext:
                         r[col["stamp"]] = repr(float(stamp))
                     if "offset_true" in col and self.t_true is not None:
                         r[col["offset_true"]] = repr(float(self.t_true[k] - stamp))
-            atomic_write(self.fcsv_path, lambda p: write_table(p, header, frows))
+            rewrite_frames_table(self.truth_dir, header, frows)
         if resolved:
-            p = self.truth_dir / "attacks.json"
-            old = read_json(p).get("attacks", []) if p.is_file() else []
-            text = json.dumps({"attacks": old + resolved}, indent=2, default=json_default) + "\n"
-            atomic_write(p, lambda q: q.write_text(text))
+            append_attacks(self.truth_dir, resolved)
 
     def n_existing_attacks(self) -> int:
         """How many attacks truth/attacks.json lists already (0 without that file)."""
-        p = self.truth_dir / "attacks.json"
-        if not p.is_file():
-            return 0
-        return len(read_json(p).get("attacks", []))
+        return len(existing_attacks(self.truth_dir))

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Iterable, Mapping, Sequence
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -143,3 +144,22 @@ def json_default(o: object) -> object:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def atomic_write(path: Path, write: Callable[[Path], object]) -> None:
+    """Write through a temporary file in the same folder and rename it over ``path``: never writes into a
+    hard-linked file (an attacked copy's frames may be links to the clean ones). The temporary name starts with
+    '.', which dataset readers skip, and keeps the extension, which frame writers use to pick the format."""
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_npz(path: Path, **arrays) -> None:
+    """``np.savez_compressed`` through :func:`atomic_write` (the folder is created)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda p: np.savez_compressed(p, **arrays))

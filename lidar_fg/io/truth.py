@@ -13,14 +13,14 @@ Truth is never read by ``sync`` or ``detect``; ``eval``, ``report`` and the benc
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from lidar_fg.errors import InputError
-from lidar_fg.io.tables import read_table, write_table
+from lidar_fg.io.tables import atomic_write, json_default, read_table, save_npz, write_table
 
 TRUTH_COLUMNS = ("frame", "stamp", "t_true", "offset_true", "x", "y", "z", "qx", "qy", "qz", "qw", "attack")
 #: truth/attack_frames.csv (written by lidar_fg.attacks; see docs/attacks.md)
@@ -51,6 +51,76 @@ def write_truth(truth_dir: str | Path, rows: Iterable[Mapping], attacks: Iterabl
     write_table(tdir / "frames.csv", TRUTH_COLUMNS, rows)
     (tdir / "attacks.json").write_text(json.dumps({"attacks": list(attacks)}, indent=2, default=float) + "\n")
     return tdir
+
+
+def label_path(truth_dir: str | Path, scanner: str, stamp_ns: int) -> Path:
+    """``truth/labels/<scanner>/<stamp_ns>.npz``: per-point actor ids of one frame."""
+    return Path(truth_dir) / "labels" / scanner / f"{stamp_ns}.npz"
+
+
+def attack_label_path(truth_dir: str | Path, scanner: str, stamp_ns: int) -> Path:
+    """``truth/attack_labels/<scanner>/<stamp_ns>.npz``: injected mask and removed points of one frame."""
+    return Path(truth_dir) / "attack_labels" / scanner / f"{stamp_ns}.npz"
+
+
+def write_labels(truth_dir: str | Path, scanner: str, stamp_ns: int, label: np.ndarray) -> None:
+    """Write (atomically, replacing) the per-point actor ids of one frame, in the dtype given."""
+    save_npz(label_path(truth_dir, scanner, stamp_ns), label=label)
+
+
+def write_attack_labels(truth_dir: str | Path, scanner: str, stamp_ns: int, injected: np.ndarray,
+                        removed: np.ndarray) -> None:
+    """Replace (atomically) the attack truth of one frame: ``injected`` per point, ``removed`` (M, 3) sensor frame."""
+    save_npz(attack_label_path(truth_dir, scanner, stamp_ns), injected=injected,
+             removed=np.asarray(removed, np.float64).reshape(-1, 3))
+
+
+def write_attack_frames(truth_dir: str | Path, rows: Iterable[Sequence]) -> Path:
+    """Replace (atomically) ``truth/attack_frames.csv`` (rows in :data:`ATTACK_FRAME_COLUMNS` order)."""
+    path = Path(truth_dir) / "attack_frames.csv"
+    atomic_write(path, lambda p: write_table(p, ATTACK_FRAME_COLUMNS, rows))
+    return path
+
+
+def rewrite_frames_table(truth_dir: str | Path, header: Sequence[str], rows: Iterable[Sequence[str]]) -> Path:
+    """Replace (atomically) ``truth/frames.csv`` with text cells (read by :func:`~lidar_fg.io.tables.read_text_table`),
+    so that cells an edit did not touch stay byte-identical."""
+    path = Path(truth_dir) / "frames.csv"
+    atomic_write(path, lambda p: write_table(p, header, rows))
+    return path
+
+
+def write_reference_frames(truth_dir: str | Path, rows: Iterable[Sequence]) -> Path:
+    """``truth/reference_frames.csv``: per reference frame ``frame, stamp, t_true``."""
+    return write_table(Path(truth_dir) / "reference_frames.csv", ("frame", "stamp", "t_true"), rows)
+
+
+def write_actors(truth_dir: str | Path, **tracks: np.ndarray) -> Path:
+    """``truth/actors.npz``: the actor tracks (keys as :meth:`Truth.actors` returns them)."""
+    path = Path(truth_dir) / "actors.npz"
+    np.savez_compressed(path, **tracks)
+    return path
+
+
+def write_scene(truth_dir: str | Path, info: Mapping) -> Path:
+    """``truth/scene.json``: how the simulator drew the scene (seed, frames, clock, models, ...)."""
+    path = Path(truth_dir) / "scene.json"
+    path.write_text(json.dumps(info, indent=2) + "\n")
+    return path
+
+
+def existing_attacks(truth_dir: str | Path) -> list[dict]:
+    """The attacks ``truth/attacks.json`` lists ([] without that file)."""
+    p = Path(truth_dir) / "attacks.json"
+    return read_json(p).get("attacks", []) if p.is_file() else []
+
+
+def append_attacks(truth_dir: str | Path, resolved: list[dict]) -> Path:
+    """Append resolved attack specs to ``truth/attacks.json`` (replaced atomically)."""
+    p = Path(truth_dir) / "attacks.json"
+    text = json.dumps({"attacks": existing_attacks(truth_dir) + resolved}, indent=2, default=json_default) + "\n"
+    atomic_write(p, lambda q: q.write_text(text))
+    return p
 
 
 def read_json(path: Path) -> dict:

@@ -8,7 +8,6 @@ its sweep (the first ray); per-point ``t`` is the time since that first ray. For
 
 from __future__ import annotations
 
-import json
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +18,7 @@ from lidar_fg.attacks import AttackSpec, apply_attacks, check_attacks
 from lidar_fg.errors import ConfigError
 from lidar_fg.geometry import make_T, rot_z, xyz_quat_from_T
 from lidar_fg.io.dataset import DatasetWriter
-from lidar_fg.io.tables import write_table
+from lidar_fg.io.truth import write_actors, write_labels, write_reference_frames, write_scene
 from lidar_fg.sim.clocks import TargetClock, sweep_times, to_ns
 from lidar_fg.sim.navigation import simulate_ahrs, simulate_gnss
 from lidar_fg.sim.raycast import SweepResult, cast_sweep
@@ -84,9 +83,9 @@ class _Writer:
         self.pool.shutdown()
 
 
-def _write_frame(writer: DatasetWriter, name: str, frame: Frame, res: SweepResult, label_dir: Path) -> None:
+def _write_frame(writer: DatasetWriter, name: str, frame: Frame, res: SweepResult) -> None:
     writer.write_frame(name, frame)
-    np.savez_compressed(label_dir / f"{frame.stamp_ns}.npz", label=res.label.astype(np.uint16))
+    write_labels(writer.root / "truth", name, frame.stamp_ns, res.label.astype(np.uint16))
 
 
 @dataclass
@@ -158,9 +157,6 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
                            None, "ntp", np.asarray(cfg.gnss.lever_arm) if has_nav else None, tgt_extra)
     writer.add_scanner(ref_info)
     writer.add_scanner(tgt_info)
-    label_dirs = {n: out / "truth" / "labels" / n for n in (REFERENCE, TARGET)}
-    for d in label_dirs.values():
-        d.mkdir(parents=True, exist_ok=True)
 
     events = [(t, REFERENCE, j) for j, t in enumerate(tl.t_ref)] + [(t, TARGET, k) for k, t in enumerate(tl.t_tgt)]
     events.sort()
@@ -183,7 +179,7 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
             stats[role].append(len(res.points))
             frame = Frame(res.points, stamp_ns, role, t=res.t,
                           intensity=res.intensity if cfg.write_intensity else None, index=i)
-            bg.submit(_write_frame, writer, role, frame, res, label_dirs[role])
+            bg.submit(_write_frame, writer, role, frame, res)
             if preview and ((role == TARGET and i == len(tl.t_tgt) // 2) or (role == REFERENCE and i == j_prev)):
                 keep_preview[role] = (float(t), res)
     finally:
@@ -205,9 +201,8 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
              "qx": q[k, 0], "qy": q[k, 1], "qz": q[k, 2], "qw": q[k, 3], "attack": "none"}
             for k in range(len(tl.t_tgt))]
     tdir = writer.write_truth(rows, [])
-    write_table(tdir / "reference_frames.csv", ("frame", "stamp", "t_true"),
-                [(j, float(to_ns(t)) * 1e-9, float(t)) for j, t in enumerate(tl.t_ref)])
-    _write_actors(tdir / "actors.npz", scn, T_world_local, tl.t_begin, float(tl.t_ref[0]), float(tl.t_ref[-1]) + 0.1,
+    write_reference_frames(tdir, [(j, float(to_ns(t)) * 1e-9, float(t)) for j, t in enumerate(tl.t_ref)])
+    _write_actors(tdir, scn, T_world_local, tl.t_begin, float(tl.t_ref[0]), float(tl.t_ref[-1]) + 0.1,
                   cfg.track_dt_s)
     scene_info = {
         "scenario": scenario, "seed": int(seed), "T_world_local": T_world_local.tolist(),
@@ -221,7 +216,7 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
                              for k, v in stats.items() if v},
         "label_meaning": "truth/labels/<scanner>/<stamp_ns>.npz 'label': 0 static, >0 actor id (see actors.npz)",
     }
-    (tdir / "scene.json").write_text(json.dumps(scene_info, indent=2) + "\n")
+    write_scene(tdir, scene_info)
     writer.close()
     # attacks on the written clean dataset (also writes truth/attack_frames.csv when there are none)
     apply_attacks(out, specs, seed=int(seed), progress=progress)
@@ -233,7 +228,7 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
     return out
 
 
-def _write_actors(path: Path, scn: Scenario, T_world_local: np.ndarray, t_begin: float, t0: float, t1: float,
+def _write_actors(truth_dir: Path, scn: Scenario, T_world_local: np.ndarray, t_begin: float, t0: float, t1: float,
                   dt: float) -> None:
     """Actor tracks on the reference clock: box centres (world), yaw (world, rad), sizes, kinds, visibility."""
     times = np.arange(t0, t1 + dt / 2, dt)
@@ -248,8 +243,8 @@ def _write_actors(path: Path, scn: Scenario, T_world_local: np.ndarray, t_begin:
         pos[i] = c @ R.T + t
         yaw[i] = np.angle(np.exp(1j * (y + dyaw)))
         vis[i] = v
-    np.savez_compressed(
-        path, times=times, ids=np.array([a.id for a in scn.actors], np.int32),
+    write_actors(
+        truth_dir, times=times, ids=np.array([a.id for a in scn.actors], np.int32),
         kind=np.array([a.kind for a in scn.actors]), positions=pos, yaw=yaw, visible=vis,
         sizes=np.array([a.size for a in scn.actors]).reshape(-1, 3),
         rig_id=np.int32(-1 if scn.rig is None else scn.rig.id),
