@@ -4,8 +4,10 @@ HTML report of a synthetic ``detect`` output folder (numbers in the page recompu
 from __future__ import annotations
 
 import importlib
+import json
 import math
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +27,7 @@ from lidar_fg.io.outputs import (
 from lidar_fg.io.tables import write_table
 from lidar_fg.io.truth import ATTACK_FRAME_COLUMNS, attack_kinds
 from lidar_fg.report.figures import FIGURES
+from lidar_fg.types import ScannerInfo
 
 report = importlib.import_module("lidar_fg.report")
 rates = importlib.import_module("lidar_fg.metrics.rates")
@@ -377,3 +380,40 @@ def test_rejected_column_accepts_booleans(tmp_path):
     assert m["tests"]["free_space"]["n_flagged"] == 2
     # no truth: clean frames are the verdict-clean ones
     assert m["clean_source"] == "verdict" and m["n_clean"] == 3
+
+
+def test_report_and_eval_agree_on_every_figure_they_both_show(tmp_path):
+    """One definition per metric: the page's false alarms, detections and AUCs are eval's, also with unverifiable
+    clean and attacked frames and frames without a p-value (where the two used to differ)."""
+    from conftest import make_frame
+
+    from lidar_fg.io.dataset import DatasetWriter
+    from lidar_fg.metrics.integrity import evaluate_integrity
+
+    run = make_run(tmp_path / "r")
+    ds = tmp_path / "ds"
+    with DatasetWriter(ds, name="agree") as w:
+        w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
+        w.add_scanner(ScannerInfo("tgt", "target"))
+        for k in range(N):
+            w.write_frame("tgt", make_frame(20, stamp_ns=10**9 + k * 10**8, seed=k))
+        w.write_frame("ref", make_frame(20, stamp_ns=10**9, seed=99))
+    shutil.copytree(run["ds"] / "truth", ds / "truth")
+    # one spec per kind covering exactly that kind's frames (so eval's per-attack AUC is the page's per-kind AUC)
+    (ds / "truth" / "attacks.json").write_text(json.dumps({"attacks": [
+        {"kind": "inject", "start": 20, "end": 54}, {"kind": "time_shift", "start": 45, "end": 54}]}))
+    ev = evaluate_integrity(ds, run["out"])
+    m = report.compute_metrics(report.load_report_inputs(run["out"], ds))
+    clean = np.array([a == "none" for a in run["attack"]])
+    verified = run["verdict"] != "unverifiable"
+    # by hand: spoofed among the clean frames that got a verdict (frames 70, 71: clean and unverifiable)
+    assert (m["false_alarm"].k, m["false_alarm"].n) == (2, int((clean & verified).sum()))
+    assert (ev["false_alarms"], ev["false_alarm_rate"]) == (m["false_alarm"].k, m["false_alarm"].rate)
+    assert ev["false_alarm_ci95"] == [m["false_alarm"].low, m["false_alarm"].high]
+    for e in ev["per_attack"]:
+        kind = e["kind"]
+        assert (e["detected"], e["frames"]) == (m["detection"][kind].k, m["detection"][kind].n)
+        assert ev["per_kind"][kind]["detection_rate"] == m["detection"][kind].rate
+        assert e["auc"] == m["auc"][kind]
+        assert e["unverifiable"] == m["unverifiable_attacked"][kind]
+    assert m["detection"]["time_shift"].n == 9 and m["unverifiable_attacked"]["time_shift"] == 1
