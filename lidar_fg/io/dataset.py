@@ -88,6 +88,13 @@ class Dataset:
         """Ground truth, when the folder has ``truth/`` (never read by sync or detect)."""
         return read_truth(self.root / "truth") if (self.root / "truth").is_dir() else None
 
+    def require_truth(self, why: str) -> Truth:
+        """:meth:`truth`, or an :class:`InputError` naming the folder and ``why`` the truth is needed."""
+        truth = self.truth()
+        if truth is None:
+            raise InputError(f"dataset has no truth/ folder ({why})", self.root)
+        return truth
+
     def __repr__(self) -> str:
         recs = ", ".join(f"{r.name}:{r.info.role}:{len(r)}" for r in self.recordings.values())
         return f"Dataset({self.name!r}, crs={self.crs}, {recs}, root={str(self.root)!r})"

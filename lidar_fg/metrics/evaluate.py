@@ -36,9 +36,7 @@ def _stats(a: np.ndarray) -> dict[str, float]:
 def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
     """Metrics of one sync run against ground truth."""
     ds = load_dataset(dataset)
-    truth = ds.truth()
-    if truth is None:
-        raise InputError("dataset has no truth/ folder (only simulated datasets can be evaluated)", ds.root)
+    truth = ds.require_truth("only simulated or attacked datasets can be evaluated")
     out = Path(out)
     rows = read_sync_csv(out / "sync.csv")
     tf = truth.frames

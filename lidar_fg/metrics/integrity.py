@@ -55,9 +55,7 @@ def _label(a: dict) -> str:
 def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01) -> dict:
     """Integrity metrics of ``OUT`` (a detect run) against ``DATASET/truth``."""
     ds = load_dataset(dataset)
-    truth = ds.truth()
-    if truth is None:
-        raise InputError("dataset has no truth/ folder: integrity needs attack truth", ds.root)
+    truth = ds.require_truth("integrity metrics need attack truth")
     out = Path(out)
     rows = read_integrity_csv(out / "integrity.csv")
     n = len(ds.target)

@@ -31,7 +31,7 @@ def evaluate_motion(ds: Dataset, ref: ReferenceModel, max_range: float = 30.0, m
     the static scene while they stay); ``precision``: of the points flagged moving, the share on actors;
     false moving points / false clusters on static structure per frame (all ranges).
     """
-    truth = ds.truth()
+    truth = ds.require_truth("motion metrics need the actor tracks")
     rec = ds.reference
     actors = truth.actors()
     kinds = dict(zip(actors["ids"].tolist(), actors["kind"].tolist(), strict=True))
@@ -67,7 +67,7 @@ def evaluate_motion(ds: Dataset, ref: ReferenceModel, max_range: float = 30.0, m
 
 def evaluate_rig(ds: Dataset, ref: ReferenceModel, init: TargetInit) -> dict:
     """Rig found among the reference's clusters: detection rate and 2D centroid error against the truth."""
-    truth = ds.truth()
+    truth = ds.require_truth("rig metrics need the actor tracks")
     actors = truth.actors()
     out: dict = {"method": init.method}
     rig_id = int(actors["rig_id"])
@@ -106,7 +106,7 @@ def evaluate_rig(ds: Dataset, ref: ReferenceModel, init: TargetInit) -> dict:
 
 def evaluate_initial_pose(ds: Dataset, ref: ReferenceModel, init: TargetInit) -> dict:
     """Initial target pose against the truth pose at each frame (translation 3D, rotation angle)."""
-    tf = ds.truth().frames
+    tf = ds.require_truth("pose metrics need the true poses").frames
     T_true = T_from_columns(tf)
     T_true_map = ref.T_map_world @ T_true
     E = invert(T_true_map) @ init.T_map_sensor[: len(T_true_map)]
