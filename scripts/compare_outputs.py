@@ -1,7 +1,8 @@
 """Compare two trees of sync / detect output folders (``scripts/same_outputs.sh``).
 
 ``sync.csv``, ``integrity.csv``, ``tests.csv``, ``suspects.json``, ``trajectory.tum`` and the saved configs byte for
-byte; ``eval.json`` without its ``out`` path; ``report.html`` by the values it tags with ``data-metric``.
+byte; ``eval.json`` without its ``out`` and ``dataset`` paths; ``report.html`` by the values it tags with
+``data-metric``.
 Exit code 1 when anything differs.
 
     python scripts/compare_outputs.py BEFORE AFTER
@@ -24,7 +25,8 @@ def same(p: Path, q: Path) -> bool:
         return False
     if p.name == "eval.json":
         x, y = json.loads(p.read_text()), json.loads(q.read_text())
-        x.pop("out", None), y.pop("out", None)
+        for d in (x, y):
+            d.pop("out", None), d.pop("dataset", None)
         return x == y
     if p.name == "report.html":
         return METRIC.findall(p.read_text()) == METRIC.findall(q.read_text())

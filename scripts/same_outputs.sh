@@ -3,7 +3,9 @@
 # two git revisions on the same simulated datasets, then compare the outputs (scripts/compare_outputs.py).
 #   bash scripts/same_outputs.sh BASE_REV [NEW_REV] [WORK_DIR]      (NEW_REV default: the working tree)
 # G-ICP runs with 2 threads by default and is not bit-reproducible that way (two runs of the same code differ by
-# up to 0.2 ms in offset), so both sides run with OMP_THREAD_LIMIT=1, where they are.
+# up to 0.2 ms in offset), so both sides run with OMP_THREAD_LIMIT=1, one after the other: run side by side, one
+# playground run of the same code once came out different (15 instead of 13 frames ok), so some library still
+# schedules work on threads that the limit does not cover.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BASE=$1 NEW=${2:-} WORK=${3:-/tmp/lidar_fg_same_outputs}
@@ -31,8 +33,7 @@ for sc in rooftop playground street; do  # the datasets come from the base code,
     && PYTHONPATH="$WORK/base" "$PY" -m lidar_fg.cli attack "data/$sc" --out "data/${sc}_tree" \
        --attack tree:start=20,end=40 --quiet) >/dev/null
 done
-run "$WORK/base" "$WORK/before" &
+run "$WORK/base" "$WORK/before"
 run "$NEWDIR" "$WORK/after"
-wait
 "$PY" scripts/compare_outputs.py "$WORK/before" "$WORK/after"
 git worktree remove --force "$WORK/base"; [ -n "$NEW" ] && git worktree remove --force "$WORK/new"; true

@@ -25,9 +25,6 @@ from lidar_fg.io.tables import atomic_write, json_default, read_table, save_npz,
 TRUTH_COLUMNS = ("frame", "stamp", "t_true", "offset_true", "x", "y", "z", "qx", "qy", "qz", "qw", "attack")
 #: truth/attack_frames.csv (written by lidar_fg.attacks; see docs/attacks.md)
 ATTACK_FRAME_COLUMNS = ("frame", "stamp", "attack", "n_injected", "n_removed", "time_shift")
-
-
-
 NO_ATTACK = "none"
 
 
@@ -169,7 +166,7 @@ class Truth:
         """``injected`` (bool per point of the frame file) and ``removed`` ((M, 3) sensor frame) of an attacked
         frame (``truth/attack_labels/<scanner>/<stamp_ns>.npz``). For a frame without that file (not attacked):
         None, or all-False / empty when ``n_points`` is given."""
-        p = None if self.root is None else self.root / "attack_labels" / scanner / f"{stamp_ns}.npz"
+        p = None if self.root is None else attack_label_path(self.root, scanner, stamp_ns)
         if p is None or not p.is_file():
             if n_points is None:
                 return None
