@@ -13,8 +13,10 @@ from pathlib import Path
 
 from lidar_fg import __version__
 from lidar_fg.errors import LidarFgError
+from lidar_fg.io.paths import check_output
 
 log = logging.getLogger("lidar_fg")
+OVERWRITE_HELP = "replace OUT when a previous run of this command wrote it (never another folder, never the source)"
 
 
 # ------------------------------------------------------------------------------------------------ commands
@@ -111,6 +113,7 @@ def cmd_sync(args: argparse.Namespace) -> int:
     from lidar_fg.sync import SyncConfig, synchronise, write_outputs
 
     cfg = SyncConfig.load(args.config) if args.config else SyncConfig()
+    check_output(args.out, "sync", sources=(args.dataset,), must_be_empty=False)  # before the run, not after it
     run = synchronise(load_dataset(args.dataset), mode=args.mode, method=args.method, cfg=cfg, progress=not args.quiet)
     paths = write_outputs(args.out, run)
     s = run.summary()
@@ -138,6 +141,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
         cfg = cfg.replace(integrity=cfg.integrity.replace(alpha=args.alpha))
     if args.mode:
         cfg = cfg.replace(mode=args.mode)
+    check_output(args.out, "detect", sources=(args.dataset,), must_be_empty=False)  # before the run
     run = detect(load_dataset(args.dataset), cfg, progress=not args.quiet)
     paths = write_detect_outputs(args.out, run)
     s = run.summary()
@@ -211,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "name", "field"],
         help="PCD folders: frame stamp from the file name or the per-point time field",
     )
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     s.set_defaults(func=cmd_import)
 
     s = sub.add_parser("simulate", help="simulate a multi-LiDAR scenario with ground truth")
@@ -223,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--attack", action="append", default=[], metavar="KIND[:key=value,...]", help="inject an attack (repeatable)"
     )
     s.add_argument("--preview", action="store_true", help="also save a bird's-eye preview.png")
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 
@@ -239,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
         "in order; see docs/attacks.md)",
     )
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--overwrite", action="store_true")
+    s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_attack)
 

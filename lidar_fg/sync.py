@@ -43,6 +43,7 @@ from lidar_fg.guarantee import (
 )
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
+from lidar_fg.io.paths import check_output, mark_output
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
 from lidar_fg.pipeline.run import (
     PipelineConfig,
@@ -314,8 +315,9 @@ def synchronise(
 def write_outputs(out: str | Path, run: SyncRun) -> dict[str, Path]:
     """``sync.csv``, ``trajectory.tum``, ``summary.json``, ``config.json`` and ``estimates.npz`` (per-frame
     6x6 pose covariances in the map frame, [rot, trans], for NEES)."""
-    out = Path(out)
+    out = check_output(out, "sync", sources=(run.dataset.root,), must_be_empty=False)
     out.mkdir(parents=True, exist_ok=True)
+    mark_output(out, "sync")
     paths = {
         "sync": write_sync_csv(out / "sync.csv", run.rows, n_frames=len(run.dataset.target)),
         "trajectory": write_trajectory_tum(out / "trajectory.tum", run.rows),

@@ -18,6 +18,7 @@ from rosbags.typesys import Stores, get_typestore
 from lidar_fg.errors import InputError
 from lidar_fg.io import import_bag, import_pcd_folder, load_dataset, write_frame
 from lidar_fg.io.importers import stamp_from_filename
+from lidar_fg.io.paths import MARKER
 from lidar_fg.types import Frame
 
 REAL = (Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "real").resolve()
@@ -347,12 +348,16 @@ def test_bad_arguments_fail_before_reading(tmp_path: Path) -> None:
     (tmp_path / "full" / "x").write_text("")
     with pytest.raises(InputError, match="not empty"):
         import_bag(bag, tmp_path / "full", progress=False)
+    with pytest.raises(InputError, match="overwrite deletes only a previous output of `lidar-fg import`"):
+        import_bag(bag, tmp_path / "full", overwrite=True, progress=False)  # not an import's output: kept
+    assert (tmp_path / "full" / "x").is_file()
     T = np.eye(4)
     T[:3, 3] = [1.0, 2.0, 3.0]
     kw = {"scanner": "ref", "role": "reference", "T_world_sensor": T, "clock": "gnss", "frame_format": "pcd"}
-    out = import_bag(bag, tmp_path / "full", overwrite=True, progress=True, **kw)
+    import_bag(bag, tmp_path / "ds2", progress=False)
+    out = import_bag(bag, tmp_path / "ds2", overwrite=True, progress=True, **kw)  # a previous import: replaced
     info = load_dataset(out).reference.info
     np.testing.assert_array_equal(info.T_world_sensor, T)
     assert info.clock == "gnss" and info.rate_hz == 10.0  # one frame: default rate
-    assert sorted(p.name for p in out.iterdir()) == ["dataset.json", "ref"]
+    assert sorted(p.name for p in out.iterdir()) == [MARKER, "dataset.json", "ref"]
     assert len(list((out / "ref" / "frames").glob("*.pcd"))) == 1

@@ -23,7 +23,7 @@ import numpy as np
 from lidar_fg.attacks.context import AttackContext, AttackPlan
 from lidar_fg.attacks.registry import KINDS
 from lidar_fg.attacks.spec import AttackSpec, check_attacks
-from lidar_fg.errors import InputError
+from lidar_fg.io.paths import MARKER, prepare_output
 
 log = logging.getLogger(__name__)
 
@@ -103,12 +103,7 @@ def attack_dataset(src: str | Path, dst: str | Path, attacks: Iterable[str | Map
     src, dst = Path(src), Path(dst)
     attacks = list(attacks)
     plan_attacks(src, attacks)
-    if dst.resolve() == src.resolve() or src.resolve() in dst.resolve().parents:
-        raise InputError("output folder must not be the source dataset or inside it", dst)
-    if dst.exists() and (not dst.is_dir() or any(dst.iterdir())):
-        if not overwrite:
-            raise InputError("output folder exists and is not empty (use overwrite)", dst)
-        shutil.rmtree(dst) if dst.is_dir() else dst.unlink()
+    prepare_output(dst, "attack", sources=(src,), overwrite=overwrite)
 
     def copy_fn(a: str, b: str) -> None:
         parts = Path(a).relative_to(src).parts
@@ -117,7 +112,7 @@ def attack_dataset(src: str | Path, dst: str | Path, attacks: Iterable[str | Map
         else:
             shutil.copy2(a, b)
 
-    shutil.copytree(src, dst, copy_function=copy_fn, dirs_exist_ok=True)
+    shutil.copytree(src, dst, copy_function=copy_fn, dirs_exist_ok=True, ignore=shutil.ignore_patterns(MARKER))
     try:
         apply_attacks(dst, attacks, seed=seed, progress=progress)
     except BaseException:

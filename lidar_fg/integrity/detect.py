@@ -47,6 +47,7 @@ from lidar_fg.integrity.temporal import (
 )
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import TEST_COLUMNS, IntegrityRow, write_integrity_csv, write_summary, write_suspects
+from lidar_fg.io.paths import mark_output
 from lidar_fg.io.tables import write_table
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.sync import SyncRun, navigation, synchronise, write_outputs
@@ -359,6 +360,7 @@ def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
     ``detect_config.json`` and an ``integrity`` section in ``summary.json``."""
     out = Path(out)
     paths = write_outputs(out, run.sync)
+    mark_output(out, "detect")
     n = len(run.sync.dataset.target)
     paths["integrity"] = write_integrity_csv(out / "integrity.csv", run.rows, n_frames=n)
     rows = [t.to_row(k) for k, ts in enumerate(run.tests) for t in ts]

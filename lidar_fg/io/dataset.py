@@ -14,7 +14,6 @@ DATASET/
 from __future__ import annotations
 
 import json
-import shutil
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import partial
@@ -23,6 +22,7 @@ from pathlib import Path
 from lidar_fg.errors import InputError
 from lidar_fg.io.frames import FRAME_EXTENSIONS, read_frame, write_frame
 from lidar_fg.io.nav import read_ahrs_csv, read_gnss_csv, write_ahrs_csv, write_gnss_csv
+from lidar_fg.io.paths import check_name, confined, prepare_output
 from lidar_fg.io.tables import json_default
 from lidar_fg.io.truth import Truth, read_json, read_truth, write_truth
 from lidar_fg.types import AhrsSeries, Frame, GnssSeries, Recording, ScannerInfo
@@ -115,7 +115,8 @@ def load_dataset(root: str | Path) -> Dataset:
         name = entry if isinstance(entry, str) else entry.get("name") if isinstance(entry, dict) else None
         if not name:
             raise InputError(f"bad scanner entry {entry!r}", root / "dataset.json")
-        sdir = root / name
+        check_name(name, "scanner name", root / "dataset.json")
+        sdir = confined(root, root / name, f"scanner folder {name!r}")
         sj = read_json(sdir / "scanner.json")
         try:
             info = ScannerInfo.from_dict(name, sj)
@@ -123,7 +124,9 @@ def load_dataset(root: str | Path) -> Dataset:
             raise InputError(f"missing key {e}", sdir / "scanner.json") from None
         except InputError as e:
             raise InputError(e.problem, sdir / "scanner.json") from None
-        stamps, paths = _frame_files(sdir / "frames")
+        stamps, paths = _frame_files(confined(root, sdir / "frames", f"frames folder of {name!r}"))
+        for p in paths:
+            confined(root, p, "frame file")
         gnss = read_gnss_csv(sdir / "gnss.csv", crs) if (sdir / "gnss.csv").is_file() else None
         ahrs = read_ahrs_csv(sdir / "ahrs.csv") if (sdir / "ahrs.csv").is_file() else None
         recordings[name] = Recording(
@@ -170,15 +173,14 @@ class DatasetWriter:
         frame_format: str = "npz",
         overwrite: bool = False,
         compress: bool | None = None,
+        command: str = "DatasetWriter",
+        sources: Iterable[str | Path] = (),
     ):
-        """``compress``: None uses each format's default (NPZ compressed, PCD/PLY not); see ``write_frame``."""
+        """``compress``: None uses each format's default (NPZ compressed, PCD/PLY not); see ``write_frame``.
+        ``overwrite`` replaces only a previous output of the same ``command`` and never a folder that is, holds
+        or lies inside one of ``sources`` (:func:`lidar_fg.io.paths.prepare_output`)."""
         self.compress = compress
-        self.root = Path(root)
-        if self.root.exists() and any(self.root.iterdir()):
-            if not overwrite:
-                raise InputError("output folder exists and is not empty (use overwrite)", self.root)
-            shutil.rmtree(self.root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.root = prepare_output(root, command, sources, overwrite)
         ext = "." + frame_format.lstrip(".").lower()
         if ext not in FRAME_EXTENSIONS:
             raise InputError(f"unknown frame format {frame_format!r} (known: {', '.join(FRAME_EXTENSIONS)})")
@@ -190,6 +192,7 @@ class DatasetWriter:
         self._last_stamp: dict[str, int] = {}
 
     def add_scanner(self, info: ScannerInfo) -> Path:
+        check_name(info.name, "scanner name", self.root)
         if info.name in self.scanners:
             raise InputError(f"scanner '{info.name}' added twice", self.root)
         self.scanners[info.name] = info

@@ -47,6 +47,7 @@ import numpy as np
 from lidar_fg.errors import InputError
 from lidar_fg.io.dataset import DatasetWriter
 from lidar_fg.io.frames import FRAME_EXTENSIONS, frame_from_fields, read_frame
+from lidar_fg.io.paths import check_name, check_output
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.types import Frame, ScannerInfo
 
@@ -267,12 +268,12 @@ def _infer_pattern(model: str, field_names: Iterable[str]) -> str:
     return "spinning"
 
 
-def _preflight(out: Path, overwrite: bool, frame_format: str, info: dict) -> None:
+def _preflight(src: Path, out: Path, overwrite: bool, frame_format: str, info: dict) -> None:
     """Fail on bad arguments before reading any data (the checks DatasetWriter and ScannerInfo repeat)."""
     if "." + frame_format.lstrip(".").lower() not in FRAME_EXTENSIONS:
         raise InputError(f"unknown frame format {frame_format!r} (known: {', '.join(FRAME_EXTENSIONS)})")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise InputError("output folder exists and is not empty (use overwrite)", out)
+    check_name(info["name"], "scanner name (--scanner)")
+    check_output(out, "import", sources=(src,), overwrite=overwrite)
     rate = 10.0 if info["rate_hz"] is None else info["rate_hz"]
     ScannerInfo(**{**info, "pattern": info["pattern"] or "spinning", "rate_hz": rate})
 
@@ -302,7 +303,7 @@ def import_bag(
     """
     bag, out = Path(bag), Path(out)
     args = {"name": scanner, "role": role, "model": model, "pattern": pattern, "rate_hz": rate_hz}
-    _preflight(out, overwrite, frame_format, {**args, "T_world_sensor": T_world_sensor, "clock": clock})
+    _preflight(bag, out, overwrite, frame_format, {**args, "T_world_sensor": T_world_sensor, "clock": clock})
     reader = _open_bag(bag)
     try:
         topic = _select_topic(reader, bag, topic)
@@ -346,7 +347,8 @@ def import_bag(
             extra={"frame_id": frame_id} if frame_id else {},
         )
         meta = {"source": {"path": str(bag), "format": _bag_kind(bag), "topic": topic, "messages": len(stamps)}}
-        writer = DatasetWriter(out, name=out.name, meta=meta, frame_format=frame_format, overwrite=overwrite)
+        writer = DatasetWriter(out, name=out.name, meta=meta, frame_format=frame_format, overwrite=overwrite,
+                               command="import", sources=(bag,))
         try:
             writer.add_scanner(info)
             order = sorted(stamps)
@@ -489,7 +491,7 @@ def import_pcd_folder(
     if not folder.is_dir():
         raise InputError("folder not found", folder)
     args = {"name": scanner, "role": role, "model": model, "pattern": pattern, "rate_hz": rate_hz}
-    _preflight(out, overwrite, frame_format, {**args, "T_world_sensor": T_world_sensor, "clock": clock})
+    _preflight(folder, out, overwrite, frame_format, {**args, "T_world_sensor": T_world_sensor, "clock": clock})
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in (".pcd", ".ply"))
     if not files:
         raise InputError("no .pcd or .ply files", folder)
@@ -521,7 +523,8 @@ def import_pcd_folder(
         clock=clock,
     )
     meta = {"source": {"path": str(folder), "format": "pcd folder", "files": len(files), "stamp_from": stamp_from}}
-    writer = DatasetWriter(out, name=out.name, meta=meta, frame_format=frame_format, overwrite=overwrite)
+    writer = DatasetWriter(out, name=out.name, meta=meta, frame_format=frame_format, overwrite=overwrite,
+                           command="import", sources=(folder,))
     try:
         writer.add_scanner(info)
         for k, (s, p) in enumerate(progress_bar(stamped, len(stamped), f"import {folder.name}", progress)):

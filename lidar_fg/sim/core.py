@@ -148,7 +148,7 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
     meta = {"simulation": cfg.to_dict(),
             "simulation_run": {"scenario": scenario, "seed": int(seed), "frames": int(frames),
                                "attacks": [s.to_dict() for s in specs], "stamp_meaning": "start of sweep (first ray)"}}
-    writer = DatasetWriter(out, name=f"sim-{scenario}-s{seed}", crs=cfg.crs, meta=meta,
+    writer = DatasetWriter(out, name=f"sim-{scenario}-s{seed}", crs=cfg.crs, meta=meta, command="simulate",
                            frame_format=cfg.frame_format, overwrite=overwrite)
     ref_info = ScannerInfo(REFERENCE, "reference", MODEL_NAMES[cfg.reference.model], ref_model.pattern,
                            cfg.reference.rate_hz, T_world_ref, "gnss")
