@@ -115,6 +115,36 @@ class Frame:
         )
 
 
+#: |R^T R - I| and |det R - 1| above this: not a rotation (a printed matrix with 6 decimals is ~1e-6 off)
+ROTATION_TOLERANCE = 1e-3
+
+
+def _float_array(value: object, what: str) -> np.ndarray:
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be numbers, got {value!r}") from None
+
+
+def check_transform(T: object, what: str = "transform") -> np.ndarray:
+    """``T`` as a float64 4x4 rigid transform, or :class:`InputError` saying what is wrong with it (shape,
+    finiteness, bottom row ``0 0 0 1``, a rotation block that is not orthonormal with determinant +1)."""
+    A = _float_array(T, what)
+    if A.shape != (4, 4):
+        raise InputError(f"{what} must be a 4x4 matrix, got shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        raise InputError(f"{what} must be finite")
+    if not np.allclose(A[3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=1e-9):
+        raise InputError(f"{what}: bottom row must be 0 0 0 1, got {A[3].tolist()}")
+    R = A[:3, :3]
+    off = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    det = float(np.linalg.det(R))
+    if off > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+        raise InputError(f"{what}: the 3x3 block is not a rotation (max |R^T R - I| = {off:.3g}, det = {det:.6g}); "
+                         "a scale or shear cannot be a sensor pose")
+    return A
+
+
 @dataclass
 class ScannerInfo:
     """Static description of one scanner (``<scanner>/scanner.json``).
@@ -134,23 +164,26 @@ class ScannerInfo:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        who = f"scanner '{self.name}'"
         if self.gnss_lever_arm is not None:
-            self.gnss_lever_arm = np.asarray(self.gnss_lever_arm, dtype=np.float64).reshape(3)
+            arm = _float_array(self.gnss_lever_arm, f"{who}: gnss_lever_arm")
+            if arm.shape != (3,) or not np.all(np.isfinite(arm)):
+                raise InputError(f"{who}: gnss_lever_arm must be 3 finite numbers (m), got {self.gnss_lever_arm!r}")
+            self.gnss_lever_arm = arm
         if self.role not in ROLES:
-            raise InputError(f"scanner '{self.name}': role must be one of {ROLES}, got {self.role!r}")
+            raise InputError(f"{who}: role must be one of {ROLES}, got {self.role!r}")
         if self.pattern not in PATTERNS:
-            raise InputError(f"scanner '{self.name}': pattern must be one of {PATTERNS}, got {self.pattern!r}")
+            raise InputError(f"{who}: pattern must be one of {PATTERNS}, got {self.pattern!r}")
         if self.clock not in CLOCKS:
-            raise InputError(f"scanner '{self.name}': clock must be one of {CLOCKS}, got {self.clock!r}")
-        if not self.rate_hz > 0:
-            raise InputError(f"scanner '{self.name}': rate_hz must be > 0, got {self.rate_hz}")
+            raise InputError(f"{who}: clock must be one of {CLOCKS}, got {self.clock!r}")
+        if isinstance(self.rate_hz, bool) or not isinstance(self.rate_hz, int | float | np.integer | np.floating):
+            raise InputError(f"{who}: rate_hz must be a number (Hz), got {self.rate_hz!r}")
+        if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise InputError(f"{who}: rate_hz must be a finite number > 0, got {self.rate_hz}")
         if self.T_world_sensor is not None:
-            T = np.asarray(self.T_world_sensor, dtype=np.float64)
-            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-                raise InputError(f"scanner '{self.name}': T_world_sensor must be a finite 4x4 matrix")
-            self.T_world_sensor = T
+            self.T_world_sensor = check_transform(self.T_world_sensor, f"{who}: T_world_sensor")
         if self.role == "reference" and self.T_world_sensor is None:
-            raise InputError(f"scanner '{self.name}': a reference scanner needs a surveyed T_world_sensor")
+            raise InputError(f"{who}: a reference scanner needs a surveyed T_world_sensor")
 
     @property
     def is_reference(self) -> bool:
@@ -177,8 +210,8 @@ class ScannerInfo:
             role=d["role"],
             model=d.get("model", "unknown"),
             pattern=d.get("pattern", "spinning"),
-            rate_hz=float(d.get("rate_hz", 10.0)),
-            T_world_sensor=None if T is None else np.asarray(T, dtype=np.float64),
+            rate_hz=d.get("rate_hz", 10.0),
+            T_world_sensor=T,
             clock=d.get("clock", "ntp"),
             gnss_lever_arm=d.get("gnss_lever_arm"),
             extra={k: v for k, v in d.items() if k not in known},

@@ -1,0 +1,70 @@
+"""Issue 14, item 1 (scanner metadata): a bad transform, rate or lever arm in ``scanner.json`` is an
+``InputError`` naming the file (exit code 2), raised when the dataset is opened, never a traceback or a run
+that ends with a silently wrong answer."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import make_frame
+
+from lidar_fg.cli import main
+from lidar_fg.errors import InputError
+from lidar_fg.io.dataset import DatasetWriter, load_dataset
+from lidar_fg.types import ScannerInfo, check_transform
+
+
+def _dataset(root):
+    with DatasetWriter(root, name="validation") as w:
+        w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
+        w.add_scanner(ScannerInfo("tgt", "target", gnss_lever_arm=np.array([0.0, 0.0, 0.3])))
+        for k in range(2):
+            w.write_frame("ref", make_frame(50, stamp_ns=10**9 + k * 10**8, seed=k))
+            w.write_frame("tgt", make_frame(50, stamp_ns=10**9 + k * 10**8, seed=k + 3))
+    return root
+
+
+def _scaled(T: list[list[float]], k: float) -> list[list[float]]:
+    """The rotation block times ``k`` (the issue's reference rotation x 2)."""
+    A = np.array(T)
+    A[:3, :3] *= k
+    return A.tolist()
+
+
+def _rot_z(deg: float) -> list[list[float]]:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return [[c, -s, 0, 5.0], [s, c, 0, 2.0], [0, 0, 1, 1.0], [0, 0, 0, 1]]
+
+
+@pytest.mark.parametrize(
+    ("scanner", "key", "value", "message"),
+    [
+        ("ref", "T_world_sensor", [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [1, 2, 3, 4]], "bottom row must be"),
+        ("ref", "T_world_sensor", _scaled(_rot_z(30), 2.0), "not a rotation"),
+        ("ref", "T_world_sensor", [[1, 0, 0, 0], [0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "must be numbers"),
+        ("ref", "T_world_sensor", [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "must be a 4x4 matrix"),
+        ("ref", "T_world_sensor", [[1, 0.5, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "not a rotation"),
+        ("ref", "rate_hz", "fast", "rate_hz must be a number"),
+        ("ref", "rate_hz", -10, "rate_hz must be a finite number > 0"),
+        ("tgt", "gnss_lever_arm", [0.1, 0.2], "gnss_lever_arm must be 3 finite numbers"),
+        ("tgt", "gnss_lever_arm", ["a", 0, 0], "gnss_lever_arm must be numbers"),
+    ],
+)
+def test_bad_scanner_metadata_is_an_input_error_naming_the_file(tmp_path, capsys, scanner, key, value, message):
+    root = _dataset(tmp_path / "ds")
+    path = root / scanner / "scanner.json"
+    d = json.loads(path.read_text())
+    d[key] = value
+    path.write_text(json.dumps(d))
+    with pytest.raises(InputError, match=message) as e:
+        load_dataset(root)
+    assert str(path) in str(e.value)
+    assert main(["sync", str(root), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert message.split(" (")[0] in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
+def test_rotations_printed_with_few_decimals_are_accepted():
+    T = np.round(np.array(_rot_z(37.0)), 6)
+    np.testing.assert_array_equal(check_transform(T), T)
