@@ -286,6 +286,9 @@ def synchronise(
     cfg = cfg or SyncConfig()
     timings = Timings()
     tgt = ds.target
+    for rec in (ds.reference, tgt):
+        if not len(rec):
+            raise InputError(f"{rec.info.role} scanner '{rec.name}' has no frames", rec.where)
     with timings.timer("stages_a_c.reference"):
         ref = build_reference_model(ds.reference, cfg.pipeline, progress=progress)
     with timings.timer("stages_a_c.target"):

@@ -301,6 +301,7 @@ class Recording:
         self.names = names
         self.gnss = gnss
         self.ahrs = ahrs
+        self.where = where  # the frames folder, for messages
 
     @classmethod
     def from_frames(

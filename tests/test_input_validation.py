@@ -68,3 +68,12 @@ def test_bad_scanner_metadata_is_an_input_error_naming_the_file(tmp_path, capsys
 def test_rotations_printed_with_few_decimals_are_accepted():
     T = np.round(np.array(_rot_z(37.0)), 6)
     np.testing.assert_array_equal(check_transform(T), T)
+
+
+@pytest.mark.parametrize("command", ["sync", "detect"])
+def test_an_empty_frames_folder_is_an_input_error_not_a_numpy_error(tmp_path, capsys, command):
+    root = _dataset(tmp_path / "ds")
+    for p in (root / "tgt" / "frames").iterdir():
+        p.unlink()
+    assert main([command, str(root), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert "target scanner 'tgt' has no frames" in capsys.readouterr().err
