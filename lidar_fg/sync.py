@@ -11,6 +11,7 @@ time similarity in the predicted window -> one iSAM2 update -> one output row.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,8 @@ from lidar_fg.pipeline.run import (
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.timing import Timings
 from lidar_fg.types import FrameStatus
+
+log = logging.getLogger(__name__)
 
 MODES = ("offline", "online")
 METHODS = ("fg", "paper")
@@ -118,6 +121,44 @@ class SyncRun:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
+#: a recording's median stamp spacing this many times off its rate_hz: the stamps are not nanoseconds
+STAMP_UNIT_FACTOR = 10.0
+#: GNSS fixes whose median lies farther than this from the reference (m) cannot be the rig it sees
+GNSS_MAX_DISTANCE_M = 10_000.0
+
+
+def check_inputs(ds: Dataset) -> None:
+    """Checks before any heavy work: frames present, stamps in nanoseconds (spacing against ``rate_hz``);
+    warnings for what runs but deserves a look (several references or targets: the first ones are used;
+    target stamps outside the reference's time span; GNSS far from the reference)."""
+    ref, tgt = ds.reference, ds.target
+    for rec in (ref, tgt):
+        if not len(rec):
+            raise InputError(f"{rec.info.role} scanner '{rec.name}' has no frames", rec.where)
+        if len(rec) >= 3:
+            spacing_s = float(np.median(np.diff(rec.stamps_ns))) * 1e-9
+            expected_s = 1.0 / rec.info.rate_hz
+            if not expected_s / STAMP_UNIT_FACTOR <= spacing_s <= expected_s * STAMP_UNIT_FACTOR:
+                raise InputError(
+                    f"{rec.info.role} scanner '{rec.name}': frames are {spacing_s:.3g} s apart (median of the "
+                    f"file-name stamps) but rate_hz is {rec.info.rate_hz:g} ({expected_s:.3g} s): file names must be "
+                    "stamps in integer nanoseconds (or rate_hz is wrong)", rec.where)
+    for role, recs in (("reference", ds.references), ("target", ds.targets)):
+        if len(recs) > 1:
+            log.warning("%d %s scanners in %s: only the first, '%s', is used", len(recs), role, ds.root, recs[0].name)
+    t_ref, t_tgt = ref.stamps_ns * 1e-9, tgt.stamps_ns * 1e-9
+    margin = 1.0  # s: the clock-offset prior's range and more
+    inside = float(np.mean((t_tgt >= t_ref[0] - margin) & (t_tgt <= t_ref[-1] + margin)))
+    if inside < 0.5:
+        log.warning("only %.0f %% of the target's frames lie within the reference's time span (%.3f-%.3f s, +-%g s): "
+                    "frames outside it are unverifiable", 100 * inside, t_ref[0], t_ref[-1], margin)
+    if tgt.gnss is not None and len(tgt.gnss) and ref.info.T_world_sensor is not None:
+        d = float(np.median(np.linalg.norm(tgt.gnss.xyz - ref.info.T_world_sensor[:3, 3], axis=1)))
+        if d > GNSS_MAX_DISTANCE_M:
+            log.warning("the target's GNSS fixes lie %.0f m (median) from the reference '%s': wrong CRS or wrong "
+                        "fixes? Frames cannot be verified that far away", d, ref.name)
+
+
 def navigation(ds: Dataset, T_map_world: np.ndarray) -> Navigation:
     """The target's GNSS (in the map frame), lever arm and AHRS."""
     tgt = ds.target
@@ -286,9 +327,7 @@ def synchronise(
     cfg = cfg or SyncConfig()
     timings = Timings()
     tgt = ds.target
-    for rec in (ds.reference, tgt):
-        if not len(rec):
-            raise InputError(f"{rec.info.role} scanner '{rec.name}' has no frames", rec.where)
+    check_inputs(ds)
     with timings.timer("stages_a_c.reference"):
         ref = build_reference_model(ds.reference, cfg.pipeline, progress=progress)
     with timings.timer("stages_a_c.target"):

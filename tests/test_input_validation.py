@@ -77,3 +77,40 @@ def test_an_empty_frames_folder_is_an_input_error_not_a_numpy_error(tmp_path, ca
         p.unlink()
     assert main([command, str(root), "--out", str(tmp_path / "out"), "--quiet"]) == 2
     assert "target scanner 'tgt' has no frames" in capsys.readouterr().err
+
+
+def test_stamps_that_are_not_nanoseconds_are_an_input_error(tmp_path, capsys):
+    root = tmp_path / "ds"
+    with DatasetWriter(root, name="ms") as w:  # file names in milliseconds: frames 100 ns apart at 10 Hz
+        w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
+        w.add_scanner(ScannerInfo("tgt", "target"))
+        for k in range(4):
+            w.write_frame("ref", make_frame(50, stamp_ns=10**9 + k * 10**8, seed=k))
+            w.write_frame("tgt", make_frame(50, stamp_ns=1_714_272_935_518 + k * 100, seed=k + 3))
+    assert main(["sync", str(root), "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "target scanner 'tgt': frames are 1e-07 s apart" in err and "integer nanoseconds" in err
+
+
+def test_what_runs_but_deserves_a_look_is_reported(tmp_path, caplog):
+    from lidar_fg.io.nav import write_gnss_csv
+    from lidar_fg.sync import check_inputs
+    from lidar_fg.types import GnssSeries
+
+    root = tmp_path / "ds"
+    with DatasetWriter(root, name="odd") as w:
+        w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
+        w.add_scanner(ScannerInfo("ref2", "reference", T_world_sensor=np.eye(4), clock="gnss"))
+        w.add_scanner(ScannerInfo("tgt", "target"))
+        for k in range(4):
+            for name in ("ref", "ref2"):
+                w.write_frame(name, make_frame(50, stamp_ns=10**9 + k * 10**8, seed=k))
+            w.write_frame("tgt", make_frame(50, stamp_ns=3600 * 10**9 + k * 10**8, seed=k + 3))  # an hour later
+    t = 3600.0 + 0.1 * np.arange(4)
+    write_gnss_csv(root / "tgt" / "gnss.csv", GnssSeries(t, np.tile([50_000.0, 0.0, 0.0], (4, 1)), np.full(4, 0.02)))
+    with caplog.at_level("WARNING"):
+        check_inputs(load_dataset(root))
+    text = caplog.text
+    assert "2 reference scanners" in text and "only the first, 'ref', is used" in text
+    assert "0 % of the target's frames lie within the reference's time span" in text
+    assert "GNSS fixes lie 50000 m (median) from the reference 'ref'" in text
