@@ -114,3 +114,23 @@ def test_what_runs_but_deserves_a_look_is_reported(tmp_path, caplog):
     assert "2 reference scanners" in text and "only the first, 'ref', is used" in text
     assert "0 % of the target's frames lie within the reference's time span" in text
     assert "GNSS fixes lie 50000 m (median) from the reference 'ref'" in text
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "message"),
+    [
+        ("gnss.csv", "t,x,y,z,sigma\n1.0,0,0,0,-0.02\n1.1,0,0,0,0.02\n", "GNSS sigma \\(m\\) -0.02 in data row 1"),
+        ("gnss.csv", "t,x,y,z,sigma\n1.0,0,0,0,0.02\n1.1,0,0,0,nan\n", "GNSS sigma \\(m\\) nan in data row 2"),
+        ("gnss.csv", b"\x89PNG\r\n\x1a\n\x00\xff\xfe", "not a text CSV file"),
+        ("ahrs.csv", "stamp,roll,pitch,yaw,sigma\n1.0,0,0,nan,1\n", "yaw nan deg in data row 1"),
+        ("ahrs.csv", "stamp,roll,pitch,yaw,sigma\n1.0,0,0,1e12,1\n", "yaw 1000000000000.0 deg in data row 1"),
+        ("ahrs.csv", "stamp,roll,pitch,yaw,sigma\n1.0,0,0,10,0\n", "AHRS sigma \\(deg\\) 0.0 in data row 1"),
+    ],
+)
+def test_bad_navigation_files_are_input_errors_naming_file_and_row(tmp_path, name, text, message):
+    root = _dataset(tmp_path / "ds")
+    path = root / "tgt" / name
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    with pytest.raises(InputError, match=message) as e:
+        load_dataset(root)
+    assert str(path) in str(e.value)

@@ -21,6 +21,8 @@ from lidar_fg.types import AhrsSeries, GnssSeries
 
 DEFAULT_GNSS_SIGMA = 0.02
 DEFAULT_AHRS_SIGMA = 1.0
+#: |yaw| above this (deg) is no heading: ten turns leave room for an unwrapped heading, not for garbage
+MAX_YAW_DEG = 3600.0
 
 
 @lru_cache(maxsize=16)
@@ -56,8 +58,11 @@ def _check_time(t: np.ndarray, path: Path, name: str) -> None:
 def read_gnss_csv(path: str | Path, crs: str | None = None) -> GnssSeries:
     """Read ``gnss.csv``; lat/lon files need the dataset ``crs`` to project into."""
     path = Path(path)
-    with path.open() as fh:
-        header = fh.readline().strip().split(",")
+    try:
+        with path.open() as fh:
+            header = fh.readline().strip().split(",")
+    except UnicodeDecodeError:
+        raise InputError("not a text CSV file (binary content)", path) from None
     geographic = "lat" in header
     cols = read_table(path, ["t", "lat", "lon", "h"] if geographic else ["t", "x", "y", "z"], optional=["sigma"])
     _check_time(cols["t"].astype(float), path, "GNSS time t")
@@ -71,6 +76,7 @@ def read_gnss_csv(path: str | Path, crs: str | None = None) -> GnssSeries:
     if bad.any():
         raise InputError(f"non-finite position in data row {int(np.argmax(bad)) + 1}", path)
     sigma = cols.get("sigma", np.full(len(xyz), DEFAULT_GNSS_SIGMA)).astype(float)
+    _check_positive(sigma, path, "GNSS sigma (m)")
     return GnssSeries(cols["t"].astype(float), xyz, sigma)
 
 
@@ -89,8 +95,23 @@ def read_ahrs_csv(path: str | Path) -> AhrsSeries:
     cols = read_table(path, ["stamp", "roll", "pitch", "yaw"], optional=["sigma"])
     _check_time(cols["stamp"].astype(float), path, "AHRS stamp")
     rpy = np.column_stack([cols["roll"], cols["pitch"], cols["yaw"]]).astype(float)
+    for i, (name, limit) in enumerate((("roll", 180.0), ("pitch", 180.0), ("yaw", MAX_YAW_DEG))):
+        a = rpy[:, i]
+        bad = ~np.isfinite(a) | (np.abs(a) > limit)
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise InputError(f"{name} {float(a[row])!r} deg in data row {row + 1}: must be finite and within "
+                             f"+-{limit:g} deg", path)
     sigma = cols.get("sigma", np.full(len(rpy), DEFAULT_AHRS_SIGMA)).astype(float)
+    _check_positive(sigma, path, "AHRS sigma (deg)")
     return AhrsSeries(cols["stamp"].astype(float), rpy, sigma)
+
+
+def _check_positive(a: np.ndarray, path: Path, what: str) -> None:
+    bad = ~(np.isfinite(a) & (a > 0))
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise InputError(f"{what} {float(a[row])!r} in data row {row + 1}: must be a finite number > 0", path)
 
 
 def write_ahrs_csv(path: str | Path, ahrs: AhrsSeries) -> Path:

@@ -66,6 +66,14 @@ def read_table(
     path = Path(path)
     if not path.is_file():
         raise InputError("file not found", path)
+    try:
+        return _read_table(path, required, text_columns, optional)
+    except UnicodeDecodeError:
+        raise InputError("not a text CSV file (binary content)", path) from None
+
+
+def _read_table(path: Path, required: Sequence[str], text_columns: Sequence[str],
+                optional: Sequence[str]) -> dict[str, np.ndarray]:
     with path.open(newline="") as fh:
         reader = csv.reader(fh)
         try:
