@@ -22,6 +22,7 @@ def attack_sets(n: int) -> dict[str, list[str]]:
     """Two attacked copies of one clean run: content attacks and time attacks, each on its own frame range
     with clean frames between them (calibration is on the same sequence, robustly)."""
     r = [(int(a * n), int(b * n)) for a, b in ((0.15, 0.3), (0.4, 0.55), (0.65, 0.8), (0.85, 0.95))]
+    lag = min(2.0, round(0.06 * r[1][0], 1))  # s; 2 s from 34 frames on (10 Hz); --quick's 40 frames: 1 s
     return {
         "content": [
             f"tree:start={r[0][0]},end={r[0][1]},distance=15",
@@ -31,7 +32,7 @@ def attack_sets(n: int) -> dict[str, list[str]]:
         ],
         "time": [
             f"delay:start={r[0][0]},end={r[0][1]},delay=0.1",
-            f"replay:start={r[1][0]},end={r[1][1]},lag=2.0",
+            f"replay:start={r[1][0]},end={r[1][1]},lag={lag}",
             f"freeze:start={r[2][0]},end={r[2][1]}",
             f"drift:start={r[3][0]},end={r[3][1]},mode=stamps,rate=0.005",
         ],
