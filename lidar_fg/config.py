@@ -14,6 +14,7 @@ import json
 import types
 import typing
 from collections.abc import Mapping
+from functools import cache
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
@@ -32,7 +33,7 @@ class Config:
 
     def validate(self) -> None:
         """Raise :class:`ConfigError` naming the field when a value has the wrong type or is not an option."""
-        hints = typing.get_type_hints(type(self))
+        hints = _field_types(type(self))
         name = type(self).__name__
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -54,7 +55,7 @@ class Config:
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> Self:
         d = dict(d or {})
-        hints = typing.get_type_hints(cls)
+        hints = _field_types(cls)
         known = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(known))
         if unknown:
@@ -99,6 +100,12 @@ def _config_type(typ: Any) -> type[Config] | None:
             if isinstance(a, type) and issubclass(a, Config):
                 return a
     return None
+
+
+@cache
+def _field_types(cls: type) -> dict[str, Any]:
+    """The resolved annotations of a config class (resolving them costs ~0.1 ms; configs are built often)."""
+    return typing.get_type_hints(cls)
 
 
 def _as_tuples(value: object) -> object:

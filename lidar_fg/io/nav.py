@@ -95,23 +95,23 @@ def read_ahrs_csv(path: str | Path) -> AhrsSeries:
     cols = read_table(path, ["stamp", "roll", "pitch", "yaw"], optional=["sigma"])
     _check_time(cols["stamp"].astype(float), path, "AHRS stamp")
     rpy = np.column_stack([cols["roll"], cols["pitch"], cols["yaw"]]).astype(float)
-    for i, (name, limit) in enumerate((("roll", 180.0), ("pitch", 180.0), ("yaw", MAX_YAW_DEG))):
-        a = rpy[:, i]
-        bad = ~np.isfinite(a) | (np.abs(a) > limit)
-        if bad.any():
-            row = int(np.argmax(bad))
-            raise InputError(f"{name} {float(a[row])!r} deg in data row {row + 1}: must be finite and within "
-                             f"+-{limit:g} deg", path)
+    for a, name, limit in zip(rpy.T, ("roll", "pitch", "yaw"), (180.0, 180.0, MAX_YAW_DEG), strict=True):
+        _reject_rows(a, np.isfinite(a) & (np.abs(a) <= limit), path, name, f"must be finite and within +-{limit:g} deg",
+                     unit=" deg")
     sigma = cols.get("sigma", np.full(len(rpy), DEFAULT_AHRS_SIGMA)).astype(float)
     _check_positive(sigma, path, "AHRS sigma (deg)")
     return AhrsSeries(cols["stamp"].astype(float), rpy, sigma)
 
 
 def _check_positive(a: np.ndarray, path: Path, what: str) -> None:
-    bad = ~(np.isfinite(a) & (a > 0))
-    if bad.any():
-        row = int(np.argmax(bad))
-        raise InputError(f"{what} {float(a[row])!r} in data row {row + 1}: must be a finite number > 0", path)
+    _reject_rows(a, np.isfinite(a) & (a > 0), path, what, "must be a finite number > 0")
+
+
+def _reject_rows(a: np.ndarray, ok: np.ndarray, path: Path, what: str, rule: str, unit: str = "") -> None:
+    """:class:`InputError` naming the first data row where ``ok`` is false, its value and the ``rule``."""
+    if not ok.all():
+        row = int(np.argmin(ok))
+        raise InputError(f"{what} {float(a[row])!r}{unit} in data row {row + 1}: {rule}", path)
 
 
 def write_ahrs_csv(path: str | Path, ahrs: AhrsSeries) -> Path:

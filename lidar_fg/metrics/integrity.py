@@ -15,7 +15,6 @@ Rates, scores and AUCs are those of :mod:`lidar_fg.metrics.rates` (the report us
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 from lidar_fg.errors import InputError
 from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg, transform_points
 from lidar_fg.io.dataset import load_dataset
-from lidar_fg.io.outputs import VERDICTS, TestSeries, read_integrity_csv, read_sync_csv
+from lidar_fg.io.outputs import VERDICTS, TestSeries, read_integrity_csv, read_suspects, read_sync_csv
 from lidar_fg.io.truth import attack_kinds
 from lidar_fg.metrics.rates import (
     detection_auc,
@@ -66,12 +65,9 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
     verdict = rows["verdict"]
     spoofed = verdict == "spoofed"
     score = frame_scores(rows["p_value"])
-    kinds = [set(attack_kinds(a)) for a in attack]
-    clean = np.array([not k for k in kinds], bool)
+    clean = clean_frames(attack, verdict)
     far = false_alarms(verdict, clean)
-    suspects = (
-        json.loads((out / "suspects.json").read_text()).get("suspects", []) if (out / "suspects.json").is_file() else []
-    )
+    suspects = read_suspects(out / "suspects.json") if (out / "suspects.json").is_file() else []
     boxes: dict[int, list] = {}
     for s in suspects:
         boxes.setdefault(int(s["frame"]), []).append((np.asarray(s["bbox_min"]), np.asarray(s["bbox_max"])))
@@ -80,7 +76,7 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
     for a in truth.attacks:
         k0, k1 = int(a["start"]), int(a["end"])
         idx = np.arange(k0, k1)
-        idx = idx[np.array([a["kind"] in kinds[i] for i in idx], bool)] if len(idx) else idx
+        idx = idx[attacked_frames(attack, a["kind"])[idx]] if len(idx) else idx
         if not len(idx):
             continue
         det = spoofed[idx]
@@ -107,7 +103,7 @@ def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01
     by_kind: dict[str, dict] = {}
     for e in per_attack:  # every frame of the kind once (attacks of one kind may overlap), as the report counts
         if e["kind"] not in by_kind:
-            det = detections(verdict, np.array([e["kind"] in k for k in kinds], bool))
+            det = detections(verdict, attacked_frames(attack, e["kind"]))
             by_kind[e["kind"]] = {"frames": det.n, "detected": det.k, "latency_frames": []}
         by_kind[e["kind"]]["latency_frames"].append(e["latency_frames"])
     for d in by_kind.values():
