@@ -170,7 +170,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for name, b in all_benchmarks().items():
             print(f"{name:32s} {b.description}")
         return 0
-    run(args.names or None, out=Path(args.out), quick=args.quick)
+    from lidar_fg.bench.seeds import parse_seeds
+
+    seeds = parse_seeds(args.seeds) if args.seeds else ()
+    run(args.names or None, out=Path(args.out), quick=args.quick, seeds=seeds, frames=args.frames or 0)
     return 0
 
 
@@ -218,8 +221,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     s.set_defaults(func=cmd_import)
 
+    from lidar_fg.sim.scenarios import SCENARIOS
+
     s = sub.add_parser("simulate", help="simulate a multi-LiDAR scenario with ground truth")
-    s.add_argument("scenario", choices=["rooftop", "playground", "street"])
+    s.add_argument("scenario", choices=SCENARIOS)
     s.add_argument("--frames", type=int, default=300, help="target frames (default 300)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True)
@@ -281,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="bench_out")
     s.add_argument("--quick", action="store_true", help="few repetitions, small sizes (smoke run)")
     s.add_argument("--list", action="store_true", help="list the benchmarks and exit")
+    s.add_argument("--seeds", help="many-seed benchmarks (generality.*): N < 1001 (the first N evaluation "
+                                   "seeds), one seed, 'A,B,...' or 'A-B'")
+    s.add_argument("--frames", type=int, help="many-seed benchmarks: target frames per seed")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("demo", help="run the main job on an embedded default scenario")

@@ -35,15 +35,16 @@ class Benchmark:
     name: str
     description: str
     func: Callable[[BenchContext], dict]
+    report: Callable[[dict], str] | None = None  # extra Markdown for bench.md from the whole results dict
 
 
-def benchmark(name: str, description: str = "") -> Callable:
-    """Register ``func`` as the benchmark ``name``."""
+def benchmark(name: str, description: str = "", report: Callable[[dict], str] | None = None) -> Callable:
+    """Register ``func`` as the benchmark ``name``; ``report(results)`` adds tables to bench.md."""
 
     def deco(func: Callable[[BenchContext], dict]) -> Callable[[BenchContext], dict]:
         if name in _REGISTRY:
             raise ValueError(f"benchmark {name!r} registered twice")
-        _REGISTRY[name] = Benchmark(name, description or (func.__doc__ or "").strip().split("\n")[0], func)
+        _REGISTRY[name] = Benchmark(name, description or (func.__doc__ or "").strip().split("\n")[0], func, report)
         return func
 
     return deco
@@ -60,6 +61,9 @@ class BenchContext(Timings):
 
     tmp: Path = Path(".")
     quick: bool = False
+    seeds: tuple[int, ...] = ()  # ``--seeds``: benchmarks over many seeds use these instead of their defaults
+    frames: int = 0  # ``--frames``: sequence length instead of the benchmark's default (0: the default)
+    keep: Path | None = None  # the output folder (``--out``): benchmarks may keep per-item records there
 
     def repeat(self, n: int) -> int:
         """``n`` repetitions, or a few when running quick (smoke) mode."""
@@ -100,6 +104,10 @@ def code_state() -> str:
     return head.stdout.strip() + (" + uncommitted changes in lidar_fg/" if dirty.stdout.strip() else "")
 
 
+#: metrics kept in bench.json only (too long for the table)
+JSON_ONLY = ("config", "per_seed")
+
+
 def _fmt(v: object) -> str:
     if isinstance(v, float):
         return f"{v:.4g}"
@@ -122,7 +130,8 @@ def to_markdown(results: dict) -> str:
             lines.append(f"| {name} | {tname} | {s['n']} | {s['median_ms']:.2f} | {s['p95_ms']:.2f} |")
     lines += ["", "| benchmark | metric | value |", "|---|---|---|"]
     for name, e in results["benchmarks"].items():
-        for k, v in _flatten({m: x for m, x in e["metrics"].items() if m != "config"}).items():  # config: JSON only
+        shown = {m: x for m, x in e["metrics"].items() if m not in JSON_ONLY}
+        for k, v in _flatten(shown).items():
             lines.append(f"| {name} | {k} | {_fmt(v)} |")
     return "\n".join(lines) + "\n"
 

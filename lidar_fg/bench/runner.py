@@ -12,6 +12,7 @@ from pathlib import Path
 
 from lidar_fg.bench import (  # noqa: F401  (each registers its benchmarks on import)
     estimation_bench,
+    generality_bench,
     integrity_bench,
     integrity_real_bench,
     io_bench,
@@ -30,9 +31,12 @@ def all_benchmarks() -> dict[str, Benchmark]:
 
 
 def run(
-    patterns: list[str] | None = None, out: Path | None = None, quick: bool = False, echo: Callable[[str], None] = print
+    patterns: list[str] | None = None, out: Path | None = None, quick: bool = False,
+    echo: Callable[[str], None] = print, seeds: tuple[int, ...] = (), frames: int = 0,
 ) -> dict:
-    """Run the benchmarks whose names match any glob in ``patterns``; write ``bench.json`` and ``bench.md``."""
+    """Run the benchmarks whose names match any glob in ``patterns``; write ``bench.json`` and ``bench.md``.
+
+    ``seeds`` and ``frames`` override the defaults of the benchmarks that run over many seeds (generality)."""
     benches = all_benchmarks()
     chosen = [b for n, b in benches.items() if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
     if not chosen:
@@ -42,12 +46,14 @@ def run(
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         "code": code_state(),
         "quick": quick,
+        "seeds": list(seeds),
+        "frames": int(frames),
         "benchmarks": {},
     }
     for b in chosen:
         echo(f"[bench] {b.name}: {b.description}")
         with tempfile.TemporaryDirectory(prefix="lidar_fg_bench_") as tmp:
-            ctx = BenchContext(tmp=Path(tmp), quick=quick)
+            ctx = BenchContext(tmp=Path(tmp), quick=quick, seeds=tuple(seeds), frames=int(frames), keep=out)
             t0 = time.perf_counter()
             try:
                 metrics, error = b.func(ctx) or {}, None
@@ -64,6 +70,8 @@ def run(
                 entry["error"] = error
             results["benchmarks"][b.name] = entry
     md = to_markdown(results)
+    for report in dict.fromkeys(b.report for b in chosen if b.report is not None):
+        md += "\n" + report(results)
     echo(md)
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)

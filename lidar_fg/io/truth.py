@@ -106,6 +106,12 @@ def write_scene(truth_dir: str | Path, info: Mapping) -> Path:
     return path
 
 
+def read_scene(truth_dir: str | Path) -> dict:
+    """``truth/scene.json`` ({} without that file)."""
+    p = Path(truth_dir) / "scene.json"
+    return read_json(p) if p.is_file() else {}
+
+
 def existing_attacks(truth_dir: str | Path) -> list[dict]:
     """The attacks ``truth/attacks.json`` lists ([] without that file)."""
     p = Path(truth_dir) / "attacks.json"

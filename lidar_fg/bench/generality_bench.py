@@ -1,0 +1,315 @@
+"""Generality: many evaluation seeds per scenario, offline and online sync and clean-data detect, scored against
+truth; per scenario the median and the worst seed of every figure, and which seeds fail and how.
+
+    lidar-fg bench 'generality.*' --out benchmarks/results/generality            # 10 seeds x 100 frames each
+    lidar-fg bench generality.street --seeds 1001-1003 --frames 40 --out /tmp/g  # a subset
+    lidar-fg bench 'generality.*' --quick                                        # 3 seeds x 40 frames
+
+Seeds come from the evaluation range only (:mod:`lidar_fg.bench.seeds`: no fitted or development seed is
+reported). With ``--out``, each seed's record is saved as it finishes (``OUT/<scenario>/seed_<n>.json``) and
+reused by a rerun of the same code state, so an interrupted run goes on where it stopped. The targets are
+those of ``docs/design.md`` section 8; a seed *fails* a target when its figure misses it, is *lost* when its
+clock is (offset RMSE over all frames above :data:`LOST_MS` or under half the frames assigned), and a frame is
+*confidently wrong* when it is ``ok`` with an offset error above :data:`WRONG_MS` and above 4 sigma.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from lidar_fg.bench.registry import BenchContext, benchmark, code_state
+from lidar_fg.bench.seeds import check_evaluation_seed, evaluation_seeds
+from lidar_fg.io.dataset import Dataset, load_dataset
+from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv, write_summary
+from lidar_fg.io.truth import read_scene
+from lidar_fg.metrics.evaluate import evaluate_run
+
+SCENARIOS = ("rooftop", "playground", "street", "randomised")
+MODES = ("offline", "online")
+ALPHAS = ("0.001", "0.01", "0.05", "0.1")
+DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 100
+QUICK_SEEDS, QUICK_FRAMES = 3, 40
+LOST_MS = 50.0  # offset RMSE over all frames (ms) beyond which a seed has lost the clock (half a 10 Hz period)
+WRONG_MS = 10.0  # an ``ok`` frame this far off (ms) and beyond 4 sigma is confidently wrong
+ONLINE_SKIP = 30  # online figures from this frame on (design: within 1.5x of offline after 30 frames)
+#: design targets (docs/design.md section 8)
+TARGETS = {
+    "offset_rmse_ms": {"same_pattern": 2.0, "cross_pattern": 5.0, "online_factor": 1.5},
+    "assignment": 1.0,
+    "nees": (0.5, 2.0),
+    "position_rmse_m": {"mobile": 0.05, "fixed": 0.01},
+    "rotation_rmse_deg": 0.3,
+    "far_factor": 2.0,
+}
+
+
+# ------------------------------------------------------------------------------------------------ one seed
+def describe(ds: Dataset) -> dict:
+    """What was drawn for this seed (scanner models, patterns, rates, target motion and navigation)."""
+    ref, tgt = ds.reference.info, ds.target.info
+    scene = read_scene(ds.root / "truth")
+    models = scene.get("models", {})  # the simulator's short model names
+    return {
+        "reference": f"{models.get('reference', ref.model)} ({ref.pattern}, {ref.rate_hz:g} Hz)",
+        "target": f"{models.get('target', tgt.model)} ({tgt.pattern}, {tgt.rate_hz:g} Hz)",
+        "same_pattern": ref.pattern == tgt.pattern,
+        "target_mobile": scene.get("T_world_target") is None,
+        "rig": scene.get("rig_kind"),
+        "gnss": ds.target.gnss is not None and len(ds.target.gnss) > 0,
+        "initial_pose": tgt.T_world_sensor is not None,
+        "actors": scene.get("n_actors"),
+        "clock_steps": len(scene.get("clock", {}).get("steps", [])),
+    }
+
+
+def _offset_errors(ds: Dataset, out: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rows = read_sync_csv(out / "sync.csv")
+    err = (rows["offset"] - ds.truth().frames["offset_true"]) * 1e3
+    return err, rows["offset_sigma"] * 1e3, np.array([s == "ok" for s in rows["status"]])
+
+
+def score(ds: Dataset, out: Path, mode: str) -> dict:
+    """The figures of one sync (or detect) output folder against truth."""
+    ev = evaluate_run(ds.root, out)
+    err, sig, ok = _offset_errors(ds, out)
+    skip = ONLINE_SKIP if mode == "online" and len(err) > 2 * ONLINE_SKIP else 0
+    e = err[skip:]
+    fin = np.isfinite(e)
+    wrong = ok & np.isfinite(err) & (np.abs(err) > WRONG_MS) & (np.abs(err) > 4 * sig)
+    rec = {
+        "offset_rmse_ms": float(np.sqrt(np.mean(e[fin] ** 2))) if fin.all() else float("inf"),
+        "offset_p95_ms": float(np.percentile(np.abs(e[fin]), 95)) if fin.any() else float("nan"),
+        "offset_median_ms": float(np.median(e[fin])) if fin.any() else float("nan"),
+        "scored_from_frame": skip,
+        "frames_to_converge": ev["frames_to_converge"],
+        "assignment": ev["frame_assignment_rate"],
+        "assignment_ok_frames": ev["frame_assignment_rate_ok_frames"],
+        "ok_fraction": ev["status_ok_fraction"],
+        "nees_offset": ev["nees_offset_mean"],
+        "nees_pose": ev["nees_pose_per_dof_mean"],
+        "position_rmse_m": ev["translation_m"]["rmse"],
+        "rotation_rmse_deg": ev["rotation_deg"]["rmse"],
+        "confidently_wrong_frames": int(wrong.sum()),
+    }
+    if "integrity" in ev:  # clean data: every verdict frame is clean
+        ig = ev["integrity"]
+        verdict = read_integrity_csv(out / "integrity.csv")["verdict"]
+        rec["clean_frames"] = ig["clean_frames"]
+        rec["verdict_frames"] = int(np.sum(verdict != "unverifiable"))
+        rec["far_at"] = {a: ig["false_alarm_rate_at"].get(a, float("nan")) for a in ALPHAS}
+        rec["false_alarms_at_alpha"] = ig["false_alarms"]
+    return rec
+
+
+def shortfalls(rec: dict, scene: dict, mode: str) -> list[str]:
+    """The design targets one seed's figures miss, each with its number."""
+    if "error" in rec:
+        return [f"crashed: {rec['error']}"]
+    t = TARGETS
+    out = []
+    lim = t["offset_rmse_ms"]["same_pattern" if scene["same_pattern"] else "cross_pattern"]
+    lim *= t["offset_rmse_ms"]["online_factor"] if mode == "online" else 1.0
+    if not rec["offset_rmse_ms"] <= lim:
+        out.append(f"offset RMSE {rec['offset_rmse_ms']:.1f} ms > {lim:g}")
+    if not rec["assignment"] >= t["assignment"]:
+        out.append(f"assignment {100 * rec['assignment']:.0f} % < 100")
+    lo, hi = t["nees"]
+    for k in ("nees_offset", "nees_pose"):
+        if not lo <= rec[k] <= hi:
+            out.append(f"{k.replace('_', ' ')} {rec[k]:.2f} outside [{lo}, {hi}]")
+    plim = t["position_rmse_m"]["mobile" if scene["target_mobile"] else "fixed"]
+    if not rec["position_rmse_m"] <= plim:
+        out.append(f"position RMSE {100 * rec['position_rmse_m']:.1f} cm > {100 * plim:g}")
+    if not rec["rotation_rmse_deg"] <= t["rotation_rmse_deg"]:
+        out.append(f"rotation RMSE {rec['rotation_rmse_deg']:.2f} deg > {t['rotation_rmse_deg']}")
+    if rec["confidently_wrong_frames"]:
+        out.append(f"{rec['confidently_wrong_frames']} confidently wrong frames")
+    return out
+
+
+def is_lost(rec: dict) -> bool:
+    return "error" in rec or not rec["offset_rmse_ms"] <= LOST_MS or not rec["assignment"] >= 0.5
+
+
+def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
+    """Simulate one seed, run offline detect (its sync is the offline sync) and online sync, score both."""
+    from lidar_fg.integrity import DetectConfig, detect, write_detect_outputs
+    from lidar_fg.sim import simulate
+    from lidar_fg.sync import SyncConfig, synchronise, write_outputs
+
+    check_evaluation_seed(scenario, seed)
+    t0 = time.perf_counter()
+    ds = load_dataset(simulate(scenario, out=work / "dataset", frames=frames, seed=seed, progress=False))
+    rec: dict = {"scenario": scenario, "seed": seed, "frames": frames, "code": code_state(),
+                 "scene": describe(ds), "wall_s": {"simulate": time.perf_counter() - t0}}
+    for mode in MODES:
+        t1 = time.perf_counter()
+        out = work / mode
+        try:
+            if mode == "offline":  # clean-data detect: its sync is the offline sync, its verdicts the FAR
+                write_detect_outputs(out, detect(ds, DetectConfig()))
+            else:
+                write_outputs(out, synchronise(ds, mode="online", method="fg", cfg=SyncConfig()))
+            rec[mode] = score(ds, out, mode)
+        except Exception as e:  # a crash is a result of this benchmark, not the end of it
+            rec[mode] = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=6)}
+        rec[mode]["fails"] = shortfalls(rec[mode], rec["scene"], mode)
+        rec[mode]["lost"] = is_lost(rec[mode])
+        rec["wall_s"][mode] = time.perf_counter() - t1
+    return rec
+
+
+# ------------------------------------------------------------------------------------------------ summary
+_WORST = {"offset_rmse_ms": max, "offset_p95_ms": max, "assignment": min, "position_rmse_m": max,
+          "rotation_rmse_deg": max, "confidently_wrong_frames": max, "frames_to_converge": max}
+
+
+def _f(x: float | None) -> float:
+    """A figure read back from strict JSON (null: NaN or inf when written)."""
+    return float("nan") if x is None else float(x)
+
+
+def _nees_badness(x: float) -> float:
+    """Distance from 1 in log terms; a missing NEES (no finite sigma anywhere) is not judged worse than any."""
+    if not np.isfinite(x):
+        return -1.0
+    return abs(np.log(x)) if x > 0 else np.inf
+
+
+def summarise(records: list[dict]) -> dict:
+    """Per mode: median and worst seed of each figure, lost seeds, the failing seeds and why, pooled FAR."""
+    out: dict = {"seeds": [r["seed"] for r in records], "frames": records[0]["frames"] if records else 0}
+    for mode in MODES:
+        ok = [r for r in records if "error" not in r[mode]]
+        m: dict = {"seeds_run": len(records), "crashed": [r["seed"] for r in records if "error" in r[mode]],
+                   "lost": [r["seed"] for r in records if r[mode]["lost"]],
+                   "meets_all_targets": [r["seed"] for r in records if not r[mode]["fails"]],
+                   "fails": {str(r["seed"]): r[mode]["fails"] for r in records if r[mode]["fails"]}}
+        for k, pick in _WORST.items():
+            # a missing figure (null: no finite estimate) is the worst there is
+            vals = [(_f(r[mode][k]), r["seed"]) for r in ok]
+            vals = [(v if np.isfinite(v) else (np.inf if pick is max else -np.inf), s) for v, s in vals]
+            if vals:
+                worst = pick(vals, key=lambda v: v[0])
+                m[k] = {"median": float(np.median([v for v, _ in vals])), "worst": float(worst[0]),
+                        "worst_seed": worst[1]}
+        for k in ("nees_offset", "nees_pose"):  # worst = farthest from 1 (either way)
+            vals = [(_f(r[mode][k]), r["seed"]) for r in ok]
+            fin = [v for v, _ in vals if np.isfinite(v)]
+            if vals:
+                worst = max(vals, key=lambda v: _nees_badness(v[0]))
+                m[k] = {"median": float(np.median(fin)) if fin else float("nan"), "worst": float(worst[0]),
+                        "worst_seed": worst[1]}
+        if mode == "offline" and ok:
+            n = sum(r[mode]["verdict_frames"] for r in ok)
+            m["verdict_frames"] = n
+            m["far_pooled"] = {a: float(np.nansum([_f(r[mode]["far_at"][a]) * r[mode]["verdict_frames"] for r in ok])
+                                        / n) if n else float("nan") for a in ALPHAS}
+            m["far_worst"] = {a: max(((_f(r[mode]["far_at"][a]), r["seed"]) for r in ok),
+                                     key=lambda v: v[0] if np.isfinite(v[0]) else -1.0) for a in ALPHAS}
+        out[mode] = m
+    return out
+
+
+def run_generality(ctx: BenchContext, scenario: str) -> dict:
+    """The benchmark body: seeds and frames from ``ctx`` (``--seeds``, ``--frames``, ``--quick``)."""
+    from tqdm import tqdm
+
+    seeds = ctx.seeds or evaluation_seeds(QUICK_SEEDS if ctx.quick else DEFAULT_SEEDS)
+    frames = ctx.frames or (QUICK_FRAMES if ctx.quick else DEFAULT_FRAMES)
+    for s in seeds:  # refuse before any work
+        check_evaluation_seed(scenario, s)
+    keep = ctx.keep / scenario if ctx.keep is not None else None
+    code = code_state()
+    records = []
+    for seed in tqdm(seeds, desc=f"generality {scenario}", unit="seed"):
+        path = keep / f"seed_{seed}.json" if keep is not None else None
+        if path is not None and path.is_file():
+            old = json.loads(path.read_text())
+            if old.get("code") == code and old.get("frames") == frames and "uncommitted" not in code:
+                records.append(old)
+                continue
+        rec = run_seed(scenario, seed, frames, ctx.tmp / f"{scenario}_s{seed}")
+        ctx.add("seed", sum(rec["wall_s"].values()))
+        if path is not None:  # strict JSON (NaN and inf as null), read back the same way as a reused record
+            write_summary(path, rec)
+            rec = json.loads(path.read_text())
+        records.append(rec)
+    summary = summarise(records)
+    summary["scenario"] = scenario
+    summary["code"] = code
+    summary["targets"] = TARGETS
+    summary["per_seed"] = {str(r["seed"]): {"scene": r["scene"], **{
+        mode: {k: v for k, v in r[mode].items() if k not in ("traceback", "fails")} for mode in MODES}}
+        for r in records}
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------ table
+def _cell(m: dict, k: str, fmt: str, scale: float = 1.0) -> str:
+    if k not in m:
+        return "–"
+    d = m[k]
+    return f"{fmt.format(_f(d['median']) * scale)} / {fmt.format(_f(d['worst']) * scale)} (s{d['worst_seed']})"
+
+
+def _generality_modes(results: dict) -> Iterator[tuple[dict, str, dict]]:
+    """(scenario metrics, mode, that mode's summary) of every generality benchmark that ran."""
+    for name, e in results["benchmarks"].items():
+        if name.startswith("generality.") and "error" not in e:
+            for mode in MODES:
+                yield e["metrics"], mode, e["metrics"][mode]
+
+
+def table_markdown(results: dict) -> str:
+    """The README table from a ``bench.json`` holding generality results (median / worst seed per cell)."""
+    rows = ["| scenario | mode | seeds | lost | meet all targets | offset RMSE ms | assignment % | offset NEES "
+            "| pose NEES | position cm | rotation deg | FAR at 0.001 / 0.01 / 0.05 / 0.1 (pooled) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s, mode, m in _generality_modes(results):
+        far = " / ".join(f"{100 * m['far_pooled'][a]:.1f} %" for a in ALPHAS) if "far_pooled" in m else "–"
+        if "far_pooled" in m:
+            far += f" of {m['verdict_frames']}"
+        rows.append(
+            f"| {s['scenario']} | {mode} | {m['seeds_run']} × {s['frames']} | {len(m['lost'])} "
+            f"| {len(m['meets_all_targets'])} | {_cell(m, 'offset_rmse_ms', '{:.1f}')} "
+            f"| {_cell(m, 'assignment', '{:.0f}', 100)} | {_cell(m, 'nees_offset', '{:.2g}')} "
+            f"| {_cell(m, 'nees_pose', '{:.2g}')} | {_cell(m, 'position_rmse_m', '{:.1f}', 100)} "
+            f"| {_cell(m, 'rotation_rmse_deg', '{:.2f}')} | {far} |")
+    return "\n".join(rows) + "\n"
+
+
+def failures_markdown(results: dict) -> str:
+    """Which seeds fail and how (lost seeds and crashes first)."""
+    lines = []
+    for s, mode, m in _generality_modes(results):
+        for seed, why in m["fails"].items():
+            scene = s["per_seed"][seed]["scene"]
+            tag = "LOST " if int(seed) in m["lost"] else ""
+            lines.append(f"- {s['scenario']} {mode} seed {seed} {tag}({scene['reference']} vs {scene['target']}"
+                         f"{', mobile' if scene['target_mobile'] else ', fixed'}"
+                         f"{'' if scene['gnss'] or not scene['target_mobile'] else ', no GNSS'}): "
+                         + "; ".join(why))
+    return "\n".join(lines) + "\n"
+
+
+def generality_markdown(results: dict) -> str:
+    """bench.md's generality section: the table and the failing seeds."""
+    return ("## Generality (median / worst seed)\n\n" + table_markdown(results)
+            + "\n### Seeds that miss a target, and how\n\n" + failures_markdown(results))
+
+
+for _name in SCENARIOS:
+    def _make(name: str):
+        def body(ctx: BenchContext) -> dict:
+            return run_generality(ctx, name)
+        return body
+
+    benchmark(f"generality.{_name}", f"generality: {_name}, evaluation seeds x offline/online sync + clean detect",
+              report=generality_markdown)(_make(_name))
