@@ -73,14 +73,14 @@ class SyncConfig(Config):
     online: OnlineConfig = field(default_factory=OnlineConfig)
     variant: str = "continuous"  # time-similarity variant the fg method uses ("frame" | "continuous")
     rig_sigma: float = 0.15  # m, horizontal sigma of a rig centroid seen by the reference
-    # G-ICP information divided by these before it enters the graph (RegistrationConfig.inflation stays 1: its
-    # Hessian assumes independent point residuals; the real map/odometry errors are systematic: deck slope,
-    # unmapped structure, deskew, and the map errors are correlated over frames). Calibrated on rooftop seed 1,
-    # 40 frames (`python scripts/calibrate_sync.py DATASET`, docs/sync.md): inflation = mean NEES per dof of the
-    # raw registration against truth x its integrated autocorrelation time in frames: map 929 x 5.3 = 4900,
-    # odometry 413 x 1.4 = 570. Offline fg on that seed, before -> after (with sigma_scale and GNSS inflation):
-    # pose NEES per dof 4873 -> 5.4, offset NEES 6.97 -> 0.41, position RMSE 11.8 -> 3.4 cm. Validation seeds in
-    # docs/sync.md (the raw NEES ranges 50-16,000 across scenarios: one scalar cannot be honest everywhere).
+    # G-ICP information divided by these before it enters the graph (RegistrationConfig.inflation stays 1: its Hessian
+    # assumes independent point residuals; the real map/odometry errors are systematic: deck slope, unmapped structure,
+    # deskew, and the map errors are correlated over frames). Fitted on rooftop seed 1 only (lidar_fg/bench/seeds.py
+    # FITTED), 40 frames (`python scripts/calibrate_sync.py DATASET`, docs/sync.md): inflation = mean NEES per dof of
+    # the raw registration against truth x its integrated autocorrelation time in frames: map 929 x 5.3 = 4900, odometry
+    # 413 x 1.4 = 570. Offline fg on that seed, before -> after (with sigma_scale and GNSS inflation): pose NEES per dof
+    # 4873 -> 5.4, offset NEES 6.97 -> 0.41, position RMSE 11.8 -> 3.4 cm. Validation seeds in docs/sync.md (the raw
+    # NEES ranges 50-16,000 across scenarios: one scalar cannot be honest everywhere).
     map_inflation: float = 4900.0
     odom_inflation: float = 570.0
 

@@ -1,6 +1,11 @@
 """Calibrate the sync covariances on simulated datasets (docs/sync.md, "Calibration").
 
+    .venv/bin/lidar-fg simulate rooftop --frames 40 --seed 1 --out /tmp/cal/rooftop_s1
     .venv/bin/python scripts/calibrate_sync.py /tmp/cal/rooftop_s1 [/tmp/cal/street_s1 ...]
+
+Only calibration seeds (``lidar_fg.bench.seeds.CALIBRATION_SEEDS``) may be fitted on: a dataset simulated
+with any other seed, or not simulated at all, is refused, so no evaluation seed ever informs a constant.
+When a constant is refitted, name the seeds beside it in the code and in ``FITTED`` of that module.
 
 Per dataset: stages a-d once (cached in DATASET/../<name>.calib.pkl), then the z-scores of every
 measurement against truth, per measurement type: map registration and odometry (NEES per dof of the
@@ -19,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from lidar_fg.bench.seeds import CALIBRATION_SEEDS
 from lidar_fg.geometry import T_from_xyz_quat, invert
 from lidar_fg.guarantee import run_sequence
 from lidar_fg.io.dataset import load_dataset
@@ -169,10 +175,22 @@ def calibrate(path: Path, cfg: SyncConfig) -> dict:
     return res
 
 
+def check_calibration_dataset(path: Path) -> None:
+    """Exit when ``path`` was not simulated with a calibration seed of its scenario."""
+    run = load_dataset(path).meta.get("simulation_run", {})
+    scenario, seed = run.get("scenario"), run.get("seed")
+    allowed = CALIBRATION_SEEDS.get(scenario, ())
+    if seed not in allowed:
+        sys.exit(f"{path}: simulated {scenario} seed {seed} is not a calibration seed of that scenario "
+                 f"({allowed or 'none'}; lidar_fg/bench/seeds.py): refusing to fit on it")
+
+
 def main(argv: list[str]) -> None:
     import json
 
     cfg = SyncConfig()
+    for p in argv:
+        check_calibration_dataset(Path(p))
     for p in argv:
         print(json.dumps(calibrate(Path(p), cfg)))
         print(json.dumps({"offline_fg_defaults": smoothed(Path(p), cfg)}))

@@ -63,11 +63,11 @@ class FactorConfig(Config):
     time_match_kernel: str = "huber"
     time_match_kernel_k: float = 1.345  # in sigmas
     gnss_sigma_vertical_ratio: float = 2.0  # vertical sigma = ratio * the series' (horizontal) sigma
-    gnss_sigma_inflation: float = 2.1  # multiplies the GNSS sigmas (time-correlated errors). Calibrated on the
-    # simulator, rooftop seed 1, 40 frames (scripts/calibrate_sync.py, docs/sync.md): fixes vs truth have z rms
-    # ~1.0 (horizontal; vertical 1.2 at the 2x ratio) but an integrated autocorrelation time of 4.3 frames
-    # (Gauss-Markov, 2 s), so sqrt(4.3) x 1.0 = 2.1. Offline fg there: offset NEES 0.27 -> 0.41, pose NEES 5.6 -> 5.4;
-    # rooftop seed 3 (GNSS the only clock evidence) offset NEES 13.9 -> 7.7.
+    gnss_sigma_inflation: float = 2.1  # multiplies the GNSS sigmas (time-correlated errors). Fitted (seeds:
+    # bench/seeds.py FITTED) on the simulator, rooftop seed 1, 40 frames (scripts/calibrate_sync.py, docs/sync.md):
+    # fixes vs truth have z rms ~1.0 (horizontal; vertical 1.2 at the 2x ratio) but an integrated autocorrelation time
+    # of 4.3 frames (Gauss-Markov, 2 s), so sqrt(4.3) x 1.0 = 2.1. Offline fg there: offset NEES 0.27 -> 0.41, pose NEES
+    # 5.6 -> 5.4; rooftop seed 3 (GNSS the only clock evidence) offset NEES 13.9 -> 7.7.
     gnss_kernel: str = "huber"
     gnss_kernel_k: float = 3.0
     gnss_max_gap: float = 0.5  # s: no GNSS factor across a longer gap between fixes

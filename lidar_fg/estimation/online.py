@@ -46,8 +46,9 @@ class OnlineConfig(Config):
     pose_covariance: bool = True  # 6x6 marginal of X(k) per frame (~0.1 ms)
     rig_max_dt: float = 0.15  # s: a buffered reference observation attaches to a frame within this of t_k
     seed_clock_sigma: float = 0.02  # s: while the tracker has not locked, seed it from the graph's offset once
-    # the graph (GNSS pose-time coupling, rig sightings) knows the offset this well; 0 disables. Measured,
-    # online street 300 frames seed 1: assignment 24 % -> 76 %, offset RMSE 95.6 -> 80.7 ms (median 10 ms);
+    # the graph (GNSS pose-time coupling, rig sightings) knows the offset this well; 0 disables. Fitted (seeds:
+    # bench/seeds.py FITTED) on online street 300 frames seed 1: assignment 24 % -> 76 %, offset RMSE 95.6 -> 80.7
+    # ms (median 10 ms);
     # rooftop / playground unchanged (13.9 / 31.6 ms). `lidar-fg sync /tmp/st --mode online` + `lidar-fg eval`
     rig_buffer: int = 256  # buffered reference observations at most
 

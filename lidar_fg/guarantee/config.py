@@ -56,10 +56,10 @@ class TimeConfig(Config):
     surface_offset_m: float = 0.10  # push every dynamic point this far away from its scanner (horizontal):
     # a scanner sees the near side of an object; two scanners on opposite sides see surfaces ~0.3 m apart,
     # which at walking speed is a 0.25 s bias. Pushed back, both approximate the object's middle.
-    sigma_scale: float = 2.6  # multiplies the curvature sigma. Calibrated: robust (MAD) std of z = error / sigma
-    # of the informative continuous matches, rooftop seed 1, 40 frames: 2.63 at scale 1 (plain std 9.0: 30 % of
-    # |z| > 3 are outliers, which the graph's Huber kernel takes). `python scripts/calibrate_sync.py DATASET`;
-    # see docs/sync.md for the end-to-end offset NEES before/after.
+    sigma_scale: float = 2.6  # multiplies the curvature sigma. Fitted (seeds: bench/seeds.py FITTED): robust (MAD) std
+    # of z = error / sigma of the informative continuous matches, rooftop seed 1, 40 frames: 2.63 at scale 1 (plain std
+    # 9.0: 30 % of |z| > 3 are outliers, which the graph's Huber kernel takes). `python scripts/calibrate_sync.py
+    # DATASET`; see docs/sync.md for the end-to-end offset NEES before/after.
     sigma_floor_s: float = 0.002
 
 

@@ -34,7 +34,8 @@ class IntegrityConfig(Config):
     min_object_points: int = 5  # reference clusters smaller than this are not tested for missing returns
     max_clock_step_s: float = 0.05  # a consistent offset change up to this is a clock step, beyond: tampering
     max_innovation_s: float = 0.03  # the clock track never takes a match further than this from its prediction
-    # the pose-time residual (GNSS vs the content's pose) in the time tests: off, its clean tail is heavy
+    # the pose-time residual (GNSS vs the content's pose) in the time tests: off, its clean tail is heavy (fitted,
+    # seeds in bench/seeds.py FITTED)
     # (rooftop seed 1, 150 frames: 9 of 63 clean frames flagged with it, 0 without; a 100 ms delay still missed)
     pose_time: bool = False
     cusum_k: float = 2.0  # CUSUM allowance (chi2(1) units per frame)
