@@ -93,6 +93,8 @@ def test_one_seed_scored_against_truth(tmp_path):
         rows = read_sync_csv(tmp_path / mode / "sync.csv")
         err = (rows["offset"] - ds.truth().frames["offset_true"]) * 1e3
         assert m["offset_rmse_ms"] == pytest.approx(float(np.sqrt(np.mean(err**2))))
+        z2 = (err / (rows["offset_sigma"] * 1e3)) ** 2
+        assert m["nees_offset"] == pytest.approx(float(np.mean(z2[np.isfinite(z2)])))
         assert 0.0 <= m["assignment"] <= 1.0 and isinstance(m["fails"], list)
     assert rec["offline"]["verdict_frames"] <= 6 and set(rec["offline"]["far_at"]) == set(ALPHAS)
     assert rec["scene"]["target_mobile"] is False  # playground: a fixed target

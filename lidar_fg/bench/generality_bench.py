@@ -10,7 +10,8 @@ reported). With ``--out``, each seed's record is saved as it finishes (``OUT/<sc
 reused by a rerun of the same code state, so an interrupted run goes on where it stopped. The targets are
 those of ``docs/design.md`` section 8; a seed *fails* a target when its figure misses it, is *lost* when its
 clock is (offset RMSE over all frames above :data:`LOST_MS` or under half the frames assigned), and a frame is
-*confidently wrong* when it is ``ok`` with an offset error above :data:`WRONG_MS` and above 4 sigma.
+*confidently wrong* when it is ``ok`` with an offset error above :data:`WRONG_MS` and above 4 sigma. Offset
+figures (RMSE, NEES) are over all frames (online: from frame :data:`ONLINE_SKIP` on), converged or not.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def score(ds: Dataset, out: Path, mode: str) -> dict:
     ev = evaluate_run(ds.root, out)
     err, sig, ok = _offset_errors(ds, out)
     skip = ONLINE_SKIP if mode == "online" and len(err) > 2 * ONLINE_SKIP else 0
-    e = err[skip:]
+    e, z2 = err[skip:], ((err / sig) ** 2)[skip:]  # offset NEES over the scored frames, converged or not
     fin = np.isfinite(e)
     wrong = ok & np.isfinite(err) & (np.abs(err) > WRONG_MS) & (np.abs(err) > 4 * sig)
     rec = {
@@ -91,7 +92,7 @@ def score(ds: Dataset, out: Path, mode: str) -> dict:
         "assignment": ev["frame_assignment_rate"],
         "assignment_ok_frames": ev["frame_assignment_rate_ok_frames"],
         "ok_fraction": ev["status_ok_fraction"],
-        "nees_offset": ev["nees_offset_mean"],
+        "nees_offset": float(np.mean(z2[np.isfinite(z2)])) if np.isfinite(z2).any() else float("nan"),
         "nees_pose": ev["nees_pose_per_dof_mean"],
         "position_rmse_m": ev["translation_m"]["rmse"],
         "rotation_rmse_deg": ev["rotation_deg"]["rmse"],
@@ -297,6 +298,23 @@ def failures_markdown(results: dict) -> str:
                          f"{'' if scene['gnss'] or not scene['target_mobile'] else ', no GNSS'}): "
                          + "; ".join(why))
     return "\n".join(lines) + "\n"
+
+
+def readme_section(paths: list[Path], root: Path) -> str:
+    """The README's generality section from kept ``bench.json`` files: per file its code state, machine and
+    settings, then one table over all of them and the failing seeds."""
+    merged: dict = {"benchmarks": {}}
+    src = []
+    for p in paths:
+        res = json.loads(Path(p).read_text())
+        merged["benchmarks"].update({k: v for k, v in res["benchmarks"].items() if k.startswith("generality.")})
+        names = ", ".join(k.split(".", 1)[1] for k in res["benchmarks"] if k.startswith("generality."))
+        src.append(f"- `{Path(p).relative_to(root)}`: {names}; code {res['code']}, {res['date']}"
+                   + (" (quick)" if res["quick"] else "") + f"; {res['machine']}")
+    if not src:
+        return "No generality results kept yet.\n"
+    return ("\n".join(src) + "\n\n" + table_markdown(merged) + "\nSeeds that miss a target, and how:\n\n"
+            + failures_markdown(merged))
 
 
 def generality_markdown(results: dict) -> str:
