@@ -1,4 +1,5 @@
-"""Moving actors: pedestrians (walking, running, standing, sitting, jumping), cars, and the mobile rig.
+"""Moving actors: pedestrians (walking, running, standing, sitting, jumping), cars, cyclists, moving boxes
+(carts, delivery robots), and the mobile rig.
 
 Actors are articulated from rigid parts (torso with head and arms, two swinging legs; a car body). Each
 part's mesh lives in its own part frame near the origin with its own Open3D scene, built once; a ray is
@@ -12,10 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lidar_fg.sim.meshes import Mesh, box, capsule, cylinder, ellipsoid
+from lidar_fg.sim.meshes import Mesh, box, capsule, cylinder, ellipsoid, segment
 from lidar_fg.sim.scene import Ground, cast_scene
 
-KINDS = ("pedestrian", "runner", "standing", "sitting", "jumper", "car", "parked_car", "rig_person", "rig_vehicle")
+KINDS = ("pedestrian", "runner", "standing", "sitting", "jumper", "car", "parked_car", "rig_person", "rig_vehicle",
+         "cyclist", "box", "rig_robot")
 
 
 def poses_from_ypr(xyz: np.ndarray, yaw: np.ndarray, pitch: np.ndarray | float = 0.0,
@@ -340,6 +342,97 @@ class Car(Actor):
             pitch = pitch + np.radians(0.25) * np.sin(2 * np.pi * 1.3 * tau + self.bounce_phase)
         z = self.ground.z_at(xy[:, 0], xy[:, 1])
         return poses_from_ypr(np.column_stack([xy, z]), heading, pitch, roll), vis
+
+
+def slope_pose(ground: Ground, xy: np.ndarray, heading: np.ndarray, half_length: float,
+               roll: bool = True) -> np.ndarray:
+    """T_local_actor (N, 4, 4) on the ground at ``xy`` facing ``heading``, pitched (and rolled) with the slope."""
+    gx, gy = ground.gradient_at(xy[:, 0], xy[:, 1], h=half_length)
+    ch, sh = np.cos(heading), np.sin(heading)
+    pitch = -np.arctan(gx * ch + gy * sh)
+    r = np.arctan(-gx * sh + gy * ch) if roll else 0.0
+    return poses_from_ypr(np.column_stack([xy, ground.z_at(xy[:, 0], xy[:, 1])]), heading, pitch, r)
+
+
+def _extent(mesh: Mesh) -> tuple[float, float, float]:
+    """(length, width, height) of the box centred on the actor origin in x, y that holds ``mesh`` (z from 0)."""
+    v = mesh.vertices
+    return 2 * float(np.abs(v[:, 0]).max()), 2 * float(np.abs(v[:, 1]).max()), float(v[:, 2].max())
+
+
+def bicycle_mesh(rng: np.random.Generator, rider_height: float) -> Mesh:
+    """A bicycle with its rider in one frame: origin on the ground midway between the wheel contacts, x forward."""
+    r_wheel, base = 0.34, 0.52
+    tube, dark = 0.022, 0.06
+    paint, shirt, trousers = float(rng.uniform(0.2, 0.8)), float(rng.uniform(0.1, 0.7)), float(rng.uniform(0.08, 0.4))
+    a = np.linspace(0, 2 * np.pi, 13)
+    parts = []
+    for x in (-base, base):  # tyres: rings of short segments
+        ring = np.column_stack([x + r_wheel * np.cos(a), np.zeros(13), r_wheel + r_wheel * np.sin(a)])
+        parts += [segment(p, q, 0.025, dark, 3) for p, q in zip(ring[:-1], ring[1:], strict=True)]
+    rear, front, crank = np.array([-base, 0, r_wheel]), np.array([base, 0, r_wheel]), np.array([0.0, 0, 0.3])
+    seat, head_tube = np.array([-0.2, 0, 0.86]), np.array([0.42, 0, 0.86])
+    for p, q in ((rear, crank), (crank, seat), (seat, head_tube), (crank, head_tube), (rear, seat),
+                 (head_tube + [0, 0, 0.14], front)):
+        parts.append(segment(p, q, tube, paint, 3))
+    parts.append(segment(head_tube + [0, -0.3, 0.14], head_tube + [0, 0.3, 0.14], tube, dark, 3))  # handlebar
+    parts.append(box((0.26, 0.14, 0.05), seat + [0, 0, 0.05], refl=dark))
+    s = rider_height / 1.75
+    lean = np.radians(rng.uniform(25, 45))
+    hip = seat + [0, 0, 0.1]
+    torso_dir = np.array([np.sin(lean), 0, np.cos(lean)])
+    shoulder = hip + 0.55 * s * torso_dir
+    parts.append(segment(hip, shoulder, 0.16 * s, shirt, 4))
+    parts.append(ellipsoid((0.095 * s, 0.08 * s, 0.115 * s), shoulder + 0.2 * s * torso_dir, 4, refl=0.35))
+    for sy in (-1, 1):
+        parts.append(segment(shoulder + [0, sy * 0.2 * s, 0], head_tube + [0, sy * 0.22, 0.14], 0.045 * s, shirt, 3))
+        knee = hip + [0.3, sy * 0.1, -0.2 + 0.12 * sy]
+        pedal = crank + [0.17 * sy, sy * 0.12, 0.0]
+        parts.append(segment(hip + [0, sy * 0.1, 0], knee, 0.075 * s, trousers, 3))
+        parts.append(segment(knee, pedal, 0.06 * s, trousers, 3))
+    return Mesh.concat(parts)
+
+
+class Cyclist(Actor):
+    """A rider on a bicycle as one rigid body (wheels and legs do not turn), pitched with the ground slope."""
+
+    def __init__(self, actor_id: int, motion, ground: Ground, rng: np.random.Generator, kind: str = "cyclist"):
+        self.kind = kind
+        mesh = bicycle_mesh(rng, float(rng.uniform(1.55, 1.92)))
+        super().__init__(actor_id, motion, ground, _extent(mesh), [Part(mesh)])
+
+    def base_pose(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xy, heading, vis = self.motion.state(np.atleast_1d(np.asarray(tau, dtype=np.float64)))
+        return slope_pose(self.ground, xy, heading, 0.5, roll=False), vis
+
+
+def cart_mesh(size: tuple[float, float, float], refl: float) -> Mesh:
+    """A box body on four small wheels: origin on the ground under the centre, x forward."""
+    L, W, H = size
+    c = min(0.08, 0.15 * H)  # ground clearance = wheel radius
+    parts = [box((L, W, H - c), (0, 0, c + (H - c) / 2), refl=refl)]
+    for sx in (-1, 1):
+        for sy in (-1, 1):
+            w = cylinder(c, 0.04, (0, 0, -0.02), n=8, refl=0.06)
+            w.vertices = w.vertices[:, [0, 2, 1]]  # axis along y
+            parts.append(w.translated([sx * (L / 2 - c), sy * (W / 2 - 0.02), c]))
+    return Mesh.concat(parts)
+
+
+class MovingBox(Actor):
+    """A rigid box on wheels (cart, delivery robot; the ground robot of a rig), following the ground slope."""
+
+    def __init__(self, actor_id: int, motion, ground: Ground, rng: np.random.Generator,
+                 size: tuple[float, float, float], extra_body: Mesh | None = None, kind: str = "box"):
+        self.kind = kind
+        mesh = cart_mesh(size, float(rng.uniform(0.15, 0.7)))
+        if extra_body is not None:
+            mesh = Mesh.concat([mesh, extra_body])
+        super().__init__(actor_id, motion, ground, size if extra_body is None else _extent(mesh), [Part(mesh)])
+
+    def base_pose(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        xy, heading, vis = self.motion.state(np.atleast_1d(np.asarray(tau, dtype=np.float64)))
+        return slope_pose(self.ground, xy, heading, max(0.5 * self.size[0], 0.2)), vis
 
 
 def trampoline_mesh(center, radius: float, height: float = 0.75) -> Mesh:

@@ -23,7 +23,7 @@ from lidar_fg.sim.clocks import TargetClock, sweep_times, to_ns
 from lidar_fg.sim.navigation import simulate_ahrs, simulate_gnss
 from lidar_fg.sim.raycast import SweepResult, cast_sweep
 from lidar_fg.sim.scanners import MODEL_NAMES, ScannerModel, make_scanner
-from lidar_fg.sim.scenarios import SCENARIOS, Scenario, ScenarioConfig, build_scenario, default_config
+from lidar_fg.sim.scenarios import SCENARIOS, Scenario, ScenarioConfig, build_scenario, default_config, draw_config
 from lidar_fg.types import Frame, ScannerInfo
 
 REFERENCE, TARGET = "reference", "target"
@@ -106,6 +106,7 @@ def build_world(scenario: str, frames: int, seed: int, config: ScenarioConfig | 
     cfg = (config if config is not None else default_config(scenario)).replace(scenario=scenario)
     names = ("layout", "clock", "world", "nav", "reference", "target", "phase")
     rngs = dict(zip(names, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)), strict=True))
+    cfg = draw_config(cfg, rngs["layout"])  # randomised: this seed's scanners, clock, nav (the others: no draw)
     tl = _timeline(cfg, rngs["clock"], frames)
     T_world_local = _world_frame(cfg, rngs["world"])
     scn = build_scenario(cfg, rngs["layout"], float(tl.t_ref[-1] - tl.t_begin))
@@ -138,7 +139,8 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
     ref_model, tgt_model = w.reference_model, w.target_model
     rng_nav, rng_ref, rng_tgt = w.rngs["nav"], w.rngs["reference"], w.rngs["target"]
     mobile = scn.target_is_mobile
-    has_nav = mobile  # mobile rigs carry RTK-GNSS + AHRS; fixed targets carry neither
+    # mobile rigs carry RTK-GNSS + AHRS and fixed targets neither, unless the scenario says otherwise
+    has_nav = mobile if scn.has_nav is None else scn.has_nav
 
     def T_world_target(t: np.ndarray) -> np.ndarray:
         return T_world_local @ scn.T_local_target(np.asarray(t) - tl.t_begin)
@@ -153,8 +155,9 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
     ref_info = ScannerInfo(REFERENCE, "reference", MODEL_NAMES[cfg.reference.model], ref_model.pattern,
                            cfg.reference.rate_hz, T_world_ref, "gnss")
     tgt_extra = {"ahrs_sigma_deg": [cfg.ahrs.sigma_roll_pitch_deg] * 2 + [cfg.ahrs.sigma_yaw_deg]} if has_nav else {}
+    T_world_tgt_initial = None if scn.T_local_target_initial is None else T_world_local @ scn.T_local_target_initial
     tgt_info = ScannerInfo(TARGET, "target", MODEL_NAMES[cfg.target.model], tgt_model.pattern, cfg.target.rate_hz,
-                           None, "ntp", np.asarray(cfg.gnss.lever_arm) if has_nav else None, tgt_extra)
+                           T_world_tgt_initial, "ntp", np.asarray(cfg.gnss.lever_arm) if has_nav else None, tgt_extra)
     writer.add_scanner(ref_info)
     writer.add_scanner(tgt_info)
 
@@ -216,6 +219,8 @@ def simulate(scenario: str, out: str | Path, frames: int = 300, seed: int = 0, a
                              for k, v in stats.items() if v},
         "label_meaning": "truth/labels/<scanner>/<stamp_ns>.npz 'label': 0 static, >0 actor id (see actors.npz)",
     }
+    if scn.draws is not None:  # what a randomised scenario drew
+        scene_info["randomised"] = scn.draws
     write_scene(tdir, scene_info)
     writer.close()
     # attacks on the written clean dataset (also writes truth/attack_frames.csv when there are none)

@@ -99,6 +99,19 @@ def ellipsoid(radii, center=(0.0, 0.0, 0.0), resolution: int = 6, refl: float = 
     return Mesh(v + np.asarray(center, dtype=np.float64), t, refl)
 
 
+def segment(p0, p1, radius: float, refl: float = 0.4, resolution: int = 4) -> Mesh:
+    """An elongated ellipsoid from ``p0`` to ``p1`` (limbs, tubes) of cross-section ``radius``."""
+    p0, p1 = np.asarray(p0, dtype=np.float64), np.asarray(p1, dtype=np.float64)
+    d = p1 - p0
+    length = float(np.linalg.norm(d))
+    z = d / max(length, 1e-9)
+    x = np.cross(z, [0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    R = np.column_stack([x, np.cross(z, x), z])
+    m = ellipsoid((radius, radius, max(length / 2, radius)), (0.0, 0.0, 0.0), resolution, refl)
+    return Mesh(m.vertices @ R.T + (p0 + p1) / 2, m.triangles, m.reflectivity)
+
+
 def capsule(radius: float, length: float, resolution: int = 6, refl: float = 0.4) -> Mesh:
     """Capsule along z from z=0 down to z=-length (a hanging limb: origin at the joint)."""
     v, t = unit_sphere(resolution)

@@ -10,6 +10,13 @@ times ``t`` are seconds from the first ray of the sweep, which is the instant th
   240,000 rays/s = 24,000 per frame; the pattern phase runs on across frames, so coverage differs.
 * ``horizon``: Livox Horizon-like Lissajous sweep (6 beams stacked vertically), 81.7 x 25.1 deg, 24,000 per
   frame.
+* ``vlp16``: spinning, 16 lasers -15..+15 deg every 2 deg (interleaved firing order), fired one at a time
+  2.304 us apart while the head turns; 1800 columns per sweep at 10 Hz (0.2 deg), 28,800 rays.
+* ``os1_64``: Ouster OS1-64-like spinning, 64 lasers uniformly over -22.5..+22.5 deg fired together with a
+  4-way staggered azimuth offset, 1024 columns per sweep at any rate (the 1024x10 and 1024x20 modes), 65,536 rays.
+
+Spinning models run at ``rate_hz`` 10 or 20: a Velodyne fires at a fixed rate, so its columns per sweep scale
+with ``10 / rate_hz`` (900 at 20 Hz); the Ouster keeps 1024.
 
 Return model: a return is possible within [min_range, max_range]; its detection probability is
 ``(1 - dropout) * (1 - exp(-(rho cos(inc) / r^2) / E0))`` with ``E0`` set so that an 80 % reflective
@@ -38,10 +45,17 @@ VLP32C_AZIMUTH_OFFSET_DEG = np.array([
     -4.2, 4.2, -1.4, 1.4, -1.4, 1.4, -1.4, 1.4, -4.2, 4.2, -1.4, 1.4, -1.4,
 ])
 VLP32C_PAIR_DT = 2.304e-6
+# VLP-16 vertical angles by laser id (deg), interleaved as the lasers fire: -15, 1, -13, 3, ..., -1, 15
+VLP16_ELEVATION_DEG = np.array([-15.0 + 16.0 * (k % 2) + 2.0 * (k // 2) for k in range(16)])
+VLP16_FIRING_DT = 2.304e-6
+# OS1-64: 64 lasers from the top down, uniformly over +22.5..-22.5 deg; approximate staggered azimuth offsets
+OS1_64_ELEVATION_DEG = np.linspace(22.5, -22.5, 64)
+OS1_64_AZIMUTH_OFFSET_DEG = np.tile([3.164, 1.055, -1.055, -3.164], 16)
 
-MODELS = ("vlp32c", "avia", "horizon")
+MODELS = ("vlp32c", "avia", "horizon", "vlp16", "os1_64")
 MODEL_NAMES = {"vlp32c": "Velodyne VLP-32C (simulated)", "avia": "Livox Avia (simulated)",
-               "horizon": "Livox Horizon (simulated)"}
+               "horizon": "Livox Horizon (simulated)", "vlp16": "Velodyne VLP-16 (simulated)",
+               "os1_64": "Ouster OS1-64 (simulated)"}
 
 
 @dataclass
@@ -68,6 +82,11 @@ def default_scanner(model: str) -> ScannerConfig:
         return ScannerConfig(model="avia", range_sigma=0.02, min_range=1.0, max_range=320.0, range_80=190.0)
     if model == "horizon":
         return ScannerConfig(model="horizon", range_sigma=0.02, min_range=0.5, max_range=260.0, range_80=160.0)
+    if model == "vlp16":
+        return ScannerConfig(model="vlp16", range_sigma=0.03, min_range=0.5, max_range=100.0, range_80=90.0,
+                             dropout=0.03)
+    if model == "os1_64":
+        return ScannerConfig(model="os1_64", range_sigma=0.03, min_range=0.3, max_range=120.0, range_80=100.0)
     raise ConfigError(f"unknown scanner model {model!r} (known: {', '.join(MODELS)})")
 
 
@@ -116,19 +135,57 @@ class ScannerModel:
         return keep, noisy, inten.astype(np.float32)
 
 
+@dataclass(frozen=True)
+class SpinningHead:
+    """The laser head of a spinning model: per laser (in firing order) its elevation and azimuth offset (deg);
+    lasers fire ``group`` at a time, groups ``group_dt`` s apart; ``columns_10hz`` columns per turn at 10 Hz,
+    scaled by ``10 / rate_hz`` when ``fixed_firing_rate`` (Velodyne) and kept otherwise (Ouster);
+    ``turn_while_firing``: a laser's azimuth follows the head's rotation to its own firing time."""
+
+    elevation_deg: np.ndarray
+    azimuth_offset_deg: np.ndarray
+    columns_10hz: int
+    group: int
+    group_dt: float
+    fixed_firing_rate: bool = True
+    turn_while_firing: bool = False
+
+    @property
+    def n_lasers(self) -> int:
+        return len(self.elevation_deg)
+
+    def columns(self, rate_hz: float) -> int:
+        return int(round(self.columns_10hz * 10.0 / rate_hz)) if self.fixed_firing_rate else self.columns_10hz
+
+
+SPINNING_HEADS = {
+    "vlp32c": SpinningHead(VLP32C_ELEVATION_DEG, VLP32C_AZIMUTH_OFFSET_DEG, 1800, 2, VLP32C_PAIR_DT),
+    "vlp16": SpinningHead(VLP16_ELEVATION_DEG, np.zeros(16), 1800, 1, VLP16_FIRING_DT, turn_while_firing=True),
+    "os1_64": SpinningHead(OS1_64_ELEVATION_DEG, OS1_64_AZIMUTH_OFFSET_DEG, 1024, 64, 0.0, fixed_firing_rate=False),
+}
+SPINNING_MODELS = tuple(SPINNING_HEADS)
+
+
 class SpinningScanner(ScannerModel):
-    """VLP-32C-like: 1800 columns x 32 lasers per sweep, rotating clockwise seen from above."""
+    """Spinning multi-laser scanner (VLP-32C, VLP-16, OS1-64-like): columns x lasers per sweep, rotating
+    clockwise seen from above, rays in firing (column, laser) order."""
 
     pattern = "spinning"
-    n_columns = 1800
 
-    def __init__(self, cfg: ScannerConfig, phase: float = 0.0, start_azimuth_deg: float = 180.0):
+    def __init__(self, cfg: ScannerConfig, phase: float = 0.0, start_azimuth_deg: float = 180.0,
+                 head: SpinningHead | None = None):
         super().__init__(cfg, phase)
-        col = np.repeat(np.arange(self.n_columns), 32)
-        laser = np.tile(np.arange(32), self.n_columns)
-        az = np.radians(start_azimuth_deg - col * 360.0 / self.n_columns + VLP32C_AZIMUTH_OFFSET_DEG[laser])
-        el = np.radians(VLP32C_ELEVATION_DEG[laser])
-        t = col * (self.period / self.n_columns) + (laser // 2) * VLP32C_PAIR_DT
+        self.head = head if head is not None else SPINNING_HEADS[cfg.model]
+        h, n = self.head, self.head.columns(cfg.rate_hz)
+        self.n_columns = n
+        col = np.repeat(np.arange(n), h.n_lasers)
+        laser = np.tile(np.arange(h.n_lasers), n)
+        az = np.radians(start_azimuth_deg - col * 360.0 / n + h.azimuth_offset_deg[laser])
+        el = np.radians(h.elevation_deg[laser])
+        dt_fire = (laser // h.group) * h.group_dt
+        t = col * (self.period / n) + dt_fire
+        if h.turn_while_firing:
+            az = az - 2 * np.pi * dt_fire / self.period
         self._pattern = RayPattern(_dirs_from_angles(az, el), t, laser.astype(np.int16))
 
     def rays(self, scan_time: float) -> RayPattern:
@@ -183,7 +240,7 @@ class LivoxScanner(ScannerModel):
 
 
 def make_scanner(cfg: ScannerConfig, rng: np.random.Generator) -> ScannerModel:
-    if cfg.model == "vlp32c":
+    if cfg.model in SPINNING_HEADS:
         return SpinningScanner(cfg, phase=0.0, start_azimuth_deg=float(rng.uniform(0, 360)))
     if cfg.model in ("avia", "horizon"):
         return LivoxScanner(cfg, phase=float(rng.uniform(0, 1000.0)))

@@ -1,14 +1,15 @@
-"""Scenario configs and procedural layouts: ``rooftop``, ``playground``, ``street``.
+"""Scenario configs and procedural layouts: ``rooftop``, ``playground``, ``street`` and ``randomised``.
 
 Each builder draws a layout from the seed in the LOCAL metric frame (origin near the scene centre,
 z up, z = 0 near the ground) and returns a :class:`Scenario`: the static scene, the actors, the rig that
 carries the target (if mobile), and the scanner mounts. Walking paths are drawn first and the static
-furniture keeps clear of them, so people walk around benches and trees, not through them.
+furniture keeps clear of them, so people walk around benches and trees, not through them. The three
+hand-built builders are here; ``randomised`` (everything drawn from wide ranges) is in
+:mod:`lidar_fg.sim.randomised`, and the parts they share in :mod:`lidar_fg.sim.layout`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,16 +26,30 @@ from lidar_fg.sim.actors import (
     StaticMotion,
     poses_from_ypr,
     smooth_loop,
-    smooth_polyline,
     trampoline_mesh,
 )
 from lidar_fg.sim.clocks import ClockConfig
+from lidar_fg.sim.layout import (
+    IdCounter,
+    Layout,
+    Scenario,
+    draw_count,
+    hand_sway,
+    handheld_mount,
+    look_at_yaw,
+    place_benches,
+    place_poles,
+    place_trees,
+    tripod_legs,
+    walker_path,
+)
 from lidar_fg.sim.meshes import Mesh
 from lidar_fg.sim.navigation import AhrsConfig, GnssConfig
+from lidar_fg.sim.randomised import RandomisedConfig, build_randomised, draw_sensors
 from lidar_fg.sim.scanners import ScannerConfig, default_scanner
 from lidar_fg.sim.scene import Ground, StaticScene, smooth_noise
 
-SCENARIOS = ("rooftop", "playground", "street")
+SCENARIOS = ("rooftop", "playground", "street", "randomised")
 
 
 @dataclass
@@ -63,6 +78,10 @@ class ScenarioConfig(Config):
     Times are on the reference (GNSS) clock, starting at an epoch drawn from ``epoch_s`` (Unix-like s,
     rounded to the reference period). The reference records ``reference_margin_s`` before and after the
     target. ``track_dt_s`` is the sampling of the actor tracks in truth/actors.npz.
+
+    ``randomised`` holds the ranges of the ``randomised`` scenario (None for the others, and then left out of
+    :meth:`to_dict`); for it, :func:`draw_config` replaces ``reference``, ``target``, ``clock``, ``gnss``
+    and ``ahrs`` by what the seed draws, which is what dataset.json records.
     """
 
     scenario: str = "rooftop"
@@ -82,8 +101,15 @@ class ScenarioConfig(Config):
     track_dt_s: float = 0.01
     frame_format: str = "npz"
     write_intensity: bool = True
+    randomised: RandomisedConfig | None = None
 
     choices = {"scenario": SCENARIOS, "frame_format": tuple(e.lstrip(".") for e in FRAME_EXTENSIONS)}
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        if self.randomised is None:  # the hand-built scenarios write what they always wrote
+            del d["randomised"]
+        return d
 
 
 def default_config(scenario: str) -> ScenarioConfig:
@@ -100,174 +126,30 @@ def default_config(scenario: str) -> ScenarioConfig:
             scenario="street", reference=default_scanner("vlp32c"), target=default_scanner("avia"),
             layout=LayoutConfig(walkers=(4, 9), standing=(1, 4), sitting=(0, 0), cars=(4, 9), parked_cars=(3, 8),
                                 trees=(8, 16), benches=(0, 2), poles=(6, 12), rig_speed=(5.0, 10.0)))
+    if scenario == "randomised":
+        return ScenarioConfig(scenario="randomised", randomised=RandomisedConfig())
     raise ConfigError(f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})")
 
 
-@dataclass
-class Scenario:
-    """A drawn scene. ``T_local_reference`` is fixed; the target is fixed (``T_local_target_fixed``) or rides
-    the rig (``target_pose(tau) -> (N, 4, 4)``)."""
-
-    name: str
-    static: StaticScene
-    actors: list[Actor]
-    T_local_reference: np.ndarray
-    rig: Actor | None = None
-    target_pose: Callable[[np.ndarray], np.ndarray] | None = None
-    T_local_target_fixed: np.ndarray | None = None
-    rig_speed: float = 0.0
-
-    @property
-    def target_is_mobile(self) -> bool:
-        return self.target_pose is not None
-
-    def T_local_target(self, tau: np.ndarray) -> np.ndarray:
-        tau = np.atleast_1d(np.asarray(tau, dtype=np.float64))
-        if self.target_pose is not None:
-            return self.target_pose(tau)
-        return np.broadcast_to(self.T_local_target_fixed, (len(tau), 4, 4)).copy()
+def draw_config(cfg: ScenarioConfig, rng: np.random.Generator) -> ScenarioConfig:
+    """The concrete config of one seed: for ``randomised`` the scanners, clock ranges and drop rate and the
+    GNSS/AHRS sigmas drawn from ``cfg.randomised`` (its defaults when None); the others unchanged, no draw."""
+    if cfg.scenario != "randomised":
+        return cfg
+    rc = cfg.randomised if cfg.randomised is not None else RandomisedConfig()
+    return cfg.replace(randomised=rc, **draw_sensors(rc, rng, cfg.clock, cfg.gnss, cfg.ahrs))
 
 
-# ------------------------------------------------------------------------------------------------ layout
-class Layout:
-    """Keeps clear of paths and placed objects while the builders place things by rejection sampling."""
-
-    def __init__(self, rng: np.random.Generator):
-        self.rng = rng
-        self.circles: list[tuple[np.ndarray, float]] = []
-        self.path_pts = np.zeros((0, 2))
-        self.path_clear = np.zeros(0)
-
-    def add_path(self, xy: np.ndarray, clearance: float) -> None:
-        s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-        keep = np.searchsorted(s, np.arange(0, s[-1], 0.5)) if s[-1] > 0 else [0]
-        self.path_pts = np.concatenate([self.path_pts, xy[keep]])
-        self.path_clear = np.concatenate([self.path_clear, np.full(len(keep), clearance)])
-
-    def free(self, xy, r: float, paths: bool = True) -> bool:
-        xy = np.asarray(xy, dtype=np.float64)
-        for c, rc in self.circles:
-            if np.linalg.norm(xy - c) < r + rc:
-                return False
-        if paths and len(self.path_pts):
-            d = np.linalg.norm(self.path_pts - xy, axis=1)
-            if np.any(d < r + self.path_clear):
-                return False
-        return True
-
-    def place(self, box_lo, box_hi, r: float, tries: int = 200, paths: bool = True) -> np.ndarray | None:
-        for _ in range(tries):
-            xy = self.rng.uniform(box_lo, box_hi)
-            if self.free(xy, r, paths):
-                self.circles.append((xy, r))
-                return xy
-        return None
-
-
-def _count(rng: np.random.Generator, rng_pair: tuple[int, int]) -> int:
-    lo, hi = int(rng_pair[0]), int(rng_pair[1])
-    return int(rng.integers(lo, hi + 1)) if hi > lo else lo
-
-
-def _walker_path(rng: np.random.Generator, lo, hi, loop_prob: float = 0.6) -> tuple[np.ndarray, str]:
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    if rng.random() < loop_prob:
-        ext = hi - lo
-        r = rng.uniform(0.15, 0.4, 2) * ext
-        c = rng.uniform(lo + r, hi - r)
-        return smooth_loop(rng, c, r), "loop"
-    pts = rng.uniform(lo, hi, (int(rng.integers(2, 5)), 2))
-    return smooth_polyline(pts), "pingpong"
-
-
-class _Ids:
-    def __init__(self):
-        self.n = 0
-
-    def __call__(self) -> int:
-        self.n += 1
-        return self.n
-
-
-def _add_people(rng, lay: Layout, ground: Ground, ids: _Ids, cfg: LayoutConfig, lo, hi, actors: list[Actor],
+def _add_people(rng, lay: Layout, ground: Ground, ids: IdCounter, cfg: LayoutConfig, lo, hi, actors: list[Actor],
                 bench_seats: list[tuple[np.ndarray, float]]) -> None:
     """Standing people in free places and sitting people on benches."""
-    for _ in range(_count(rng, cfg.standing)):
+    for _ in range(draw_count(rng, cfg.standing)):
         xy = lay.place(lo, hi, 0.4)
         if xy is not None:
             actors.append(Pedestrian(ids(), StaticMotion(xy, float(rng.uniform(-np.pi, np.pi))), ground, rng,
                                      "stand", kind="standing"))
-    for seat, yaw in bench_seats[: _count(rng, cfg.sitting)]:
+    for seat, yaw in bench_seats[: draw_count(rng, cfg.sitting)]:
         actors.append(Pedestrian(ids(), StaticMotion(seat, yaw), ground, rng, "sit", kind="sitting"))
-
-
-def _benches(rng, lay: Layout, ground: Ground, n: int, lo, hi, parts: list[Mesh]) -> list[tuple[np.ndarray, float]]:
-    seats = []
-    for _ in range(n):
-        xy = lay.place(lo, hi, 1.1)
-        if xy is None:
-            continue
-        yaw = float(rng.uniform(-np.pi, np.pi))
-        parts.append(mk.bench((*xy, float(ground.z_at(*xy))), yaw))
-        back = mk.rot_z(yaw) @ [0.0, 0.08, 0.0]
-        seats.append((xy + back[:2], yaw - np.pi / 2))
-    return seats
-
-
-def _trees(rng, lay: Layout, ground: Ground, n: int, lo, hi, parts: list[Mesh], planter: bool = False) -> None:
-    for _ in range(n):
-        xy = lay.place(lo, hi, 2.0 if planter else 1.5, paths=True)
-        if xy is None:
-            continue
-        z = float(ground.z_at(*xy))
-        if planter:
-            parts.append(mk.box((1.8, 1.8, 0.6), (*xy, z + 0.3), float(rng.uniform(0, np.pi)), 0.35))
-            z += 0.6
-        parts.append(mk.tree((*xy, z), rng, float(rng.uniform(3.0, 6.0) if planter else rng.uniform(4.5, 10.0)),
-                            conifer=bool(rng.random() < 0.2)))
-
-
-def _poles(rng, lay: Layout, ground: Ground, n: int, lo, hi, parts: list[Mesh]) -> None:
-    for _ in range(n):
-        xy = lay.place(lo, hi, 0.5)
-        if xy is not None:
-            h = float(rng.uniform(3.0, 5.0))
-            m = mk.pole((*xy, float(ground.z_at(*xy))), h, lamp=bool(rng.random() < 0.7))
-            c = np.array([*xy, 0.0])
-            yaw = float(rng.uniform(-np.pi, np.pi))
-            T = np.eye(4)
-            T[:3, :3] = mk.rot_z(yaw)
-            T[:3, 3] = c - mk.rot_z(yaw) @ c
-            parts.append(m.transformed(T))
-
-
-def _handheld_mount(rng: np.random.Generator, person: Pedestrian, pitch_deg: float) -> tuple[np.ndarray, Mesh]:
-    """T_body_sensor in front of the chest, and the scanner + pole + GNSS antenna mesh in the body frame."""
-    z = 0.92 * person.size[2]
-    T = poses_from_ypr(np.array([[0.38, 0.0, z]]), 0.0, np.radians(pitch_deg))[0]
-    parts = [mk.box((0.09, 0.1, 0.08), (0, 0, 0), 0, 0.3), mk.cylinder(0.012, 0.29, (0, 0, 0.04), 6, 0.4),
-             mk.cylinder(0.075, 0.03, (0, 0, 0.29), 10, 0.6), mk.cylinder(0.015, 0.5, (-0.05, 0, -0.5), 6, 0.3)]
-    return T, Mesh.concat(parts).transformed(T)
-
-
-def _sway(rng: np.random.Generator, f_step: float, amp_deg=(1.2, 1.2, 2.0)):
-    """Hand-held attitude sway: gait-rate oscillation plus slow wander, as T_mount_sensor(tau)."""
-    amp = np.radians(amp_deg)
-    ph = rng.uniform(0, 2 * np.pi, 6)
-    slow = rng.uniform(0.07, 0.25, 3)
-
-    def T(tau: np.ndarray) -> np.ndarray:
-        r = amp[0] * (0.5 * np.sin(2 * np.pi * f_step * tau + ph[0]) + 0.5 * np.sin(2 * np.pi * slow[0] * tau + ph[3]))
-        p = amp[1] * (0.5 * np.sin(4 * np.pi * f_step * tau + ph[1]) + 0.5 * np.sin(2 * np.pi * slow[1] * tau + ph[4]))
-        y = amp[2] * (0.4 * np.sin(2 * np.pi * f_step * tau + ph[2]) + 0.6 * np.sin(2 * np.pi * slow[2] * tau + ph[5]))
-        return poses_from_ypr(np.zeros((len(tau), 3)), y, p, r)
-
-    return T
-
-
-def _look_at_yaw(frm, to) -> float:
-    d = np.asarray(to, float)[:2] - np.asarray(frm, float)[:2]
-    return float(np.arctan2(d[1], d[0]))
 
 
 # ------------------------------------------------------------------------------------------------ rooftop
@@ -305,7 +187,7 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
     zc = float(deck.z_at(*corner))
     parts.append(mk.cylinder(0.05, mast_h - 0.1, (*corner, zc), 8, 0.5))
     lay.circles.append((corner, 1.5))
-    yaw_ref = _look_at_yaw(corner, (0, 0)) + np.radians(rng.uniform(-10, 10))
+    yaw_ref = look_at_yaw(corner, (0, 0)) + np.radians(rng.uniform(-10, 10))
     T_ref = poses_from_ypr(np.array([[*corner, zc + mast_h]]), yaw_ref, np.radians(rng.uniform(6, 11)),
                            np.radians(rng.uniform(-1, 1)))[0]
     # the rig walks a loop around the roof
@@ -313,8 +195,8 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
                            wobble=0.08)
     lay.add_path(rig_loop, 1.2)
     walk_paths = []
-    for _ in range(_count(rng, L.walkers) + _count(rng, L.runners)):
-        xy, mode = _walker_path(rng, inner_lo + 1, inner_hi - 1)
+    for _ in range(draw_count(rng, L.walkers) + draw_count(rng, L.runners)):
+        xy, mode = walker_path(rng, inner_lo + 1, inner_hi - 1)
         walk_paths.append((xy, mode))
         lay.add_path(xy, 0.9)
     # structures away from the paths
@@ -337,20 +219,20 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
             h = rng.uniform(0.9, 1.8)
             parts.append(mk.box((rng.uniform(1, 3), rng.uniform(1, 2), h), (*p, float(deck.z_at(*p)) + h / 2),
                                float(rng.uniform(0, np.pi)), 0.55))
-    _trees(rng, lay, deck, _count(rng, L.trees), inner_lo, inner_hi, parts, planter=True)
-    seats = _benches(rng, lay, deck, _count(rng, L.benches), inner_lo, inner_hi, parts)
-    _poles(rng, lay, deck, _count(rng, L.poles), inner_lo, inner_hi, parts)
+    place_trees(rng, lay, deck, draw_count(rng, L.trees), inner_lo, inner_hi, parts, planter=True)
+    seats = place_benches(rng, lay, deck, draw_count(rng, L.benches), inner_lo, inner_hi, parts)
+    place_poles(rng, lay, deck, draw_count(rng, L.poles), inner_lo, inner_hi, parts)
 
-    ids = _Ids()
+    ids = IdCounter()
     actors: list[Actor] = []
     speed = float(rng.uniform(*L.rig_speed))
     rig_motion = PathMotion(rig_loop, speed, float(rng.uniform(0, 100)), "loop", 0.06, 0.15, float(rng.uniform(0, 6)))
     probe = Pedestrian(0, rig_motion, deck, np.random.default_rng(rng.integers(1 << 31)), "walk")
-    T_body_mount, extra = _handheld_mount(rng, probe, float(rng.uniform(5, 15)))
+    T_body_mount, extra = handheld_mount(rng, probe, float(rng.uniform(5, 15)))
     rig = Pedestrian(ids(), rig_motion, deck, np.random.default_rng(rng.integers(1 << 31)), "walk",
                      height=float(probe.size[2]), extra_body=extra, kind="rig_person")
     actors.append(rig)
-    sway = _sway(rng, rig.f_stride)
+    sway = hand_sway(rng, rig.f_stride)
 
     def target_pose(tau: np.ndarray) -> np.ndarray:
         return rig.part_poses(tau)[0][0] @ T_body_mount @ sway(tau)
@@ -361,7 +243,7 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
                     rig_speed=speed)
 
 
-def _add_walkers_on(rng, paths, ground: Ground, ids: _Ids, actors: list[Actor]) -> None:
+def _add_walkers_on(rng, paths, ground: Ground, ids: IdCounter, actors: list[Actor]) -> None:
     for xy, mode in paths:
         run = rng.random() < 0.15
         v = float(rng.uniform(2.5, 3.5) if run else rng.uniform(0.8, 1.6))
@@ -421,9 +303,9 @@ def build_playground(cfg: ScenarioConfig, rng: np.random.Generator, duration: fl
             tramps.append((p, r, h))
     # paths for walkers / runners
     paths = []
-    for kind, n in (("walk", _count(rng, L.walkers)), ("run", _count(rng, L.runners))):
+    for kind, n in (("walk", draw_count(rng, L.walkers)), ("run", draw_count(rng, L.runners))):
         for _ in range(n):
-            xy, mode = _walker_path(rng, lo + 1, hi - 1, loop_prob=0.8 if kind == "run" else 0.5)
+            xy, mode = walker_path(rng, lo + 1, hi - 1, loop_prob=0.8 if kind == "run" else 0.5)
             if kind == "run":
                 xy = smooth_loop(rng, rng.uniform(lo + 12, hi - 12), rng.uniform(6, 14, 2))
                 mode = "loop"
@@ -450,9 +332,9 @@ def build_playground(cfg: ScenarioConfig, rng: np.random.Generator, duration: fl
         wlen, wh = rng.uniform(8, 18), rng.uniform(0.6, 1.2)
         parts.append(mk.box((wlen, 0.3, wh + 0.3), (*wl, float(ground.z_at(*wl)) + wh / 2 - 0.15),
                            float(rng.uniform(0, np.pi)), 0.4))
-    _trees(rng, lay, ground, _count(rng, L.trees), lo, hi, parts)
-    seats = _benches(rng, lay, ground, _count(rng, L.benches), lo, hi, parts)
-    _poles(rng, lay, ground, _count(rng, L.poles), lo, hi, parts)
+    place_trees(rng, lay, ground, draw_count(rng, L.trees), lo, hi, parts)
+    seats = place_benches(rng, lay, ground, draw_count(rng, L.benches), lo, hi, parts)
+    place_poles(rng, lay, ground, draw_count(rng, L.poles), lo, hi, parts)
     # scanners on tripods
     zr = float(ground.z_at(*ref_xy))
     ref_h = rng.uniform(1.8, 2.2)
@@ -461,17 +343,13 @@ def build_playground(cfg: ScenarioConfig, rng: np.random.Generator, duration: fl
     zt = float(ground.z_at(*tgt_xy))
     look = tramps[0][0] if tramps else np.zeros(2)
     T_tgt = poses_from_ypr(np.array([[*tgt_xy, zt + rng.uniform(1.5, 2.5)]]),
-                           _look_at_yaw(tgt_xy, look) + np.radians(rng.uniform(-20, 20)),
+                           look_at_yaw(tgt_xy, look) + np.radians(rng.uniform(-20, 20)),
                            np.radians(rng.uniform(3, 12)), np.radians(rng.uniform(-2, 2)))[0]
     for xy, z, h in ((ref_xy, zr, ref_h), (tgt_xy, zt, T_tgt[2, 3] - zt)):
-        for k in range(3):  # tripod legs
-            aa = 2 * np.pi * k / 3
-            leg = mk.cylinder(0.015, h - 0.1, (0, 0, 0), 5, 0.4)
-            leg.vertices[:, :2] += np.outer(1 - leg.vertices[:, 2] / (h - 0.1), [0.45 * np.cos(aa), 0.45 * np.sin(aa)])
-            parts.append(leg.translated([*xy, z]))
-    ids = _Ids()
+        parts += tripod_legs(xy, z, h)
+    ids = IdCounter()
     actors: list[Actor] = []
-    for k in range(min(_count(rng, L.jumpers), 2 * len(tramps))):  # at most two per trampoline
+    for k in range(min(draw_count(rng, L.jumpers), 2 * len(tramps))):  # at most two per trampoline
         p, r, h = tramps[k % len(tramps)]
         off = rng.uniform(-0.4, 0.4, 2) * r if k >= len(tramps) else np.zeros(2)
         actors.append(Pedestrian(ids(), StaticMotion(p + off, float(rng.uniform(-np.pi, np.pi))), ground, rng,
@@ -558,7 +436,7 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
     parts.append(mk.cylinder(0.09, ref_h - 0.12, (*ref_xy, zr), 10, 0.5))
     T_ref = poses_from_ypr(np.array([[*ref_xy, zr + ref_h]]), rng.uniform(-np.pi, np.pi),
                            np.radians(rng.uniform(-1.5, 1.5)), np.radians(rng.uniform(-1.5, 1.5)))[0]
-    ids = _Ids()
+    ids = IdCounter()
     actors: list[Actor] = []
     # the rig car in lane A (+x), passing the reference mid-run
     x_start = -run / 2 + rng.uniform(-15, 15) - 5
@@ -580,7 +458,7 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
         return rig.base_pose(tau)[0] @ T_car_mount
 
     # other cars: same lane as a platoon (same speed), the other lane towards -x
-    n_cars = _count(rng, L.cars)
+    n_cars = draw_count(rng, L.cars)
     for k in range(n_cars):
         if k % 3 == 0:
             gap = rng.uniform(15, 40) * (1 if rng.random() < 0.5 else -1) * (1 + k // 3)
@@ -591,7 +469,7 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
             path = np.column_stack([xb, lane / 2 + 0.1 * np.sin(xb / 40 + k)])
             mot = PathMotion(path, v, float(rng.uniform(-v * duration, path[0, 0] - path[-1, 0])), "once", 0.03, 0.1)
         actors.append(Car(ids(), mot, ground, rng))
-    for _ in range(_count(rng, L.parked_cars)):
+    for _ in range(draw_count(rng, L.parked_cars)):
         x = rng.uniform(-half_len + 10, half_len - 10)
         p = np.array([x, lane + park / 2])
         if lay.free(p, 2.6, paths=False):
@@ -599,7 +477,7 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
             actors.append(Car(ids(), StaticMotion(p, float(rng.choice([0, np.pi]) + rng.normal(0, 0.03))), ground,
                               rng, kind="parked_car"))
     # pedestrians on the sidewalks
-    for _ in range(_count(rng, L.walkers)):
+    for _ in range(draw_count(rng, L.walkers)):
         sd = rng.choice([-1, 1])
         y = (y_r0 - rng.uniform(0.8, walk_w - 0.6)) if sd < 0 else (y_r1 + rng.uniform(0.8, walk_w - 0.6))
         x0 = rng.uniform(-half_len / 2, half_len / 2)
@@ -608,7 +486,7 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
         mot = PathMotion(path, float(rng.uniform(0.8, 1.6)), float(rng.uniform(0, 200)), "pingpong", 0.08, 0.1,
                          float(rng.uniform(0, 6)))
         actors.append(Pedestrian(ids(), mot, ground, rng, "walk"))
-    for _ in range(_count(rng, L.standing)):
+    for _ in range(draw_count(rng, L.standing)):
         sd = rng.choice([-1, 1])
         y = (y_r0 - rng.uniform(1.0, walk_w - 0.5)) if sd < 0 else (y_r1 + rng.uniform(1.0, walk_w - 0.5))
         p = np.array([rng.uniform(-half_len / 2, half_len / 2), y])
@@ -619,7 +497,13 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
                     rig_speed=speed)
 
 
-BUILDERS = {"rooftop": build_rooftop, "playground": build_playground, "street": build_street}
+def _build_randomised(cfg: ScenarioConfig, rng: np.random.Generator, duration: float) -> Scenario:
+    rc = cfg.randomised if cfg.randomised is not None else RandomisedConfig()
+    return build_randomised(rc, cfg.reference, cfg.target, rng, duration)
+
+
+BUILDERS = {"rooftop": build_rooftop, "playground": build_playground, "street": build_street,
+            "randomised": _build_randomised}
 
 
 def build_scenario(cfg: ScenarioConfig, rng: np.random.Generator, duration: float) -> Scenario:
