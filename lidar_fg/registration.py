@@ -173,14 +173,22 @@ class PreparedCloud:
 
 
 def prepare(points: np.ndarray, cfg: RegistrationConfig) -> PreparedCloud:
-    """Downsample and estimate covariances once (a base map is prepared once and registered against often)."""
-    points = np.ascontiguousarray(points, dtype=np.float64)
+    """Downsample and estimate covariances once (a base map is prepared once and registered against often).
+
+    Non-finite points are left out; a cloud with too few points for covariances (fewer than
+    ``cfg.num_neighbors`` after downsampling) is prepared empty, and :func:`register` fails on it cleanly."""
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) < cfg.num_neighbors:
+        return PreparedCloud(np.zeros((0, 3)), np.zeros((0, 3, 3)))
     if cfg.backend == "small_gicp":
         import small_gicp
 
         pc, tree = small_gicp.preprocess_points(
             points, downsampling_resolution=cfg.voxel_size, num_neighbors=cfg.num_neighbors, num_threads=cfg.num_threads
         )
+        if pc.size() < cfg.num_neighbors:  # everything in a few voxels
+            return PreparedCloud(np.zeros((0, 3)), np.zeros((0, 3, 3)))
         pts = pc.points()[:, :3].copy()
         covs = np.asarray(pc.covs())[:, :3, :3].copy()
         return PreparedCloud(pts, covs, pc, tree)

@@ -174,7 +174,7 @@ def _rig_observations(init, sigma: float) -> list[tuple[float, np.ndarray, float
 
 
 def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: SyncConfig) -> FrameMeasurements:
-    m = FrameMeasurements(frame=pose.frame, stamp=pose.stamp)
+    m = FrameMeasurements(frame=pose.frame, stamp=pose.stamp, problem=pose.problem)
     if pose.result.ok:
         m.T_map_sensor, m.map_information = pose.T_map_sensor, pose.result.information / cfg.map_inflation
     if rel is not None and rel.ok:
@@ -308,6 +308,7 @@ def _paper(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool
                 p.T_map_sensor,
                 None,
                 FrameStatus.OK if ok else FrameStatus.UNVERIFIABLE,
+                reason="" if ok else (p.problem or "no informative reference frame (flat G-ICP RMSE curve)"),
             )
         )
     return out, {"similarity": [lk.contrast for lk in seq.likelihoods["paper"]]}

@@ -86,7 +86,8 @@ def _offset_error_ms(ds: Path, out: Path) -> np.ndarray:
 
 def _check_rows(out: Path) -> dict:
     header = (out / "sync.csv").read_text().splitlines()[0].split(",")
-    assert tuple(header) == DESIGN_COLUMNS == SYNC_COLUMNS
+    # the design's columns in its order, then ``reason`` (issue 14: why a row is not ok)
+    assert tuple(header) == (*DESIGN_COLUMNS, "reason") == SYNC_COLUMNS
     rows = read_sync_csv(out / "sync.csv")
     assert np.array_equal(rows["frame"], np.arange(FRAMES))  # exactly one row per target frame, in order
     assert set(rows["status"]) <= {"ok", "unverifiable", "rejected"}

@@ -81,13 +81,15 @@ def test_geometry_helpers():
 
 
 def test_sync_csv_columns_and_round_trip(tmp_path):
-    rows = [SyncRow(0, 1.0), SyncRow(1, 1.1, 1.3, 0.2, 0.004, 3, 0.8, 1, 2, 3, 0, 0, 0, 1, "ok")]
+    why = "0 of 9 points usable: G-ICP needs 20, in distinct voxels"  # commas survive the CSV round trip
+    rows = [SyncRow(0, 1.0, reason=why), SyncRow(1, 1.1, 1.3, 0.2, 0.004, 3, 0.8, 1, 2, 3, 0, 0, 0, 1, "ok")]
     write_sync_csv(tmp_path / "sync.csv", rows, n_frames=2)
     header = (tmp_path / "sync.csv").read_text().splitlines()[0]
-    assert header == ("frame,stamp,t_est,offset,offset_sigma,ref_frame,similarity,x,y,z,qx,qy,qz,qw,status")
+    assert header == ("frame,stamp,t_est,offset,offset_sigma,ref_frame,similarity,x,y,z,qx,qy,qz,qw,status,reason")
     assert tuple(header.split(",")) == SYNC_COLUMNS
     back = read_sync_csv(tmp_path / "sync.csv")
     assert list(back["status"]) == ["unverifiable", "ok"]
+    assert list(back["reason"]) == [why, ""]
     assert np.isnan(back["t_est"][0]) and back["t_est"][1] == 1.3
     assert back["ref_frame"].tolist() == [-1, 3]
 

@@ -28,6 +28,20 @@ def frame_status(used: dict, had_match: bool) -> FrameStatus:
     return FrameStatus.REJECTED if had_match else FrameStatus.UNVERIFIABLE
 
 
+def status_reason(status: FrameStatus, m) -> str:
+    """The ``reason`` of a row that is not ``ok`` (``""`` for ``ok``): the frame's own problem first, then
+    what the reference evidence lacked. ``m``: the frame's :class:`~lidar_fg.estimation.FrameMeasurements`."""
+    if status == FrameStatus.OK:
+        return ""
+    if status == FrameStatus.REJECTED:
+        return "time match rejected as an outlier (gate); estimate from the clock model"
+    if m.problem:
+        return m.problem + "; estimate from the clock model"
+    if m.offset_peak is not None and not m.offset_informative:
+        return "time match not informative (flat or ambiguous similarity); no rig sighting"
+    return "no time match and no rig sighting from the reference"
+
+
 @dataclass
 class FrameEstimate:
     """Estimate for one target frame: offset (s) and sigma, ``T_map_sensor`` and its 6x6 covariance
@@ -42,6 +56,7 @@ class FrameEstimate:
     status: FrameStatus
     nis: float = float("nan")
     used: dict = field(default_factory=dict)
+    reason: str = ""  # why the status is not ``ok`` (``status_reason``)
 
     @property
     def t_est(self) -> float:
@@ -68,7 +83,8 @@ class FrameEstimate:
             ref_frame = int(np.argmin(np.abs(np.asarray(ref_times) - self.t_est)))
         return SyncRow(frame=self.frame, stamp=self.stamp, t_est=self.t_est, offset=self.offset,
                        offset_sigma=self.offset_sigma, ref_frame=ref_frame, similarity=similarity,
-                       x=xyz[0], y=xyz[1], z=xyz[2], qx=q[0], qy=q[1], qz=q[2], qw=q[3], status=self.status.value)
+                       x=xyz[0], y=xyz[1], z=xyz[2], qx=q[0], qy=q[1], qz=q[2], qw=q[3], status=self.status.value,
+                       reason=self.reason)
 
     def __repr__(self) -> str:
         s = self.position_sigma

@@ -37,6 +37,7 @@ class FrameMeasurements:
         offset_informative: False when the likelihood was flat / ambiguous (the peak is then ignored).
         rig_observations: the reference saw the target rig as a moving cluster: tuples of
             (reference time t_c (s), cluster centroid xyz in the map frame (m), horizontal sigma (m)).
+        problem: why the frame's points could not be used (empty, invalid, no registration), or "".
     """
 
     frame: int
@@ -49,6 +50,7 @@ class FrameMeasurements:
     offset_sigma: float | None = None
     offset_informative: bool = False
     rig_observations: list[tuple[float, np.ndarray, float]] = field(default_factory=list)
+    problem: str = ""  # why the frame's own data could not be used ("" when it could)
 
     @property
     def has_map(self) -> bool:

@@ -28,7 +28,7 @@ import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockPrediction, ClockTracker
-from lidar_fg.estimation.estimate import FrameEstimate, frame_status
+from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
 from lidar_fg.estimation.factors import PPM, B, D, FactorBuilder, FactorConfig, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
@@ -180,9 +180,9 @@ class OnlineSynchronizer:
         off_var = float(s.marginalCovariance(O(k))[0, 0])
         self._bias_sigma = float(np.sqrt(max(off_var - self.cfg.factors.jitter_sigma**2, 0.0)))
         cov = s.marginalCovariance(X(k)) if self.cfg.pose_covariance else None
-        return FrameEstimate(m.frame, m.stamp, offset, float(np.sqrt(off_var)), pose, cov,
-                             frame_status(used, m.has_time_match), nis=float("nan") if gate is None else gate.nis,
-                             used=used)
+        st = frame_status(used, m.has_time_match)
+        return FrameEstimate(m.frame, m.stamp, offset, float(np.sqrt(off_var)), pose, cov, st,
+                             nis=float("nan") if gate is None else gate.nis, used=used, reason=status_reason(st, m))
 
     def _restart(self, m: FrameMeasurements, ff, gate, T_guess: np.ndarray, offset_guess: float,
                  drift_guess: float) -> FrameEstimate:
@@ -204,8 +204,9 @@ class OnlineSynchronizer:
         except RuntimeError:
             self._smoother = self._new_smoother()
             sigma = float(np.hypot(self._bias_sigma, self.cfg.factors.jitter_sigma))
-            return FrameEstimate(m.frame, m.stamp, offset_guess, sigma, T_guess, cov,
-                                 frame_status({}, m.has_time_match), used={})
+            st = frame_status({}, m.has_time_match)
+            return FrameEstimate(m.frame, m.stamp, offset_guess, sigma, T_guess, cov, st, used={},
+                                 reason=status_reason(st, m))
 
     # --- introspection ------------------------------------------------------------------------------------
 

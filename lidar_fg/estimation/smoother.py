@@ -21,7 +21,7 @@ import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
-from lidar_fg.estimation.estimate import FrameEstimate, frame_status
+from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
 from lidar_fg.estimation.factors import FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
@@ -207,9 +207,10 @@ class Smoother:
         for k, m in enumerate(frames):
             off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
             cov = marg.marginalCovariance(X(k)) if marg else None
+            st = frame_status(used[k], m.has_time_match)
             out.append(FrameEstimate(m.frame, m.stamp, result.atDouble(O(k)), off_sigma,
-                                     result.atPose3(X(k)).matrix(), cov,
-                                     frame_status(used[k], m.has_time_match), used=used[k]))
+                                     result.atPose3(X(k)).matrix(), cov, st, used=used[k],
+                                     reason=status_reason(st, m)))
         t3 = time.perf_counter()
         rig_offset = result.atPoint3(L(0)) if result.exists(L(0)) else None
         return SmootherResult(out, rig_offset, iterations, err0, graph.error(result),

@@ -34,6 +34,7 @@ class TargetPose:
     t: np.ndarray | None = field(repr=False)  # per-point time since the stamp, s
     index: np.ndarray = field(repr=False)  # into the raw frame's points
     seconds: float = 0.0
+    problem: str = ""  # why the frame could not be registered ("" when it was)
 
     @property
     def points_map(self) -> np.ndarray:
@@ -82,7 +83,20 @@ def register_target_frame(
     T = res.T_target_source
     if cfg.degenerate_ratio > 0 and res.ok:
         T = remap_degenerate(T_map_sensor_init, T, res.information, cfg.degenerate_ratio, cfg.lever_m)
-    return TargetPose(frame.index, frame.stamp, T, res, pts, t, prep.index, time.perf_counter() - t0)
+    return TargetPose(frame.index, frame.stamp, T, res, pts, t, prep.index, time.perf_counter() - t0,
+                      "" if res.ok else frame_problem(frame, len(pts), res, cfg))
+
+
+def frame_problem(frame: Frame, n_usable: int, res: RegistrationResult, cfg: PoseConfig) -> str:
+    """Why a frame's registration failed, for its row's ``reason``: no usable points, or no fit."""
+    p = cfg.preprocess
+    if n_usable < cfg.registration.num_neighbors:
+        n = len(frame.points)
+        what = "an empty frame" if n == 0 else f"{n_usable} of {n} points usable"
+        return (f"{what}: G-ICP needs {cfg.registration.num_neighbors} finite points {p.min_range:g}-"
+                f"{p.max_range:g} m from the sensor in distinct {p.voxel_size:g} m voxels")
+    return (f"no registration against the base map ({res.num_inliers} of {n_usable} points matched "
+            f"within {cfg.registration.max_correspondence_distance:g} m)")
 
 
 def remap_degenerate(T_init: np.ndarray, T_reg: np.ndarray, information: np.ndarray, ratio: float, lever: float):

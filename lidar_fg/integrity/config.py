@@ -32,6 +32,7 @@ class IntegrityConfig(Config):
     residual_cap: float = 25.0  # per-point whitened residual cap (chi2(3) units); unmatched points get it
     rig_clearance_m: float = 2.0  # reference clusters this close to the target sensor are its own rig
     min_object_points: int = 5  # reference clusters smaller than this are not tested for missing returns
+    duplicate_min_points: int = 100  # frames with fewer points are not tested for replay (nothing to repeat)
     max_clock_step_s: float = 0.05  # a consistent offset change up to this is a clock step, beyond: tampering
     max_innovation_s: float = 0.03  # the clock track never takes a match further than this from its prediction
     # the pose-time residual (GNSS vs the content's pose) in the time tests: off, its clean tail is heavy (fitted,

@@ -345,7 +345,8 @@ def detect(
             nav = navigation(ds, sync_run.reference.T_map_world)
             time.pose_time = pose_time_residuals(sync_run.sequence.poses, sync_run.estimates, nav)
     with timings.timer("evidence.digests"):
-        digests = [frame_digest(f.points) for f in ds.target] if "duplicate" in icfg.tests else None
+        digests = ([frame_digest(f.points, icfg.duplicate_min_points) for f in ds.target]
+                   if "duplicate" in icfg.tests else None)
     with timings.timer("calibrate"):
         cal = calibration or calibrate(evidence, time, icfg)
     with timings.timer("decide"):

@@ -199,15 +199,23 @@ def time_tests(
     return nis, cus
 
 
-def frame_digest(points: np.ndarray) -> str:
+def frame_digest(points: np.ndarray, min_points: int = 1) -> str | None:
+    """A hash of the frame's points; None for a frame with fewer than ``min_points`` (nothing to replay: two
+    empty frames are equal without anything being repeated)."""
+    if len(points) < min_points:
+        return None
     return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=16).hexdigest()
 
 
-def duplicate_tests(digests: list[str], alpha: float) -> list[TestResult]:
-    """``duplicate``: statistic 1 and p-value 0 when the frame repeats an earlier one byte for byte."""
+def duplicate_tests(digests: list[str | None], alpha: float) -> list[TestResult]:
+    """``duplicate``: statistic 1 and p-value 0 when the frame repeats an earlier one byte for byte (not run
+    on a frame without a digest)."""
     seen: set[str] = set()
     out = []
     for d in digests:
+        if d is None:
+            out.append(TestResult("duplicate", alpha=alpha))
+            continue
         dup = d in seen
         seen.add(d)
         out.append(TestResult("duplicate", float(dup), float("nan"), 0.0 if dup else 1.0, alpha, 0.5, dup))

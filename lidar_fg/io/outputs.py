@@ -45,6 +45,7 @@ class SyncRow:
     qz: float = NAN
     qw: float = NAN
     status: str = FrameStatus.UNVERIFIABLE.value
+    reason: str = ""  # why the status is not ok (empty for ok)
 
     def __post_init__(self) -> None:
         self.status = FrameStatus(self.status).value
@@ -88,7 +89,9 @@ def write_sync_csv(path: str | Path, rows: Sequence[SyncRow], n_frames: int | No
 
 def read_sync_csv(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path)
-    cols = read_table(path, SYNC_COLUMNS, text_columns=["status"])
+    cols = read_table(path, [c for c in SYNC_COLUMNS if c != "reason"], text_columns=["status", "reason"])
+    if "reason" not in cols:  # written before the column existed
+        cols["reason"] = np.full(len(cols["frame"]), "", dtype=object)
     _check_frames(cols["frame"].tolist(), path, None)
     return cols
 
