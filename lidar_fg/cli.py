@@ -16,6 +16,8 @@ from lidar_fg.errors import LidarFgError
 from lidar_fg.io.paths import check_output
 
 log = logging.getLogger("lidar_fg")
+#: the simulator's scenarios, for the help text (lidar_fg.sim.SCENARIOS; a test checks they agree)
+SCENARIO_NAMES = ("rooftop", "playground", "street", "randomised")
 OVERWRITE_HELP = "replace OUT when a previous run of this command wrote it (never another folder, never the source)"
 
 
@@ -221,10 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     s.set_defaults(func=cmd_import)
 
-    from lidar_fg.sim.scenarios import SCENARIOS
-
     s = sub.add_parser("simulate", help="simulate a multi-LiDAR scenario with ground truth")
-    s.add_argument("scenario", choices=SCENARIOS)
+    # not argparse choices: importing lidar_fg.sim for them cost every command 0.4 s; simulate() checks the name
+    s.add_argument("scenario", metavar="SCENARIO", help=f"one of {', '.join(SCENARIO_NAMES)}")
     s.add_argument("--frames", type=int, default=300, help="target frames (default 300)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True)

@@ -155,3 +155,13 @@ def test_cli_import_pcd_folder(tmp_path, capsys):
     np.testing.assert_array_equal(rec.info.T_world_sensor, T)
     np.testing.assert_array_equal(rec[2].points, frames[2].points)
     assert rec.stamps_ns.tolist() == [f.stamp_ns for f in frames]
+
+
+def test_cli_names_the_simulator_scenarios_and_rejects_others(tmp_path, capsys):
+    from lidar_fg.cli import SCENARIO_NAMES
+    from lidar_fg.sim import SCENARIOS
+
+    assert SCENARIO_NAMES == SCENARIOS
+    assert main(["simulate", "harbour", "--frames", "2", "--out", str(tmp_path / "x")]) == 3
+    assert "unknown scenario 'harbour'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -30,8 +30,8 @@ from lidar_fg.io.dataset import Dataset, load_dataset
 from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv, write_summary
 from lidar_fg.io.truth import read_scene
 from lidar_fg.metrics.evaluate import evaluate_run
+from lidar_fg.sim.scenarios import SCENARIOS
 
-SCENARIOS = ("rooftop", "playground", "street", "randomised")
 MODES = ("offline", "online")
 ALPHAS = ("0.001", "0.01", "0.05", "0.1")
 DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 100
