@@ -69,8 +69,11 @@ def _is_ros2_bag(path: Path) -> bool:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from lidar_fg.sim import simulate
+    from lidar_fg.sim import ScenarioConfig, default_config, simulate
 
+    cfg = ScenarioConfig.load(args.config) if args.config else default_config(args.scenario)
+    if args.vary_sensors:
+        cfg = cfg.replace(vary_sensors=True)
     out = simulate(
         args.scenario,
         out=Path(args.out),
@@ -79,6 +82,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         attacks=tuple(args.attack),
         preview=args.preview,
         overwrite=args.overwrite,
+        config=cfg.with_overrides(args.set),
         progress=not args.quiet,
     )
     print(f"wrote dataset {out}" + (f" and {out / 'preview.png'}" if args.preview else ""))
@@ -233,6 +237,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--attack", action="append", default=[], metavar="KIND[:key=value,...]", help="inject an attack (repeatable)"
     )
     s.add_argument("--preview", action="store_true", help="also save a bird's-eye preview.png")
+    s.add_argument("--config", help="a ScenarioConfig JSON (default: the scenario's documented defaults)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value, e.g. target.model=vlp16, clock.drift_ppm=[-100,100] (repeatable)")
+    s.add_argument("--vary-sensors", action="store_true",
+                   help="hand-built layout, with scanners, clock ranges and nav sigmas drawn per seed as 'randomised' "
+                        "draws them")
     s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)

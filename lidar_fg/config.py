@@ -75,6 +75,27 @@ class Config:
     def replace(self, **changes: Any) -> Self:
         return dataclasses.replace(self, **changes)
 
+    def with_overrides(self, assignments: list[str] | tuple[str, ...]) -> Self:
+        """A copy with ``KEY=VALUE`` assignments applied: dotted keys reach nested configs
+        (``target.model=vlp16``), values are JSON (``[-100, 100]``, ``true``, ``0.05``) or else plain text."""
+        d = self.to_dict()
+        for a in assignments:
+            key, sep, text = a.partition("=")
+            if not sep or not key.strip():
+                raise ConfigError(f"expected KEY=VALUE, got {a!r}")
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError:
+                value = text
+            *path, last = key.strip().split(".")
+            node = d
+            for part in path:
+                node = node.setdefault(part, {})
+                if not isinstance(node, dict):
+                    raise ConfigError(f"{key}: {part!r} is not a nested config")
+            node[last] = value
+        return type(self).from_dict(d)
+
     def save(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)

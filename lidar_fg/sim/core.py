@@ -104,9 +104,10 @@ class World:
 def build_world(scenario: str, frames: int, seed: int, config: ScenarioConfig | None = None) -> World:
     """Draw the scene, clocks and scanners exactly as :func:`simulate` does (tests rebuild truth with it)."""
     cfg = (config if config is not None else default_config(scenario)).replace(scenario=scenario)
-    names = ("layout", "clock", "world", "nav", "reference", "target", "phase")
-    rngs = dict(zip(names, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)), strict=True))
-    cfg = draw_config(cfg, rngs["layout"])  # randomised: this seed's scanners, clock, nav (the others: no draw)
+    names = ("layout", "clock", "world", "nav", "reference", "target", "phase", "sensors")
+    rngs = dict(zip(names, (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(8)), strict=True))
+    # randomised (or vary_sensors): this seed's scanners, clock, nav; the first seven streams are as they were
+    cfg = draw_config(cfg, rngs["layout"], rngs["sensors"])
     tl = _timeline(cfg, rngs["clock"], frames)
     T_world_local = _world_frame(cfg, rngs["world"])
     scn = build_scenario(cfg, rngs["layout"], float(tl.t_ref[-1] - tl.t_begin))

@@ -102,6 +102,8 @@ class ScenarioConfig(Config):
     frame_format: str = "npz"
     write_intensity: bool = True
     randomised: RandomisedConfig | None = None
+    vary_sensors: bool = False  # hand-built layouts with this seed's scanners, clock and nav sigmas drawn as
+    # ``randomised`` draws them (from ``randomised`` or its defaults); the layout stays the seed's own
 
     choices = {"scenario": SCENARIOS, "frame_format": tuple(e.lstrip(".") for e in FRAME_EXTENSIONS)}
 
@@ -109,6 +111,8 @@ class ScenarioConfig(Config):
         d = super().to_dict()
         if self.randomised is None:  # the hand-built scenarios write what they always wrote
             del d["randomised"]
+        if not self.vary_sensors:
+            del d["vary_sensors"]
         return d
 
 
@@ -131,10 +135,17 @@ def default_config(scenario: str) -> ScenarioConfig:
     raise ConfigError(f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})")
 
 
-def draw_config(cfg: ScenarioConfig, rng: np.random.Generator) -> ScenarioConfig:
+def draw_config(cfg: ScenarioConfig, rng: np.random.Generator,
+                sensor_rng: np.random.Generator | None = None) -> ScenarioConfig:
     """The concrete config of one seed: for ``randomised`` the scanners, clock ranges and drop rate and the
-    GNSS/AHRS sigmas drawn from ``cfg.randomised`` (its defaults when None); the others unchanged, no draw."""
-    if cfg.scenario != "randomised":
+    GNSS/AHRS sigmas drawn from ``cfg.randomised`` (its defaults when None) with the layout ``rng``; for a
+    hand-built scenario with ``vary_sensors`` the same draws from ``sensor_rng`` (its layout draws unchanged);
+    the others unchanged, no draw."""
+    if cfg.scenario == "randomised":
+        pass
+    elif cfg.vary_sensors and sensor_rng is not None:
+        rng = sensor_rng
+    else:
         return cfg
     rc = cfg.randomised if cfg.randomised is not None else RandomisedConfig()
     return cfg.replace(randomised=rc, **draw_sensors(rc, rng, cfg.clock, cfg.gnss, cfg.ahrs))
