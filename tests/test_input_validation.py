@@ -134,3 +134,14 @@ def test_bad_navigation_files_are_input_errors_naming_file_and_row(tmp_path, nam
     with pytest.raises(InputError, match=message) as e:
         load_dataset(root)
     assert str(path) in str(e.value)
+
+
+def test_a_thin_base_map_is_reported(tmp_path, caplog):
+    """The issue's plaza seed: a base map of a few hundred voxels, every frame unverifiable, no word about it."""
+    from lidar_fg.pipeline.run import THIN_BASEMAP_POINTS, build_reference_model
+
+    ds = load_dataset(_dataset(tmp_path / "ds"))
+    with caplog.at_level("WARNING", logger="lidar_fg.pipeline.run"):
+        ref = build_reference_model(ds.reference)
+    assert len(ref.basemap.points) < THIN_BASEMAP_POINTS
+    assert f"the base map has only {len(ref.basemap.points)} static points" in caplog.text

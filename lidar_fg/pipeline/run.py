@@ -38,6 +38,8 @@ from lidar_fg.timing import Timings
 from lidar_fg.types import GnssSeries, Recording
 
 log = logging.getLogger(__name__)
+#: a base map with fewer static points than this is too thin to register target frames against (a warning)
+THIN_BASEMAP_POINTS = 3000
 
 
 @dataclass
@@ -106,6 +108,11 @@ def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, pro
         for p, t in zip(frames[:n_map], times[:n_map], strict=True):
             builder.add(p.points, t, origin=origin)
         basemap = builder.build()
+    if len(basemap.points) < THIN_BASEMAP_POINTS:
+        log.warning("reference '%s': the base map has only %d static points (%g m voxels, from %d sweeps); target "
+                    "frames will register poorly against it and may all come out unverifiable. Is the reference's "
+                    "view blocked, its recording too short, or its T_world_sensor wrong?",
+                    ref.name, len(basemap.points), cfg.basemap.voxel_size, n_map)
     tracker = ObjectTracker(cfg.motion)
     moving, clusters = [], []
     for k, (p, t) in enumerate(
