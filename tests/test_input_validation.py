@@ -92,6 +92,24 @@ def test_stamps_that_are_not_nanoseconds_are_an_input_error(tmp_path, capsys):
     assert "target scanner 'tgt': frames are 1e-07 s apart" in err and "integer nanoseconds" in err
 
 
+def test_a_stamp_beyond_int64_is_an_input_error(tmp_path, capsys):
+    root = _dataset(tmp_path / "ds")
+    first = sorted((root / "tgt" / "frames").iterdir())[-1]
+    first.rename(first.with_name(f"{2**63}{first.suffix}"))
+    assert main(["info", str(root)]) == 2
+    assert "beyond int64 nanoseconds" in capsys.readouterr().err
+
+
+def test_a_corrupt_frame_file_error_names_file_and_frame_index(tmp_path):
+    root = _dataset(tmp_path / "ds")
+    second = sorted((root / "tgt" / "frames").iterdir())[1]
+    second.write_bytes(b"not an npz")
+    ds = load_dataset(root)
+    with pytest.raises(InputError, match=r"1100000000\.npz: frame 1: ") as e:
+        ds.target[1]
+    assert e.value.frame == 1
+
+
 def test_what_runs_but_deserves_a_look_is_reported(tmp_path, caplog):
     from lidar_fg.io.nav import write_gnss_csv
     from lidar_fg.sync import check_inputs

@@ -27,6 +27,9 @@ from lidar_fg.io.tables import json_default
 from lidar_fg.io.truth import Truth, read_json, read_truth, write_truth
 from lidar_fg.types import AhrsSeries, Frame, GnssSeries, Recording, ScannerInfo
 
+#: the largest stamp a frame may carry: int64 nanoseconds
+MAX_STAMP_NS = 2**63 - 1
+
 
 def _frame_files(frames_dir: Path) -> tuple[list[int], list[Path]]:
     """List frame files; reject unknown extensions, bad names and duplicated stamps."""
@@ -40,6 +43,9 @@ def _frame_files(frames_dir: Path) -> tuple[list[int], list[Path]]:
             raise InputError(f"unknown frame extension {p.suffix!r} (known: {', '.join(FRAME_EXTENSIONS)})", p)
         if not p.stem.isdigit():
             raise InputError("frame file name must be <stamp_ns>.<ext> (integer nanoseconds)", p)
+        if int(p.stem) > MAX_STAMP_NS:
+            raise InputError(f"stamp {p.stem} ns is beyond int64 nanoseconds (year 2262); expected Unix-epoch "
+                             "nanoseconds", p)
         stamped.append((int(p.stem), p))
     stamped.sort()
     for (s0, p0), (s1, p1) in zip(stamped, stamped[1:], strict=False):
@@ -49,7 +55,12 @@ def _frame_files(frames_dir: Path) -> tuple[list[int], list[Path]]:
 
 
 def _load_file_frame(paths: list[Path], stamps: list[int], i: int) -> Frame:
-    return read_frame(paths[i], stamps[i])
+    try:
+        return read_frame(paths[i], stamps[i])
+    except InputError as e:  # name the frame's index as well as its file
+        if e.frame is not None:
+            raise
+        raise InputError(e.problem, e.path or paths[i], frame=i) from None
 
 
 @dataclass
