@@ -12,8 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from lidar_fg import __version__
-from lidar_fg.errors import LidarFgError
-from lidar_fg.io.paths import check_output
+from lidar_fg.errors import InputError, LidarFgError
+from lidar_fg.io.paths import check_output, output_lock
 
 log = logging.getLogger("lidar_fg")
 #: the simulator's scenarios, for the help text (lidar_fg.sim.SCENARIOS; a test checks they agree)
@@ -120,8 +120,10 @@ def cmd_sync(args: argparse.Namespace) -> int:
 
     cfg = SyncConfig.load(args.config) if args.config else SyncConfig()
     check_output(args.out, "sync", sources=(args.dataset,), must_be_empty=False)  # before the run, not after it
-    run = synchronise(load_dataset(args.dataset), mode=args.mode, method=args.method, cfg=cfg, progress=not args.quiet)
-    paths = write_outputs(args.out, run)
+    with output_lock(args.out, "sync"):
+        run = synchronise(load_dataset(args.dataset), mode=args.mode, method=args.method, cfg=cfg,
+                          progress=not args.quiet)
+        paths = write_outputs(args.out, run)
     s = run.summary()
     print(f"{s['target_frames']} target frames: {s['status_counts']}")
     for k, v in paths.items():
@@ -148,8 +150,9 @@ def cmd_detect(args: argparse.Namespace) -> int:
     if args.mode:
         cfg = cfg.replace(mode=args.mode)
     check_output(args.out, "detect", sources=(args.dataset,), must_be_empty=False)  # before the run
-    run = detect(load_dataset(args.dataset), cfg, progress=not args.quiet)
-    paths = write_detect_outputs(args.out, run)
+    with output_lock(args.out, "detect"):
+        run = detect(load_dataset(args.dataset), cfg, progress=not args.quiet)
+        paths = write_detect_outputs(args.out, run)
     s = run.summary()
     print(f"{len(run.rows)} target frames at family-wise alpha {cfg.integrity.alpha}: {s['counts']}")
     print(f"  frames flagged by test: {s['frames_flagged_by_test']}")
@@ -165,7 +168,10 @@ def cmd_detect(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from lidar_fg.report import write_report
 
-    print(f"wrote {write_report(args.out, args.dataset)}")
+    if not Path(args.out).is_dir():
+        raise InputError("output folder not found", args.out)
+    with output_lock(args.out, "report"):
+        print(f"wrote {write_report(args.out, args.dataset)}")
     return 0
 
 

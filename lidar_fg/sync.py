@@ -45,6 +45,7 @@ from lidar_fg.guarantee import (
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
 from lidar_fg.io.paths import check_output, mark_output
+from lidar_fg.io.tables import save_npz
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
 from lidar_fg.pipeline.run import (
     PipelineConfig,
@@ -355,18 +356,21 @@ def synchronise(
     return SyncRun(ds, mode, method, cfg, rows, origin_world, timings, cov, info, estimates, ref, seq, init)
 
 
-def write_outputs(out: str | Path, run: SyncRun) -> dict[str, Path]:
+def write_outputs(out: str | Path, run: SyncRun, command: str | None = "sync") -> dict[str, Path]:
     """``sync.csv``, ``trajectory.tum``, ``summary.json``, ``config.json`` and ``estimates.npz`` (per-frame
-    6x6 pose covariances in the map frame, [rot, trans], for NEES)."""
+    6x6 pose covariances in the map frame, [rot, trans], for NEES). The folder's marker lists them as this
+    run's outputs (``command`` None: the caller writes more and marks the folder itself)."""
     out = check_output(out, "sync", sources=(run.dataset.root,), must_be_empty=False)
     out.mkdir(parents=True, exist_ok=True)
-    mark_output(out, "sync")
+    run_id = mark_output(out, command, files=(), complete=False) if command else None
     paths = {
         "sync": write_sync_csv(out / "sync.csv", run.rows, n_frames=len(run.dataset.target)),
         "trajectory": write_trajectory_tum(out / "trajectory.tum", run.rows),
         "config": run.cfg.save(out / "config.json"),
     }
-    np.savez_compressed(out / "estimates.npz", pose_covariance=run.pose_covariance)
+    save_npz(out / "estimates.npz", pose_covariance=run.pose_covariance)
     paths["estimates"] = out / "estimates.npz"
     paths["summary"] = write_summary(out / "summary.json", run.summary())
+    if command:
+        mark_output(out, command, files=paths.values(), run_id=run_id)
     return paths

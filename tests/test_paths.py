@@ -136,3 +136,74 @@ def test_out_that_is_a_file_or_inside_the_dataset_fails_before_the_run(tmp_path,
     assert "is a file" in capsys.readouterr().err and out_file.read_text() == "not a folder"
     assert main([command, str(root), "--out", str(root / "out"), "--quiet"]) == 2
     assert "lie inside the source" in capsys.readouterr().err and not (root / "out").exists()
+
+
+# ---------------------------------------------------------------------------------------- item 4: outputs
+def test_an_interrupted_table_write_leaves_the_old_file(tmp_path):
+    from lidar_fg.io.tables import write_table
+
+    path = write_table(tmp_path / "t.csv", ("a", "b"), [(1, 2)])
+
+    def rows():
+        yield (3, 4)
+        raise KeyboardInterrupt  # SIGINT while writing
+
+    with pytest.raises(KeyboardInterrupt):
+        write_table(path, ("a", "b"), rows())
+    assert path.read_text() == "a,b\n1,2\n"  # not a header-only file
+    assert [p.name for p in tmp_path.iterdir()] == ["t.csv"]  # no temporary left
+
+
+def test_report_refuses_files_of_another_run(tmp_path):
+    from lidar_fg.io.paths import check_same_run, mark_output
+
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("integrity.csv", "sync.csv", "summary.json"):
+        (out / name).write_text("x")
+    mark_output(out, "detect", files=["integrity.csv", "sync.csv", "summary.json"])
+    assert check_same_run(out, ["integrity.csv", "sync.csv"])["command"] == "detect"
+    mark_output(out, "sync", files=["sync.csv", "summary.json"])  # `sync` into an old detect folder
+    with pytest.raises(InputError, match="integrity.csv was not written by the last run here, `lidar-fg sync`"):
+        check_same_run(out, ["integrity.csv", "sync.csv"])
+    mark_output(out, "detect", files=(), complete=False)  # a run that died while writing
+    with pytest.raises(InputError, match="did not finish"):
+        check_same_run(out, ["sync.csv"])
+
+
+def test_cli_report_refuses_a_folder_mixing_two_runs(tmp_path, capsys):
+    from lidar_fg.io.paths import mark_output
+
+    out = tmp_path / "out"
+    out.mkdir()
+    header = "frame,verdict,p_value,statistic,dof,test,n_suspect_points"
+    (out / "integrity.csv").write_text(header + "\n0,clean,0.5,1,1,x,0\n")
+    mark_output(out, "sync", files=["sync.csv"])
+    assert main(["report", str(out)]) == 2
+    assert "integrity.csv was not written by the last run here" in capsys.readouterr().err
+
+
+def test_a_second_run_into_a_locked_output_is_refused(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from lidar_fg.io.paths import LOCK, output_lock
+
+    out = tmp_path / "out"
+    with output_lock(out, "sync"):
+        assert (out / LOCK).is_file()
+        busy = pytest.raises(InputError, match=r"in use by another run: `lidar-fg sync` \(pid")
+        with busy, output_lock(out, "detect"):
+            pass
+    assert not (out / LOCK).exists()
+    assert not out.exists()  # nothing was written: no empty folder left
+    # a lock whose process is gone is taken over
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    out.mkdir()
+    import json
+    import socket
+
+    (out / LOCK).write_text(json.dumps({"pid": int(dead.stdout), "host": socket.gethostname(), "command": "sync"}))
+    with output_lock(out, "sync"):
+        assert json.loads((out / LOCK).read_text())["pid"] == os.getpid()

@@ -24,6 +24,7 @@ from lidar_fg.io.outputs import (
     write_suspects,
     write_sync_csv,
 )
+from lidar_fg.io.paths import mark_output
 from lidar_fg.io.tables import write_table
 from lidar_fg.io.truth import ATTACK_FRAME_COLUMNS, attack_kinds
 from lidar_fg.report.figures import FIGURES
@@ -216,6 +217,7 @@ def make_run(
                           "counts": counts, "calibration": {"global_chi2": {"scale": 1.3, "dof_eff": 96.0}},
                           "fdr_q": 0.05},
         })  # fmt: skip
+    mark_output(out, "detect", files=[f.name for f in out.iterdir() if not f.name.startswith(".")])  # one run
     return {"out": out, "ds": ds, "verdict": verdict, "p": p, "attack": attack, "tests": trows, "suspects": sus}
 
 

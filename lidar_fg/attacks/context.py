@@ -16,10 +16,11 @@ import numpy as np
 
 from lidar_fg.attacks.spec import AttackSpec
 from lidar_fg.errors import InputError
+from lidar_fg.files import atomic_write
 from lidar_fg.geometry import T_from_xyz_quat
 from lidar_fg.io.dataset import Dataset, load_dataset
 from lidar_fg.io.frames import read_frame, write_frame
-from lidar_fg.io.tables import atomic_write, read_text_table
+from lidar_fg.io.tables import read_text_table
 from lidar_fg.io.truth import (
     Truth,
     append_attacks,

@@ -47,8 +47,8 @@ from lidar_fg.integrity.temporal import (
 )
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import TEST_COLUMNS, IntegrityRow, write_integrity_csv, write_summary, write_suspects
-from lidar_fg.io.paths import mark_output
-from lidar_fg.io.tables import write_table
+from lidar_fg.io.paths import check_output, mark_output
+from lidar_fg.io.tables import save_npz, write_table
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.sync import SyncRun, navigation, synchronise, write_outputs
 from lidar_fg.timing import Timings
@@ -359,9 +359,10 @@ def detect(
 def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
     """The sync outputs plus ``integrity.csv``, ``tests.csv``, ``suspects.json``, ``reference_map.npz``,
     ``detect_config.json`` and an ``integrity`` section in ``summary.json``."""
-    out = Path(out)
-    paths = write_outputs(out, run.sync)
-    mark_output(out, "detect")
+    out = check_output(out, "detect", sources=(run.sync.dataset.root,), must_be_empty=False)
+    out.mkdir(parents=True, exist_ok=True)
+    run_id = mark_output(out, "detect", files=(), complete=False)
+    paths = write_outputs(out, run.sync, command=None)
     n = len(run.sync.dataset.target)
     paths["integrity"] = write_integrity_csv(out / "integrity.csv", run.rows, n_frames=n)
     rows = [t.to_row(k) for k, ts in enumerate(run.tests) for t in ts]
@@ -372,9 +373,10 @@ def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
         pts = ref.basemap.points
         if len(pts) > 200_000:
             pts = pts[np.random.default_rng(0).choice(len(pts), 200_000, replace=False)]
-        np.savez_compressed(out / "reference_map.npz", points=pts + run.sync.origin_world)
+        save_npz(out / "reference_map.npz", points=pts + run.sync.origin_world)
         paths["reference_map"] = out / "reference_map.npz"
     paths["detect_config"] = run.cfg.save(out / "detect_config.json")
     summary = {**run.sync.summary(), "integrity": run.summary()}
     paths["summary"] = write_summary(out / "summary.json", summary)
+    mark_output(out, "detect", files=paths.values(), run_id=run_id)
     return paths

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lidar_fg.errors import InputError
+from lidar_fg.files import write_text_atomic
 from lidar_fg.geometry import T_from_xyz_quat
 from lidar_fg.io.tables import read_table, write_table
 from lidar_fg.io.trajectory import write_tum
@@ -142,7 +143,7 @@ def write_summary(path: str | Path, summary: Mapping) -> Path:
     """``summary.json``: strict JSON (NaN written as null)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_clean_json(summary), indent=2, allow_nan=False) + "\n")
+    write_text_atomic(path, json.dumps(_clean_json(summary), indent=2, allow_nan=False) + "\n")
     return path
 
 

@@ -12,11 +12,15 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 import time
-from collections.abc import Iterable
+import uuid
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from lidar_fg.errors import InputError
+from lidar_fg.files import write_text_atomic
 
 #: written into every output folder a command creates; ``--overwrite`` deletes only folders that hold it
 MARKER = ".lidar_fg_output.json"
@@ -47,7 +51,11 @@ def confined(root: str | Path, path: str | Path, what: str) -> Path:
 
 def read_marker(out: str | Path) -> dict | None:
     """The marker of an output folder (command, time), or None when it has none or it is unreadable."""
-    p = Path(out) / MARKER
+    return read_marker_file(Path(out) / MARKER)
+
+
+def read_marker_file(p: Path) -> dict | None:
+    """A small JSON object file (marker, lock), or None when missing or unreadable."""
     try:
         d = json.loads(p.read_text())
     except (OSError, ValueError):
@@ -93,7 +101,90 @@ def prepare_output(out: str | Path, command: str, sources: Iterable[str | Path] 
     return out
 
 
-def mark_output(out: str | Path, command: str) -> None:
-    """Write the marker saying that ``command`` wrote ``out``."""
-    (Path(out) / MARKER).write_text(json.dumps({"command": command, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-                                    + "\n")
+def mark_output(out: str | Path, command: str, files: Iterable[str | Path] | None = None, run_id: str | None = None,
+                complete: bool = True) -> str:
+    """Write the marker saying that ``command`` wrote ``out``; returns the run's id.
+
+    With ``files`` (a run's outputs, names or paths inside ``out``) the marker is the run's manifest: which
+    files this run wrote and whether it finished, so that a reader (``report``) refuses files left by another
+    run in the same folder. Write it with ``complete=False`` before the first output and again at the end."""
+    d: dict = {"command": command, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+               "run_id": run_id or uuid.uuid4().hex}
+    if files is not None:
+        d["complete"] = bool(complete)
+        d["files"] = sorted({Path(f).name for f in files})
+    write_text_atomic(Path(out) / MARKER, json.dumps(d) + "\n")
+    return d["run_id"]
+
+
+def check_same_run(out: str | Path, names: Iterable[str]) -> dict | None:
+    """Raise :class:`InputError` unless the files ``names`` (those present in ``out``) were all written by the
+    last, finished run in ``out`` (its marker's manifest). Returns the marker; None for a folder without a
+    manifest (written before manifests existed: nothing to check)."""
+    out = Path(out)
+    marker = read_marker(out)
+    if marker is None or "files" not in marker:
+        return None
+    run = f"`lidar-fg {marker.get('command')}` (started {marker.get('created')})"
+    if not marker.get("complete"):
+        raise InputError(f"the last run writing this folder, {run}, did not finish: its outputs are incomplete; "
+                         "rerun it", out)
+    for name in names:
+        if (out / name).exists() and name not in marker["files"]:
+            raise InputError(f"{name} was not written by the last run here, {run}, which wrote "
+                             f"{', '.join(marker['files'])}: it is left from an older run; rerun, or use a new folder",
+                             out)
+    return marker
+
+
+#: held in an output folder while a run writes it (``output_lock``)
+LOCK = ".lidar_fg.lock"
+
+
+@contextmanager
+def output_lock(out: str | Path, command: str) -> Iterator[Path]:
+    """Hold ``out`` (created if missing; removed again if the run leaves it empty) for one run: a second run into
+    it while this one is alive is an :class:`InputError` naming the holder; a lock left by a run that died (its
+    process is gone) is taken over."""
+    out = Path(out)
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK
+    me = {"pid": os.getpid(), "host": socket.gethostname(), "command": command,
+          "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            holder = read_marker_file(path) or {}
+            if _alive(holder):
+                raise InputError(f"in use by another run: `lidar-fg {holder.get('command')}` (pid {holder.get('pid')} "
+                                 f"on {holder.get('host')}, since {holder.get('since')}); wait for it, or write to "
+                                 "another folder", out) from None
+            path.unlink(missing_ok=True)  # its run is gone
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(json.dumps(me) + "\n")
+        break
+    try:
+        yield out
+    finally:
+        path.unlink(missing_ok=True)
+        if created and not any(out.iterdir()):  # a run that failed before writing leaves no empty folder
+            out.rmdir()
+
+
+def _alive(holder: dict) -> bool:
+    """Whether the process that holds a lock still runs (a lock from another host counts as alive)."""
+    pid = holder.get("pid")
+    if not isinstance(pid, int):
+        return False
+    if holder.get("host") != socket.gethostname():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from lidar_fg.errors import InputError
+from lidar_fg.files import atomic_write
 
 
 def format_value(v: object) -> str:
@@ -32,14 +32,18 @@ def write_table(path: str | Path, columns: Sequence[str], rows: Iterable[Sequenc
     """Write rows (sequences in column order, or mappings by column name) under a header."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh, lineterminator="\n")
-        w.writerow(columns)
-        for row in rows:
-            values = [row[c] for c in columns] if isinstance(row, Mapping) else list(row)
-            if len(values) != len(columns):
-                raise ValueError(f"{path}: row has {len(values)} values for {len(columns)} columns")
-            w.writerow([format_value(v) for v in values])
+
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(columns)
+            for row in rows:
+                values = [row[c] for c in columns] if isinstance(row, Mapping) else list(row)
+                if len(values) != len(columns):
+                    raise ValueError(f"{path}: row has {len(values)} values for {len(columns)} columns")
+                w.writerow([format_value(v) for v in values])
+
+    atomic_write(path, write)  # an interrupted run leaves the old table or none, never a header alone
     return path
 
 
@@ -152,19 +156,6 @@ def json_default(o: object) -> object:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def atomic_write(path: Path, write: Callable[[Path], object]) -> None:
-    """Write through a temporary file in the same folder and rename it over ``path``: never writes into a
-    hard-linked file (an attacked copy's frames may be links to the clean ones). The temporary name starts with
-    '.', which dataset readers skip, and keeps the extension, which frame writers use to pick the format."""
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def save_npz(path: Path, **arrays) -> None:

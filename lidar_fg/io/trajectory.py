@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from lidar_fg.errors import InputError
+from lidar_fg.files import write_text_atomic
 from lidar_fg.geometry import T_from_xyz_quat, xyz_quat_from_T
 
 
@@ -57,7 +58,7 @@ def write_tum(path: str | Path, times: np.ndarray, T_world_sensor: np.ndarray) -
         xyz, q = xyz_quat_from_T(T[ok])
         for t, p, r in zip(times[ok], xyz, q, strict=True):
             lines.append(f"{t:.9f} " + " ".join(f"{v:.6f}" for v in p) + " " + " ".join(f"{v:.9f}" for v in r))
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")
     return path
 
 

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from lidar_fg.errors import InputError
-from lidar_fg.io.tables import atomic_write, json_default, read_table, save_npz, write_table
+from lidar_fg.files import atomic_write
+from lidar_fg.io.tables import json_default, read_table, save_npz, write_table
 
 TRUTH_COLUMNS = ("frame", "stamp", "t_true", "offset_true", "x", "y", "z", "qx", "qy", "qz", "qw", "attack")
 #: truth/attack_frames.csv (written by lidar_fg.attacks; see docs/attacks.md)

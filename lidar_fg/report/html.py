@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from lidar_fg import __version__
+from lidar_fg.files import write_text_atomic
 from lidar_fg.io.outputs import VERDICTS
 from lidar_fg.metrics.rates import Rate
 from lidar_fg.report.figures import FIGURE_FUNCS, FIGURE_TITLES, FIGURES, NoFigureError, as_xyz, suspect_order
@@ -243,7 +244,7 @@ lidar_fg {_e(__version__)}</p>
 </body></html>
 """
     path = inp.out / "report.html"
-    path.write_text(page, encoding="utf-8")
+    write_text_atomic(path, page)
     return path
 
 

@@ -24,10 +24,13 @@ from lidar_fg.io.outputs import (
     read_sync_csv,
     read_tests_csv,
 )
+from lidar_fg.io.paths import check_same_run
 from lidar_fg.io.truth import frame_truth
 from lidar_fg.metrics.integrity import attacked_frames, clean_frames, frame_metrics, kinds_present
 
 DEFAULT_ALPHA = 0.01
+#: the files of a detect run the report reads; all must come from the folder's last, finished run
+REPORT_FILES = ("integrity.csv", "summary.json", "sync.csv", "tests.csv", "suspects.json", "reference_map.npz")
 
 
 @dataclass
@@ -102,10 +105,16 @@ def load_report_inputs(out: str | Path, dataset: str | Path | None = None) -> Re
     ipath = out / "integrity.csv"
     if not ipath.is_file():
         raise InputError("integrity.csv not found (write it with `lidar-fg detect DATASET --out OUT`)", ipath)
+    if check_same_run(out, REPORT_FILES) is None:
+        inp_notes = ["This folder has no manifest of its run (written by an older version): its files were not "
+                     "checked to come from one run."]
+    else:
+        inp_notes = []
     integrity = read_integrity_csv(ipath)
     inp = ReportInputs(out=out, integrity=integrity)
     n = inp.n_frames
     notes = inp.notes
+    notes.extend(inp_notes)
     if n == 0:
         raise InputError("no frames (integrity.csv has a header but no rows)", ipath)
 
