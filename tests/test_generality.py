@@ -96,5 +96,6 @@ def test_one_seed_scored_against_truth(tmp_path):
         z2 = (err / (rows["offset_sigma"] * 1e3)) ** 2
         assert m["nees_offset"] == pytest.approx(float(np.mean(z2[np.isfinite(z2)])))
         assert 0.0 <= m["assignment"] <= 1.0 and isinstance(m["fails"], list)
+    assert "error" not in rec["paper"], rec["paper"].get("traceback")  # the paper's method on the same data
     assert rec["offline"]["verdict_frames"] <= 6 and set(rec["offline"]["far_at"]) == set(ALPHAS)
     assert rec["scene"]["target_mobile"] is False  # playground: a fixed target

@@ -1,5 +1,6 @@
-"""Generality: many evaluation seeds per scenario, offline and online sync and clean-data detect, scored against
-truth; per scenario the median and the worst seed of every figure, and which seeds fail and how.
+"""Generality: many evaluation seeds per scenario, offline and online sync and clean-data detect (and the paper's
+method on the same data), scored against truth; per scenario the median and the worst seed of every figure, and
+which seeds fail and how.
 
     lidar-fg bench 'generality.*' --out benchmarks/results/generality            # 10 seeds x 100 frames each
     lidar-fg bench generality.street --seeds 1001-1003 --frames 40 --out /tmp/g  # a subset
@@ -32,7 +33,7 @@ from lidar_fg.io.truth import read_scene
 from lidar_fg.metrics.evaluate import evaluate_run
 from lidar_fg.sim.scenarios import SCENARIOS
 
-MODES = ("offline", "online")
+MODES = ("offline", "online", "paper")  # fg offline (with clean-data detect), fg online, the paper's method
 ALPHAS = ("0.001", "0.01", "0.05", "0.1")
 DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 100
 QUICK_SEEDS, QUICK_FRAMES = 3, 40
@@ -155,8 +156,10 @@ def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
         try:
             if mode == "offline":  # clean-data detect: its sync is the offline sync, its verdicts the FAR
                 write_detect_outputs(out, detect(ds, DetectConfig()))
-            else:
+            elif mode == "online":
                 write_outputs(out, synchronise(ds, mode="online", method="fg", cfg=SyncConfig()))
+            else:  # the paper's method on the same data, as every benchmark reports it beside ours
+                write_outputs(out, synchronise(ds, mode="offline", method="paper", cfg=SyncConfig()))
             rec[mode] = score(ds, out, mode)
         except Exception as e:  # a crash is a result of this benchmark, not the end of it
             rec[mode] = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=6)}
@@ -186,7 +189,7 @@ def _nees_badness(x: float) -> float:
 def summarise(records: list[dict]) -> dict:
     """Per mode: median and worst seed of each figure, lost seeds, the failing seeds and why, pooled FAR."""
     out: dict = {"seeds": [r["seed"] for r in records], "frames": records[0]["frames"] if records else 0}
-    for mode in MODES:
+    for mode in (m for m in MODES if records and all(m in r for r in records)):  # the modes every seed ran
         ok = [r for r in records if "error" not in r[mode]]
         m: dict = {"seeds_run": len(records), "crashed": [r["seed"] for r in records if "error" in r[mode]],
                    "lost": [r["seed"] for r in records if r[mode]["lost"]],
@@ -247,7 +250,7 @@ def run_generality(ctx: BenchContext, scenario: str) -> dict:
     summary["code"] = code
     summary["targets"] = TARGETS
     summary["per_seed"] = {str(r["seed"]): {"scene": r["scene"], **{
-        mode: {k: v for k, v in r[mode].items() if k not in ("traceback", "fails")} for mode in MODES}}
+        mode: {k: v for k, v in r[mode].items() if k not in ("traceback", "fails")} for mode in MODES if mode in r}}
         for r in records}
     return summary
 
@@ -265,7 +268,8 @@ def _generality_modes(results: dict) -> Iterator[tuple[dict, str, dict]]:
     for name, e in results["benchmarks"].items():
         if name.startswith("generality.") and "error" not in e:
             for mode in MODES:
-                yield e["metrics"], mode, e["metrics"][mode]
+                if mode in e["metrics"]:
+                    yield e["metrics"], mode, e["metrics"][mode]
 
 
 def table_markdown(results: dict) -> str:
