@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 
 import hypothesis.extra.numpy as hnp
 import numpy as np
@@ -19,7 +20,9 @@ from lidar_fg.io.nav import read_ahrs_csv, read_gnss_csv
 from lidar_fg.io.outputs import read_sync_csv
 from lidar_fg.types import Frame
 
-FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# brief in the suite; LIDAR_FG_FUZZ_EXAMPLES=1000 for a longer search
+FUZZ = settings(max_examples=int(os.environ.get("LIDAR_FG_FUZZ_EXAMPLES", 40)), deadline=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
 STAMP = 1_700_000_000_000_000_000
 coords = hnp.arrays(np.float64, st.tuples(st.integers(0, 40), st.just(3)),
                     elements=st.floats(-1e4, 1e4, allow_nan=False, width=32))

@@ -18,6 +18,7 @@ import logging
 import re
 import struct
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,10 @@ def _check_pcd(path: Path, data: bytes) -> dict:
     m = re.search(rb"(?m)^DATA[ \t]+(\S+)[^\n]*\n", data[:65536])
     if m is None:
         raise InputError("not a PCD file, or a truncated header: no DATA line", path)
-    header = data[: m.start()].decode("ascii", errors="replace")
+    try:
+        header = data[: m.start()].decode("ascii")
+    except UnicodeDecodeError:
+        raise InputError("corrupt PCD: the header is not ASCII text", path) from None
     line_end = m.end() - 1
     fields: dict[str, list[str]] = {}
     for line in header.splitlines():
@@ -134,7 +138,10 @@ def _check_ply(path: Path, data: bytes) -> int:
     if end < 0:
         raise InputError("corrupt PLY: no end_header", path)
     body_start = data.find(b"\n", end) + 1
-    header = data[:end].decode("ascii", errors="replace").splitlines()
+    try:
+        header = data[:end].decode("ascii").splitlines()
+    except UnicodeDecodeError:
+        raise InputError("corrupt PLY: the header is not ASCII text", path) from None
     fmt, elements = "", []  # [(name, count, row_size or None)]
     for line in header:
         p = line.split()
@@ -244,7 +251,7 @@ def _read_npz(path: Path, stamp_ns: int) -> Frame:
     try:
         with np.load(path, allow_pickle=False) as d:
             arrays = {k: d[k] for k in d.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as e:  # zlib: a flipped byte (fuzz)
         raise InputError(f"corrupt or truncated .npz ({e})", path) from None
     key = "points" if "points" in arrays else "xyz" if "xyz" in arrays else None
     if key is None:
