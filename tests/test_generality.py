@@ -99,3 +99,16 @@ def test_one_seed_scored_against_truth(tmp_path):
     assert "error" not in rec["paper"], rec["paper"].get("traceback")  # the paper's method on the same data
     assert rec["offline"]["verdict_frames"] <= 6 and set(rec["offline"]["far_at"]) == set(ALPHAS)
     assert rec["scene"]["target_mobile"] is False  # playground: a fixed target
+
+
+def test_readme_table_is_generated_from_the_kept_results():
+    """README.md's generality section is what scripts/generality_table.py makes of benchmarks/results/."""
+    import importlib.util
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("generality_table", root / "scripts" / "generality_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    readme = (root / "README.md").read_text()
+    assert mod.updated_readme(readme) == readme, "run scripts/generality_table.py"
