@@ -2,7 +2,7 @@
 method on the same data), scored against truth; per scenario the median and the worst seed of every figure, and
 which seeds fail and how.
 
-    lidar-fg bench 'generality.*' --out benchmarks/results/generality            # 10 seeds x 100 frames each
+    lidar-fg bench 'generality.*' --out benchmarks/results/generality            # 10 seeds x 60 frames each
     lidar-fg bench generality.street --seeds 1001-1003 --frames 40 --out /tmp/g  # a subset
     lidar-fg bench 'generality.*' --quick                                        # 3 seeds x 40 frames
 
@@ -35,7 +35,7 @@ from lidar_fg.sim.scenarios import SCENARIOS
 
 MODES = ("offline", "online", "paper")  # fg offline (with clean-data detect), fg online, the paper's method
 ALPHAS = ("0.001", "0.01", "0.05", "0.1")
-DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 100
+DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 60  # 10 seeds of one scenario within ~15 min on 2 cores
 QUICK_SEEDS, QUICK_FRAMES = 3, 40
 LOST_MS = 50.0  # offset RMSE over all frames (ms) beyond which a seed has lost the clock (half a 10 Hz period)
 WRONG_MS = 10.0  # an ``ok`` frame this far off (ms) and beyond 4 sigma is confidently wrong
@@ -80,7 +80,7 @@ def score(ds: Dataset, out: Path, mode: str) -> dict:
     """The figures of one sync (or detect) output folder against truth."""
     ev = evaluate_run(ds.root, out)
     err, sig, ok = _offset_errors(ds, out)
-    skip = ONLINE_SKIP if mode == "online" and len(err) > 2 * ONLINE_SKIP else 0
+    skip = ONLINE_SKIP if mode == "online" and len(err) >= ONLINE_SKIP + 20 else 0  # 20 scored frames at least
     e, z2 = err[skip:], ((err / sig) ** 2)[skip:]  # offset NEES over the scored frames, converged or not
     fin = np.isfinite(e)
     wrong = ok & np.isfinite(err) & (np.abs(err) > WRONG_MS) & (np.abs(err) > 4 * sig)
