@@ -128,10 +128,11 @@ STAMP_UNIT_FACTOR = 10.0
 GNSS_MAX_DISTANCE_M = 10_000.0
 
 
-def check_inputs(ds: Dataset) -> None:
+def check_inputs(ds: Dataset) -> dict:
     """Checks before any heavy work: frames present, stamps in nanoseconds (spacing against ``rate_hz``);
     warnings for what runs but deserves a look (several references or targets: the first ones are used;
-    target stamps outside the reference's time span; GNSS far from the reference)."""
+    target stamps outside the reference's time span; GNSS far from the reference). Returns the time spans and
+    their overlap (``summary.json``: ``"inputs"``)."""
     ref, tgt = ds.reference, ds.target
     for rec in (ref, tgt):
         if not len(rec):
@@ -153,11 +154,16 @@ def check_inputs(ds: Dataset) -> None:
     if inside < 0.5:
         log.warning("only %.0f %% of the target's frames lie within the reference's time span (%.3f-%.3f s, +-%g s): "
                     "frames outside it are unverifiable", 100 * inside, t_ref[0], t_ref[-1], margin)
+    report = {"reference_span_s": [float(t_ref[0]), float(t_ref[-1])], "target_span_s": [float(t_tgt[0]),
+              float(t_tgt[-1])], "target_frames_within_reference_span": inside, "span_margin_s": margin,
+              "references": len(ds.references), "targets": len(ds.targets)}
     if tgt.gnss is not None and len(tgt.gnss) and ref.info.T_world_sensor is not None:
         d = float(np.median(np.linalg.norm(tgt.gnss.xyz - ref.info.T_world_sensor[:3, 3], axis=1)))
         if d > GNSS_MAX_DISTANCE_M:
             log.warning("the target's GNSS fixes lie %.0f m (median) from the reference '%s': wrong CRS or wrong "
                         "fixes? Frames cannot be verified that far away", d, ref.name)
+        report["gnss_median_distance_to_reference_m"] = d
+    return report
 
 
 def navigation(ds: Dataset, T_map_world: np.ndarray) -> Navigation:
@@ -329,7 +335,7 @@ def synchronise(
     cfg = cfg or SyncConfig()
     timings = Timings()
     tgt = ds.target
-    check_inputs(ds)
+    inputs = check_inputs(ds)
     with timings.timer("stages_a_c.reference"):
         ref = build_reference_model(ds.reference, cfg.pipeline, progress=progress)
     with timings.timer("stages_a_c.target"):
@@ -351,6 +357,7 @@ def synchronise(
         "initial_pose_method": init.method,
         "rig_sightings": 0 if init.rig is None else len(init.rig.clusters),
         "basemap": repr(ref.basemap),
+        "inputs": inputs,
         **extra,
     }
     return SyncRun(ds, mode, method, cfg, rows, origin_world, timings, cov, info, estimates, ref, seq, init)
