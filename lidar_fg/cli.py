@@ -12,10 +12,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from lidar_fg import __version__
-from lidar_fg.errors import InputError, LidarFgError
+from lidar_fg.errors import ConfigError, InputError, LidarFgError
 from lidar_fg.io.paths import check_output, output_lock
 
 log = logging.getLogger("lidar_fg")
+#: the ScenarioConfig fields that ``randomised`` and ``--vary-sensors`` draw per seed (lidar_fg.sim.randomised)
+DRAWN_FIELDS = ("reference", "target", "clock", "gnss", "ahrs")
 #: the simulator's scenarios, for the help text (lidar_fg.sim.SCENARIOS; a test checks they agree)
 SCENARIO_NAMES = ("rooftop", "playground", "street", "randomised")
 OVERWRITE_HELP = "replace OUT when a previous run of this command wrote it (never another folder, never the source)"
@@ -74,6 +76,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     cfg = ScenarioConfig.load(args.config) if args.config else default_config(args.scenario)
     if args.vary_sensors:
         cfg = cfg.replace(vary_sensors=True)
+    if args.scenario == "randomised" or cfg.vary_sensors:  # these fields are drawn per seed: a --set would be lost
+        drawn = [a for a in args.set if a.split("=", 1)[0].split(".", 1)[0] in DRAWN_FIELDS]
+        if drawn:
+            raise ConfigError(f"--set {drawn[0]}: {', '.join(DRAWN_FIELDS)} are drawn per seed here; set their "
+                              "ranges under randomised.* instead (docs/simulator.md)")
     out = simulate(
         args.scenario,
         out=Path(args.out),

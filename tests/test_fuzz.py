@@ -89,6 +89,16 @@ def test_mutated_frame_files_read_or_fail_with_input_error(tmp_path, ext, data):
         assert len(f.points) == 0 or not np.all(f.points == 0), "made-up points at the origin"
 
 
+def test_non_ascii_comments_are_fine_but_not_field_names(tmp_path):
+    pcd = write_frame(tmp_path / f"{STAMP}.pcd", Frame(np.ones((20, 3)), STAMP, "s"))
+    pcd.write_bytes("# Messung Straße\n".encode() + pcd.read_bytes())  # a binary PCD: read without Open3D
+    assert len(read_frame(pcd).points) == 20
+    ply = write_frame(tmp_path / f"{STAMP}.ply", Frame(np.ones((20, 3)), STAMP, "s"))
+    ply.write_bytes(ply.read_bytes().replace(b"property double x", "property double \u00e9".encode(), 1))
+    with pytest.raises(InputError, match="not ASCII"):
+        read_frame(ply)
+
+
 @FUZZ
 @given(extra=st.dictionaries(st.sampled_from(["points", "t", "intensity", "x"]),
                              hnp.arrays(st.sampled_from([np.float64, np.int32, np.bool_]),

@@ -12,6 +12,7 @@ from lidar_fg.bench.generality_bench import (
     failures_markdown,
     run_generality,
     run_seed,
+    shortfalls,
     summarise,
     table_markdown,
 )
@@ -28,6 +29,8 @@ def test_parse_seeds():
     assert parse_seeds("1001-1003,1007,1002") == (1001, 1002, 1003, 1007)
     with pytest.raises(ConfigError, match="--seeds"):
         parse_seeds("ten")
+    with pytest.raises(ConfigError, match="names no seed"):
+        parse_seeds("1010-1001")
 
 
 def test_fitted_and_development_seeds_are_refused():
@@ -82,6 +85,21 @@ def test_summary_median_worst_lost_and_pooled_far():
     assert "| street | offline | 3 × 50 | 1 | 1 | 4.0 / inf (s1003) | 90 / 0 (s1003) |" in table
     fails = failures_markdown(results)
     assert "street online seed 1003 LOST" in fails and "crashed: IndexError: boom" in fails
+
+
+def test_shortfalls_follow_the_design_targets():
+    scene = {"same_pattern": False, "target_mobile": True}
+    good = {**_mode(1.0, 1.0), "offset_coverage": 1.0}
+    assert shortfalls(good, scene, "offline") == []
+    # online: within 1.5x of the same seed's offline RMSE (1.0 ms -> 1.5 ms), not of the 5 ms target
+    assert shortfalls({**good, "offset_rmse_ms": 2.9}, scene, "online", good) == ["offset RMSE 2.9 ms > 1.5"]
+    assert shortfalls({**good, "offset_rmse_ms": 1.4}, scene, "online", good) == []
+    # an offline seed far off: online is still held to 1.5x the offline target
+    assert shortfalls({**good, "offset_rmse_ms": 9.0}, scene, "online", {**good, "offset_rmse_ms": 400.0})[0] == (
+        "offset RMSE 9.0 ms > 7.5")
+    paper = {**good, "offset_coverage": 0.4, "assignment": 0.4}
+    assert "offsets for 40 % of the frames" in shortfalls(paper, scene, "paper")
+    assert shortfalls({"error": "boom"}, scene, "offline") == ["crashed: boom"]
 
 
 def test_one_seed_scored_against_truth(tmp_path):

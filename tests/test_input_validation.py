@@ -100,6 +100,13 @@ def test_a_stamp_beyond_int64_is_an_input_error(tmp_path, capsys):
     assert "beyond int64 nanoseconds" in capsys.readouterr().err
 
 
+def test_a_frame_name_with_a_unicode_digit_is_an_input_error(tmp_path, capsys):
+    root = _dataset(tmp_path / "ds")
+    (root / "tgt" / "frames" / "1²3.npz").write_bytes(b"")
+    assert main(["info", str(root)]) == 2
+    assert "integer nanoseconds" in capsys.readouterr().err
+
+
 def test_a_corrupt_frame_file_error_names_file_and_frame_index(tmp_path):
     root = _dataset(tmp_path / "ds")
     second = sorted((root / "tgt" / "frames").iterdir())[1]

@@ -53,3 +53,12 @@ def test_cli_simulate_set_and_config(tmp_path):
                  "--quiet", "--config", str(cfg_file)]) == 0
     assert json.loads((tmp_path / "ds2" / "dataset.json").read_text())["simulation"]["reference"]["model"] == "os1_64"
     assert main(["simulate", "playground", "--frames", "2", "--out", str(tmp_path / "ds3"), "--set", "nope=1"]) == 3
+
+
+def test_set_of_a_field_drawn_per_seed_is_refused(tmp_path, capsys):
+    assert main(["simulate", "randomised", "--frames", "2", "--out", str(tmp_path / "a"),
+                 "--set", "target.model=vlp16"]) == 3
+    assert "drawn per seed here" in capsys.readouterr().err
+    assert main(["simulate", "street", "--vary-sensors", "--frames", "2", "--out", str(tmp_path / "b"),
+                 "--set", "clock.drift_ppm=[0,1]"]) == 3
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -56,6 +56,9 @@ def test_empty_frames_are_not_duplicates_of_each_other():
     tests = duplicate_tests(digests, 0.01)
     assert [t.ran for t in tests] == [False, False, True]
     assert not any(t.rejected for t in tests)
+    # two frames of 500 NaN (or 500 zero) points are no replay either: only valid points count
+    for bad in (np.full((500, 3), np.nan), np.zeros((500, 3))):
+        assert frame_digest(bad, 100) is None
 
 
 @pytest.mark.parametrize(("mode", "method"), [("offline", "fg"), ("online", "fg"), ("offline", "paper")])

@@ -2,7 +2,7 @@
 method on the same data), scored against truth; per scenario the median and the worst seed of every figure, and
 which seeds fail and how.
 
-    lidar-fg bench 'generality.*' --out benchmarks/results/generality            # 10 seeds x 60 frames each
+    lidar-fg bench 'generality.*' --out benchmarks/results/generality            # 10 seeds x 40 frames each
     lidar-fg bench generality.street --seeds 1001-1003 --frames 40 --out /tmp/g  # a subset
     lidar-fg bench 'generality.*' --quick                                        # 3 seeds x 40 frames
 
@@ -12,7 +12,8 @@ reused by a rerun of the same code state, so an interrupted run goes on where it
 those of ``docs/design.md`` section 8; a seed *fails* a target when its figure misses it, is *lost* when its
 clock is (offset RMSE over all frames above :data:`LOST_MS` or under half the frames assigned), and a frame is
 *confidently wrong* when it is ``ok`` with an offset error above :data:`WRONG_MS` and above 4 sigma. Offset
-figures (RMSE, NEES) are over all frames (online: from frame :data:`ONLINE_SKIP` on), converged or not.
+figures (RMSE, NEES) are over all frames (online: from frame :data:`ONLINE_SKIP` on, or from half way in a
+shorter run), converged or not.
 """
 
 from __future__ import annotations
@@ -35,8 +36,9 @@ from lidar_fg.sim.scenarios import SCENARIOS
 
 MODES = ("offline", "online", "paper")  # fg offline (with clean-data detect), fg online, the paper's method
 ALPHAS = ("0.001", "0.01", "0.05", "0.1")
-DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 60  # 10 seeds of one scenario within ~15 min on 2 cores
+DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 40  # 10 seeds x 3 modes of one scenario within ~15-35 min on 2 cores
 QUICK_SEEDS, QUICK_FRAMES = 3, 40
+NEES_CAP = 1e12  # NEES are written at most this (a zero sigma would give inf, which strict JSON cannot hold)
 LOST_MS = 50.0  # offset RMSE over all frames (ms) beyond which a seed has lost the clock (half a 10 Hz period)
 WRONG_MS = 10.0  # an ``ok`` frame this far off (ms) and beyond 4 sigma is confidently wrong
 ONLINE_SKIP = 30  # online figures from this frame on (design: within 1.5x of offline after 30 frames)
@@ -80,12 +82,16 @@ def score(ds: Dataset, out: Path, mode: str) -> dict:
     """The figures of one sync (or detect) output folder against truth."""
     ev = evaluate_run(ds.root, out)
     err, sig, ok = _offset_errors(ds, out)
-    skip = ONLINE_SKIP if mode == "online" and len(err) >= ONLINE_SKIP + 20 else 0  # 20 scored frames at least
+    skip = min(ONLINE_SKIP, len(err) // 2) if mode == "online" else 0  # short runs: from half way
     e, z2 = err[skip:], ((err / sig) ** 2)[skip:]  # offset NEES over the scored frames, converged or not
     fin = np.isfinite(e)
     wrong = ok & np.isfinite(err) & (np.abs(err) > WRONG_MS) & (np.abs(err) > 4 * sig)
+    z2 = np.minimum(z2, NEES_CAP)  # a zero sigma: a huge but finite NEES, which strict JSON keeps
     rec = {
-        "offset_rmse_ms": float(np.sqrt(np.mean(e[fin] ** 2))) if fin.all() else float("inf"),
+        # over the scored frames that have an offset (the paper's method leaves unassigned frames without one;
+        # ``offset_coverage`` says how many, and assignment counts them as not assigned)
+        "offset_rmse_ms": float(np.sqrt(np.mean(e[fin] ** 2))) if fin.any() else float("nan"),
+        "offset_coverage": float(fin.mean()) if len(fin) else float("nan"),
         "offset_p95_ms": float(np.percentile(np.abs(e[fin]), 95)) if fin.any() else float("nan"),
         "offset_median_ms": float(np.median(e[fin])) if fin.any() else float("nan"),
         "scored_from_frame": skip,
@@ -94,10 +100,13 @@ def score(ds: Dataset, out: Path, mode: str) -> dict:
         "assignment_ok_frames": ev["frame_assignment_rate_ok_frames"],
         "ok_fraction": ev["status_ok_fraction"],
         "nees_offset": float(np.mean(z2[np.isfinite(z2)])) if np.isfinite(z2).any() else float("nan"),
-        "nees_pose": ev["nees_pose_per_dof_mean"],
+        "nees_pose": min(ev["nees_pose_per_dof_mean"], NEES_CAP),
         "position_rmse_m": ev["translation_m"]["rmse"],
         "rotation_rmse_deg": ev["rotation_deg"]["rmse"],
         "confidently_wrong_frames": int(wrong.sum()),
+        # per frame, so that a later version can re-score a kept record without rerunning it
+        "per_frame": {"offset_error_ms": np.round(err, 4).tolist(), "offset_sigma_ms": np.round(sig, 4).tolist(),
+                      "ok": ok.astype(int).tolist()},
     }
     if "integrity" in ev:  # clean data: every verdict frame is clean
         ig = ev["integrity"]
@@ -109,16 +118,21 @@ def score(ds: Dataset, out: Path, mode: str) -> dict:
     return rec
 
 
-def shortfalls(rec: dict, scene: dict, mode: str) -> list[str]:
-    """The design targets one seed's figures miss, each with its number."""
+def shortfalls(rec: dict, scene: dict, mode: str, offline: dict | None = None) -> list[str]:
+    """The design targets one seed's figures miss, each with its number. Online: within 1.5x of the same seed's
+    offline RMSE (``offline``), and never more than 1.5x the offline target."""
     if "error" in rec:
         return [f"crashed: {rec['error']}"]
     t = TARGETS
     out = []
     lim = t["offset_rmse_ms"]["same_pattern" if scene["same_pattern"] else "cross_pattern"]
-    lim *= t["offset_rmse_ms"]["online_factor"] if mode == "online" else 1.0
+    if mode == "online":
+        base = _f(offline.get("offset_rmse_ms")) if offline and "error" not in offline else float("nan")
+        lim = t["offset_rmse_ms"]["online_factor"] * (min(base, lim) if np.isfinite(base) else lim)
     if not rec["offset_rmse_ms"] <= lim:
-        out.append(f"offset RMSE {rec['offset_rmse_ms']:.1f} ms > {lim:g}")
+        out.append(f"offset RMSE {_f(rec['offset_rmse_ms']):.1f} ms > {lim:.3g}")
+    if not rec["offset_coverage"] >= 1.0:
+        out.append(f"offsets for {100 * rec['offset_coverage']:.0f} % of the frames")
     if not rec["assignment"] >= t["assignment"]:
         out.append(f"assignment {100 * rec['assignment']:.0f} % < 100")
     lo, hi = t["nees"]
@@ -147,9 +161,18 @@ def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
 
     check_evaluation_seed(scenario, seed)
     t0 = time.perf_counter()
-    ds = load_dataset(simulate(scenario, out=work / "dataset", frames=frames, seed=seed, progress=False))
-    rec: dict = {"scenario": scenario, "seed": seed, "frames": frames, "code": code_state(),
-                 "scene": describe(ds), "wall_s": {"simulate": time.perf_counter() - t0}}
+    rec: dict = {"scenario": scenario, "seed": seed, "frames": frames, "code": code_state()}
+    try:
+        ds = load_dataset(simulate(scenario, out=work / "dataset", frames=frames, seed=seed, progress=False))
+        rec["scene"] = describe(ds)
+    except Exception as e:  # the simulator failed on this seed: every mode is a crash of that seed
+        err = {"error": f"simulate: {type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=6)}
+        rec["scene"] = {"reference": "?", "target": "?", "same_pattern": False, "target_mobile": False, "gnss": False}
+        for mode in MODES:
+            rec[mode] = {**err, "fails": [f"crashed: {err['error']}"], "lost": True}
+        rec["wall_s"] = {"simulate": time.perf_counter() - t0}
+        return rec
+    rec["wall_s"] = {"simulate": time.perf_counter() - t0}
     for mode in MODES:
         t1 = time.perf_counter()
         out = work / mode
@@ -163,7 +186,7 @@ def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
             rec[mode] = score(ds, out, mode)
         except Exception as e:  # a crash is a result of this benchmark, not the end of it
             rec[mode] = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=6)}
-        rec[mode]["fails"] = shortfalls(rec[mode], rec["scene"], mode)
+        rec[mode]["fails"] = shortfalls(rec[mode], rec["scene"], mode, rec.get("offline"))
         rec[mode]["lost"] = is_lost(rec[mode])
         rec["wall_s"][mode] = time.perf_counter() - t1
     return rec
@@ -180,10 +203,10 @@ def _f(x: float | None) -> float:
 
 
 def _nees_badness(x: float) -> float:
-    """Distance from 1 in log terms; a missing NEES (no finite sigma anywhere) is not judged worse than any."""
-    if not np.isfinite(x):
+    """Distance from 1 in log terms; a missing NEES (NaN: no sigma anywhere) is not judged worse than any."""
+    if np.isnan(x):
         return -1.0
-    return abs(np.log(x)) if x > 0 else np.inf
+    return abs(np.log(x)) if 0 < x < np.inf else np.inf
 
 
 def summarise(records: list[dict]) -> dict:
@@ -217,6 +240,10 @@ def summarise(records: list[dict]) -> dict:
                                         / n) if n else float("nan") for a in ALPHAS}
             m["far_worst"] = {a: max(((_f(r[mode]["far_at"][a]), r["seed"]) for r in ok),
                                      key=lambda v: v[0] if np.isfinite(v[0]) else -1.0) for a in ALPHAS}
+            f = TARGETS["far_factor"]  # pooled over the seeds: within a factor 2 of alpha (conservative too)
+            m["far_misses"] = [f"FAR {100 * m['far_pooled'][a]:.2g} % at alpha {a} outside [{100 * float(a) / f:g}, "
+                               f"{100 * float(a) * f:g}] % (pooled over {n} frames)" for a in ALPHAS
+                               if not float(a) / f <= m["far_pooled"][a] <= float(a) * f]
         out[mode] = m
     return out
 
@@ -250,7 +277,8 @@ def run_generality(ctx: BenchContext, scenario: str) -> dict:
     summary["code"] = code
     summary["targets"] = TARGETS
     summary["per_seed"] = {str(r["seed"]): {"scene": r["scene"], **{
-        mode: {k: v for k, v in r[mode].items() if k not in ("traceback", "fails")} for mode in MODES if mode in r}}
+        mode: {k: v for k, v in r[mode].items() if k not in ("traceback", "fails", "per_frame")} for mode in MODES
+        if mode in r}}
         for r in records}
     return summary
 
@@ -264,12 +292,17 @@ def _cell(m: dict, k: str, fmt: str, scale: float = 1.0) -> str:
 
 
 def _generality_modes(results: dict) -> Iterator[tuple[dict, str, dict]]:
-    """(scenario metrics, mode, that mode's summary) of every generality benchmark that ran."""
+    """(scenario metrics, mode, that mode's summary) of every generality benchmark that ran; a benchmark that
+    failed as a whole yields ({"scenario": name, "error": ...}, "", {})."""
     for name, e in results["benchmarks"].items():
-        if name.startswith("generality.") and "error" not in e:
-            for mode in MODES:
-                if mode in e["metrics"]:
-                    yield e["metrics"], mode, e["metrics"][mode]
+        if not name.startswith("generality."):
+            continue
+        if "error" in e:
+            yield {"scenario": name.split(".", 1)[1], "error": e["error"]}, "", {}
+            continue
+        for mode in MODES:
+            if mode in e["metrics"]:
+                yield e["metrics"], mode, e["metrics"][mode]
 
 
 def table_markdown(results: dict) -> str:
@@ -278,7 +311,10 @@ def table_markdown(results: dict) -> str:
             "| pose NEES | position cm | rotation deg | FAR at 0.001 / 0.01 / 0.05 / 0.1 (pooled) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s, mode, m in _generality_modes(results):
-        far = " / ".join(f"{100 * m['far_pooled'][a]:.1f} %" for a in ALPHAS) if "far_pooled" in m else "–"
+        if "error" in s:
+            rows.append(f"| {s['scenario']} | – | ERROR: {s['error']} |" + " |" * 9)
+            continue
+        far = " / ".join(f"{100 * _f(m['far_pooled'][a]):.1f} %" for a in ALPHAS) if "far_pooled" in m else "–"
         if "far_pooled" in m:
             far += f" of {m['verdict_frames']}"
         rows.append(
@@ -294,13 +330,19 @@ def failures_markdown(results: dict) -> str:
     """Which seeds fail and how (lost seeds and crashes first)."""
     lines = []
     for s, mode, m in _generality_modes(results):
-        for seed, why in m["fails"].items():
+        if "error" in s:
+            lines.append(f"- {s['scenario']}: the benchmark failed: {s['error']}")
+            continue
+        for miss in m.get("far_misses", []):
+            lines.append(f"- {s['scenario']} {mode}: {miss}")
+        lost = [k for k in m["fails"] if int(k) in m["lost"]]
+        for seed in lost + [k for k in m["fails"] if k not in lost]:  # lost seeds (and crashes) first
             scene = s["per_seed"][seed]["scene"]
-            tag = "LOST " if int(seed) in m["lost"] else ""
+            tag = "LOST " if seed in lost else ""
             lines.append(f"- {s['scenario']} {mode} seed {seed} {tag}({scene['reference']} vs {scene['target']}"
                          f"{', mobile' if scene['target_mobile'] else ', fixed'}"
                          f"{'' if scene['gnss'] or not scene['target_mobile'] else ', no GNSS'}): "
-                         + "; ".join(why))
+                         + "; ".join(m["fails"][seed]))
     return "\n".join(lines) + "\n"
 
 
@@ -311,7 +353,11 @@ def readme_section(paths: list[Path], root: Path) -> str:
     src = []
     for p in paths:
         res = json.loads(Path(p).read_text())
-        merged["benchmarks"].update({k: v for k, v in res["benchmarks"].items() if k.startswith("generality.")})
+        mine = {k: v for k, v in res["benchmarks"].items() if k.startswith("generality.")}
+        twice = sorted(set(mine) & set(merged["benchmarks"]))
+        if twice:
+            raise ValueError(f"{p}: {', '.join(twice)} already in another kept result: keep one run per scenario")
+        merged["benchmarks"].update(mine)
         names = ", ".join(k.split(".", 1)[1] for k in res["benchmarks"] if k.startswith("generality."))
         src.append(f"- `{Path(p).relative_to(root)}`: {names}; code {res['code']}, {res['date']}"
                    + (" (quick)" if res["quick"] else "") + f"; {res['machine']}")

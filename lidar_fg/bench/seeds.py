@@ -70,4 +70,6 @@ def parse_seeds(text: str) -> tuple[int, ...]:
             seeds.extend(range(int(lo), int(hi) + 1) if hi else [int(lo)])
     except ValueError:
         raise ConfigError(f"--seeds: expected N, 'A,B,...' or 'A-B', got {text!r}") from None
+    if not seeds:
+        raise ConfigError(f"--seeds {text!r} names no seed (a range A-B needs A <= B)")
     return tuple(dict.fromkeys(seeds))

@@ -33,10 +33,10 @@ def status_reason(status: FrameStatus, m) -> str:
     what the reference evidence lacked. ``m``: the frame's :class:`~lidar_fg.estimation.FrameMeasurements`."""
     if status == FrameStatus.OK:
         return ""
-    if status == FrameStatus.REJECTED:
-        return "time match rejected as an outlier (gate); estimate from the clock model"
     if m.problem:
         return m.problem + "; estimate from the clock model"
+    if status == FrameStatus.REJECTED:
+        return "time match rejected as an outlier (gate); estimate from the clock model"
     if m.offset_peak is not None and not m.offset_informative:
         return "time match not informative (flat or ambiguous similarity); no rig sighting"
     return "no time match and no rig sighting from the reference"

@@ -205,8 +205,9 @@ class OnlineSynchronizer:
             self._smoother = self._new_smoother()
             sigma = float(np.hypot(self._bias_sigma, self.cfg.factors.jitter_sigma))
             st = frame_status({}, m.has_time_match)
+            why = m.problem or "the estimator failed to restart on this frame"
             return FrameEstimate(m.frame, m.stamp, offset_guess, sigma, T_guess, cov, st, used={},
-                                 reason=status_reason(st, m))
+                                 reason=f"{why}; estimate from the clock prediction")
 
     # --- introspection ------------------------------------------------------------------------------------
 

@@ -84,17 +84,19 @@ def register_target_frame(
     if cfg.degenerate_ratio > 0 and res.ok:
         T = remap_degenerate(T_map_sensor_init, T, res.information, cfg.degenerate_ratio, cfg.lever_m)
     return TargetPose(frame.index, frame.stamp, T, res, pts, t, prep.index, time.perf_counter() - t0,
-                      "" if res.ok else frame_problem(frame, len(pts), res, cfg))
+                      "" if res.ok else frame_problem(frame, len(res.source_points), res, cfg))
 
 
 def frame_problem(frame: Frame, n_usable: int, res: RegistrationResult, cfg: PoseConfig) -> str:
-    """Why a frame's registration failed, for its row's ``reason``: no usable points, or no fit."""
+    """Why a frame's registration failed, for its row's ``reason``: too few usable points for G-ICP
+    (``n_usable``: the points it kept after its own downsampling), or no fit."""
     p = cfg.preprocess
     if n_usable < cfg.registration.num_neighbors:
         n = len(frame.points)
         what = "an empty frame" if n == 0 else f"{n_usable} of {n} points usable"
+        voxel = max(p.voxel_size, cfg.registration.voxel_size)
         return (f"{what}: G-ICP needs {cfg.registration.num_neighbors} finite points {p.min_range:g}-"
-                f"{p.max_range:g} m from the sensor in distinct {p.voxel_size:g} m voxels")
+                f"{p.max_range:g} m from the sensor in distinct {voxel:g} m voxels")
     return (f"no registration against the base map ({res.num_inliers} of {n_usable} points matched "
             f"within {cfg.registration.max_correspondence_distance:g} m)")
 

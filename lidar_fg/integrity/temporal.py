@@ -200,11 +200,14 @@ def time_tests(
 
 
 def frame_digest(points: np.ndarray, min_points: int = 1) -> str | None:
-    """A hash of the frame's points; None for a frame with fewer than ``min_points`` (nothing to replay: two
-    empty frames are equal without anything being repeated)."""
-    if len(points) < min_points:
+    """A hash of the frame's valid points (finite, not at the origin); None for a frame with fewer than
+    ``min_points`` of them (nothing to replay: two empty, all-NaN or all-zero frames are equal without anything
+    being repeated)."""
+    points = np.asarray(points)
+    valid = points[np.isfinite(points).all(axis=1) & (np.abs(points).sum(axis=1) > 0)] if len(points) else points
+    if len(valid) < min_points:
         return None
-    return hashlib.blake2b(np.ascontiguousarray(points).tobytes(), digest_size=16).hexdigest()
+    return hashlib.blake2b(np.ascontiguousarray(valid).tobytes(), digest_size=16).hexdigest()
 
 
 def duplicate_tests(digests: list[str | None], alpha: float) -> list[TestResult]:

@@ -41,7 +41,7 @@ def _frame_files(frames_dir: Path) -> tuple[list[int], list[Path]]:
             continue
         if p.suffix.lower() not in FRAME_EXTENSIONS:
             raise InputError(f"unknown frame extension {p.suffix!r} (known: {', '.join(FRAME_EXTENSIONS)})", p)
-        if not p.stem.isdigit():
+        if not (p.stem.isascii() and p.stem.isdigit()):  # '²' is a digit to isdigit, not to int
             raise InputError("frame file name must be <stamp_ns>.<ext> (integer nanoseconds)", p)
         if int(p.stem) > MAX_STAMP_NS:
             raise InputError(f"stamp {p.stem} ns is beyond int64 nanoseconds (year 2262); expected Unix-epoch "

@@ -58,15 +58,22 @@ _PLY_SIZES = {
 
 
 # ----------------------------------------------------------------------------------------------- headers
+def _ascii_header(path: Path, raw: bytes, fmt: str, comment: str) -> str:
+    """The header as text; anything but a comment line must be ASCII (a flipped byte in a field name would reach
+    Open3D, which fails to decode it)."""
+    text = raw.decode("ascii", errors="replace")
+    for line in text.splitlines():
+        if "\ufffd" in line and not line.lstrip().startswith(comment):
+            raise InputError(f"corrupt {fmt} header: a line that is not ASCII text ({line[:40]!r})", path)
+    return text
+
+
 def _check_pcd(path: Path, data: bytes) -> dict:
     """Validate a PCD header against the file; return n, kind, names, sizes, types, counts, body_start."""
     m = re.search(rb"(?m)^DATA[ \t]+(\S+)[^\n]*\n", data[:65536])
     if m is None:
         raise InputError("not a PCD file, or a truncated header: no DATA line", path)
-    try:
-        header = data[: m.start()].decode("ascii")
-    except UnicodeDecodeError:
-        raise InputError("corrupt PCD: the header is not ASCII text", path) from None
+    header = _ascii_header(path, data[: m.start()], "PCD", "#")
     line_end = m.end() - 1
     fields: dict[str, list[str]] = {}
     for line in header.splitlines():
@@ -138,10 +145,7 @@ def _check_ply(path: Path, data: bytes) -> int:
     if end < 0:
         raise InputError("corrupt PLY: no end_header", path)
     body_start = data.find(b"\n", end) + 1
-    try:
-        header = data[:end].decode("ascii").splitlines()
-    except UnicodeDecodeError:
-        raise InputError("corrupt PLY: the header is not ASCII text", path) from None
+    header = _ascii_header(path, data[:end], "PLY", "comment").splitlines()
     fmt, elements = "", []  # [(name, count, row_size or None)]
     for line in header:
         p = line.split()
@@ -299,7 +303,7 @@ _READERS = {
 
 def stamp_from_name(path: Path) -> int:
     """The stamp in ns encoded in a dataset frame's file name (``<stamp_ns>.<ext>``)."""
-    m = re.fullmatch(r"(\d+)", path.stem)
+    m = re.fullmatch(r"([0-9]+)", path.stem)
     if not m:
         raise InputError("frame file name must be <stamp_ns>.<ext> (integer nanoseconds)", path)
     return int(m.group(1))

@@ -152,35 +152,49 @@ def output_lock(out: str | Path, command: str) -> Iterator[Path]:
     path = out / LOCK
     me = {"pid": os.getpid(), "host": socket.gethostname(), "command": command,
           "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            holder = read_marker_file(path) or {}
-            if _alive(holder):
-                raise InputError(f"in use by another run: `lidar-fg {holder.get('command')}` (pid {holder.get('pid')} "
-                                 f"on {holder.get('host')}, since {holder.get('since')}); wait for it, or write to "
-                                 "another folder", out) from None
-            path.unlink(missing_ok=True)  # its run is gone
-            continue
-        with os.fdopen(fd, "w") as fh:
-            fh.write(json.dumps(me) + "\n")
-        break
+    tmp = out / f".lidar_fg.lock.{os.getpid()}"
+    tmp.write_text(json.dumps(me) + "\n")
+    try:
+        for _ in range(3):
+            try:
+                os.link(tmp, path)  # atomic: the lock appears with its content, or not at all
+                break
+            except FileExistsError:
+                holder = read_marker_file(path)
+                if _alive(holder, path):
+                    h = holder or {}
+                    raise InputError(f"in use by another run: `lidar-fg {h.get('command')}` (pid {h.get('pid')} on "
+                                     f"{h.get('host')}, since {h.get('since')}); wait for it, or write to another "
+                                     f"folder (a lock left by a run that cannot be checked: delete {LOCK})",
+                                     out) from None
+                path.unlink(missing_ok=True)  # its run is gone
+        else:
+            raise InputError(f"could not take the lock {LOCK} (other runs keep taking it)", out)
+    finally:
+        tmp.unlink(missing_ok=True)
     try:
         yield out
     finally:
-        path.unlink(missing_ok=True)
+        if read_marker_file(path) == me:  # never remove another run's lock
+            path.unlink(missing_ok=True)
         if created and not any(out.iterdir()):  # a run that failed before writing leaves no empty folder
             out.rmdir()
 
 
-def _alive(holder: dict) -> bool:
-    """Whether the process that holds a lock still runs (a lock from another host counts as alive)."""
-    pid = holder.get("pid")
-    if not isinstance(pid, int):
-        return False
-    if holder.get("host") != socket.gethostname():
-        return True
+#: a lock of another host, or one that cannot be read, counts as held until it is this old (s)
+LOCK_EXPIRY_S = 24 * 3600.0
+
+
+def _alive(holder: dict | None, path: Path) -> bool:
+    """Whether the run that holds a lock still runs: its process, when on this host; otherwise (another host, an
+    unreadable lock) until the lock is :data:`LOCK_EXPIRY_S` old."""
+    try:
+        age = time.time() - path.stat().st_mtime
+    except OSError:
+        return False  # gone meanwhile
+    pid = holder.get("pid") if holder else None
+    if not isinstance(pid, int) or holder.get("host") != socket.gethostname():
+        return age < LOCK_EXPIRY_S
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
