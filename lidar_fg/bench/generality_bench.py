@@ -333,6 +333,8 @@ def failures_markdown(results: dict) -> str:
         if "error" in s:
             lines.append(f"- {s['scenario']}: the benchmark failed: {s['error']}")
             continue
+        if mode == MODES[0] and s.get("seeds_not_run"):  # an interrupted run summarised from its kept records
+            lines.append(f"- {s['scenario']}: seeds not run: {', '.join(map(str, s['seeds_not_run']))}")
         for miss in m.get("far_misses", []):
             lines.append(f"- {s['scenario']} {mode}: {miss}")
         lost = [k for k in m["fails"] if int(k) in m["lost"]]
