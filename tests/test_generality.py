@@ -110,8 +110,11 @@ def test_one_seed_scored_against_truth(tmp_path):
         assert "error" not in m, m.get("traceback")
         rows = read_sync_csv(tmp_path / mode / "sync.csv")
         err = (rows["offset"] - ds.truth().frames["offset_true"]) * 1e3
+        skip = min(30, len(err) // 2) if mode == "online" else 0  # online: scored from frame 30 or half way
+        assert m["scored_from_frame"] == skip
+        err, sig = err[skip:], rows["offset_sigma"][skip:]
         assert m["offset_rmse_ms"] == pytest.approx(float(np.sqrt(np.mean(err**2))))
-        z2 = (err / (rows["offset_sigma"] * 1e3)) ** 2
+        z2 = (err / (sig * 1e3)) ** 2
         assert m["nees_offset"] == pytest.approx(float(np.mean(z2[np.isfinite(z2)])))
         assert 0.0 <= m["assignment"] <= 1.0 and isinstance(m["fails"], list)
     assert "error" not in rec["paper"], rec["paper"].get("traceback")  # the paper's method on the same data
