@@ -36,7 +36,7 @@ from lidar_fg.sim.scenarios import SCENARIOS
 
 MODES = ("offline", "online", "paper")  # fg offline (with clean-data detect), fg online, the paper's method
 ALPHAS = ("0.001", "0.01", "0.05", "0.1")
-DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 40  # 10 seeds x 3 modes of one scenario within ~15-35 min on 2 cores
+DEFAULT_SEEDS, DEFAULT_FRAMES = 10, 40  # 10 seeds x 3 modes: 13-52 min per scenario, two runs sharing 2 cores
 QUICK_SEEDS, QUICK_FRAMES = 3, 40
 NEES_CAP = 1e12  # NEES are written at most this (a zero sigma would give inf, which strict JSON cannot hold)
 LOST_MS = 50.0  # offset RMSE over all frames (ms) beyond which a seed has lost the clock (half a 10 Hz period)
