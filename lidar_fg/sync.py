@@ -29,6 +29,8 @@ from lidar_fg.estimation import (
     Smoother,
     SmootherConfig,
 )
+from lidar_fg.estimation.coupling import placement
+from lidar_fg.estimation.factors import FactorConfig
 from lidar_fg.geometry import invert, orthonormalised
 from lidar_fg.guarantee import (
     OffsetLikelihood,
@@ -180,6 +182,29 @@ def _rig_observations(init, sigma: float) -> list[tuple[float, np.ndarray, float
     return [(float(c.t), np.asarray(c.centroid, float), sigma) for c in init.rig.clusters]
 
 
+def _placer(nav: Navigation, factors: FactorConfig, cfg: SyncConfig):
+    """Where each registered frame lies for a candidate offset (:func:`lidar_fg.estimation.coupling.placement`)."""
+    return lambda pose: placement(pose, nav, factors, cfg.map_inflation, cfg.similarity.pose.max_retained)
+
+
+#: a navigated target slower than this (m/s) is not probed: its pose hardly depends on the clock
+PROBE_MIN_SPEED = 0.2
+
+
+def _probe(nav: Navigation, init: TargetInit, t: float, cfg: SyncConfig) -> np.ndarray | None:
+    """Basin probes (2, 3) (map frame, m) for a frame whose initial pose came from GNSS at time ``t``: along the
+    horizontal GNSS velocity (where a clock error moves the start) and across it (where the time match of objects
+    moving across is as sensitive; :func:`lidar_fg.guarantee.position.probe_basin`)."""
+    if init.method != "gnss_ahrs" or nav.track is None or cfg.similarity.pose.probe_m <= 0 or not nav.track.covers(t):
+        return None
+    v = nav.track.velocity(t)
+    speed = float(np.linalg.norm(v[:2]))
+    if speed < PROBE_MIN_SPEED:
+        return None
+    along = np.array([v[0], v[1], 0.0]) / speed
+    return np.stack([along, np.array([-along[1], along[0], 0.0])]) * cfg.similarity.pose.probe_m
+
+
 def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: SyncConfig) -> FrameMeasurements:
     m = FrameMeasurements(frame=pose.frame, stamp=pose.stamp, problem=pose.problem)
     if pose.result.ok:
@@ -217,6 +242,8 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
             cfg.similarity,
             modes=(cfg.variant,),
             rig_track_ids=init.rig.track_ids if init.rig else None,
+            placement=_placer(nav, cfg.smoother.factors, cfg),
+            probes=[_probe(nav, init, s, cfg) for s in tgt.stamps],
         )
     with timings.timer("offline.smoother"):
         res = smooth_sequence(seq, tgt.stamps, init, nav, cfg)
@@ -241,6 +268,7 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
     map_cloud = prepare_map(ref, cfg.similarity.pose)
     sim = TimeSimilarity(ref, cfg.similarity.time, init.rig.track_ids if init.rig else None)
     rig_obs = sorted(_rig_observations(init, cfg.rig_sigma), key=lambda o: o[0])
+    place = _placer(nav, cfg.online.factors, cfg)
     estimates: list[FrameEstimate] = []
     contrast: list[float] = []
     poses, rels, liks = [], [], []
@@ -255,14 +283,15 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
             i_rig += 1
         T_init, twist = _predicted_pose(k, frame.stamp, pred.offset, estimates, init, nav)
         with timings.timer("frame.registration"):
-            pose = register_target_frame(map_cloud, frame, T_init, cfg.similarity.pose, twist)
+            pose = register_target_frame(map_cloud, frame, T_init, cfg.similarity.pose, twist,
+                                         _probe(nav, init, frame.stamp + pred.offset, cfg))
         rel = None
         if prev_pose is not None and cfg.similarity.relative:
             with timings.timer("frame.relative"):
                 rel = register_relative(prev_pose, pose, cfg.similarity.pose)
         with timings.timer("frame.similarity"):
             sim.observe(pose)  # online the persistence filter sees only past frames
-            lik = sim.curve(pose, cfg.variant, window=pred.window)
+            lik = sim.curve(pose, cfg.variant, window=pred.window, placement=place(pose))
         with timings.timer("frame.update"):
             est = sync.push_target(_measurements(pose, rel, lik, cfg))
         estimates.append(est)

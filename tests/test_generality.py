@@ -9,7 +9,10 @@ import pytest
 
 from lidar_fg.bench.generality_bench import (
     ALPHAS,
+    covered_fraction,
     failures_markdown,
+    honest_without_evidence,
+    is_lost,
     run_generality,
     run_seed,
     shortfalls,
@@ -82,9 +85,23 @@ def test_summary_median_worst_lost_and_pooled_far():
     results = {"benchmarks": {"generality.street": {"metrics": {**s, "scenario": "street", "per_seed": {
         str(r["seed"]): {"scene": r["scene"]} for r in recs}}}}}
     table = table_markdown(results)
-    assert "| street | offline | 3 × 50 | 1 | 1 | 4.0 / inf (s1003) | 90 / 0 (s1003) |" in table
+    assert "| street | offline | 3 × 50 | 1 | 0 | 1 | 4.0 / inf (s1003) | 90 / 0 (s1003) |" in table
     fails = failures_markdown(results)
     assert "street online seed 1003 LOST" in fails and "crashed: IndexError: boom" in fails
+
+
+def test_a_run_that_said_it_had_no_evidence_is_not_lost():
+    """Mostly non-ok frames whose sigmas cover the errors: honest (issue 13's target without shared evidence)."""
+    honest = {**_mode(150.0, 0.0), "ok_fraction": 0.1, "scored_from_frame": 0,
+              "per_frame": {"offset_error_ms": [150.0, -140.0, 20.0], "offset_sigma_ms": [500.0, 500.0, 10.0]}}
+    assert covered_fraction(honest) == 1.0 and honest_without_evidence(honest) and not is_lost(honest)
+    # the same errors with sigmas that do not cover them: lost
+    wrong = {**honest, "per_frame": {**honest["per_frame"], "offset_sigma_ms": [5.0, 5.0, 10.0]}}
+    assert covered_fraction(wrong) == pytest.approx(1 / 3) and is_lost(wrong)
+    # mostly ok frames far off are lost whatever their sigmas
+    assert is_lost({**honest, "ok_fraction": 0.9})
+    s = summarise([_record(1001, honest, _mode(3.0, 1.0)), _record(1002, wrong, _mode(3.0, 1.0))])
+    assert s["offline"]["honest_no_evidence"] == [1001] and s["offline"]["lost"] == [1002]
 
 
 def test_shortfalls_follow_the_design_targets():

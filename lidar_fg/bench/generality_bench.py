@@ -10,7 +10,9 @@ Seeds come from the evaluation range only (:mod:`lidar_fg.bench.seeds`: no fitte
 reported). With ``--out``, each seed's record is saved as it finishes (``OUT/<scenario>/seed_<n>.json``) and
 reused by a rerun of the same code state, so an interrupted run goes on where it stopped. The targets are
 those of ``docs/design.md`` section 8; a seed *fails* a target when its figure misses it, is *lost* when its
-clock is (offset RMSE over all frames above :data:`LOST_MS` or under half the frames assigned), and a frame is
+clock is (offset RMSE over all frames above :data:`LOST_MS` or under half the frames assigned) without saying so
+(a run whose frames are mostly not ``ok`` and whose sigmas cover the errors had no shared evidence and said so:
+:func:`honest_without_evidence`), and a frame is
 *confidently wrong* when it is ``ok`` with an offset error above :data:`WRONG_MS` and above 4 sigma. Offset
 figures (RMSE, NEES) are over all frames (online: from frame :data:`ONLINE_SKIP` on, or from half way in a
 shorter run), converged or not.
@@ -41,6 +43,8 @@ QUICK_SEEDS, QUICK_FRAMES = 3, 40
 NEES_CAP = 1e12  # NEES are written at most this (a zero sigma would give inf, which strict JSON cannot hold)
 LOST_MS = 50.0  # offset RMSE over all frames (ms) beyond which a seed has lost the clock (half a 10 Hz period)
 WRONG_MS = 10.0  # an ``ok`` frame this far off (ms) and beyond 4 sigma is confidently wrong
+COVER_SIGMAS = 3.0  # an offset error within this many sigmas is covered by its sigma
+HONEST_COVERED = 0.9  # covered fraction of a run with mostly non-ok frames that counts as honest, not lost
 ONLINE_SKIP = 30  # online figures from this frame on (design: within 1.5x of offline after 30 frames)
 #: design targets (docs/design.md section 8)
 TARGETS = {
@@ -149,8 +153,31 @@ def shortfalls(rec: dict, scene: dict, mode: str, offline: dict | None = None) -
     return out
 
 
+def covered_fraction(rec: dict) -> float:
+    """Fraction of the scored frames whose offset error lies within 3 sigma (a missing offset or sigma: not
+    covered), from the record's per-frame errors."""
+    pf = rec.get("per_frame")
+    if not pf:
+        return float("nan")
+    skip = rec.get("scored_from_frame", 0)
+    err = np.array([_f(x) for x in pf["offset_error_ms"]])[skip:]
+    sig = np.array([_f(x) for x in pf["offset_sigma_ms"]])[skip:]
+    covered = np.isfinite(err) & np.isfinite(sig) & (np.abs(err) <= COVER_SIGMAS * sig)
+    return float(np.mean(covered)) if len(err) else 0.0
+
+
+def honest_without_evidence(rec: dict) -> bool:
+    """The recording held too little shared evidence and the run said so: most frames not ``ok`` and nearly
+    every offset inside its 3-sigma band (issue 13: then the target is honesty, not accuracy)."""
+    return "error" not in rec and rec.get("ok_fraction", 1.0) < 0.5 and covered_fraction(rec) >= HONEST_COVERED
+
+
 def is_lost(rec: dict) -> bool:
-    return "error" in rec or not rec["offset_rmse_ms"] <= LOST_MS or not rec["assignment"] >= 0.5
+    """The clock is lost: offset RMSE above :data:`LOST_MS` or under half the frames assigned, unless the run
+    said so itself (:func:`honest_without_evidence`)."""
+    if "error" in rec:
+        return True
+    return not honest_without_evidence(rec) and (not rec["offset_rmse_ms"] <= LOST_MS or not rec["assignment"] >= 0.5)
 
 
 def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
@@ -215,7 +242,8 @@ def summarise(records: list[dict]) -> dict:
     for mode in (m for m in MODES if records and all(m in r for r in records)):  # the modes every seed ran
         ok = [r for r in records if "error" not in r[mode]]
         m: dict = {"seeds_run": len(records), "crashed": [r["seed"] for r in records if "error" in r[mode]],
-                   "lost": [r["seed"] for r in records if r[mode]["lost"]],
+                   "lost": [r["seed"] for r in records if is_lost(r[mode])],
+                   "honest_no_evidence": [r["seed"] for r in records if honest_without_evidence(r[mode])],
                    "meets_all_targets": [r["seed"] for r in records if not r[mode]["fails"]],
                    "fails": {str(r["seed"]): r[mode]["fails"] for r in records if r[mode]["fails"]}}
         for k, pick in _WORST.items():
@@ -307,19 +335,21 @@ def _generality_modes(results: dict) -> Iterator[tuple[dict, str, dict]]:
 
 def table_markdown(results: dict) -> str:
     """The README table from a ``bench.json`` holding generality results (median / worst seed per cell)."""
-    rows = ["| scenario | mode | seeds | lost | meet all targets | offset RMSE ms | assignment % | offset NEES "
-            "| pose NEES | position cm | rotation deg | FAR at 0.001 / 0.01 / 0.05 / 0.1 (pooled) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| scenario | mode | seeds | lost | no evidence, said so | meet all targets | offset RMSE ms "
+            "| assignment % | offset NEES | pose NEES | position cm | rotation deg "
+            "| FAR at 0.001 / 0.01 / 0.05 / 0.1 (pooled) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s, mode, m in _generality_modes(results):
         if "error" in s:
-            rows.append(f"| {s['scenario']} | – | ERROR: {s['error']} |" + " |" * 9)
+            rows.append(f"| {s['scenario']} | – | ERROR: {s['error']} |" + " |" * 10)
             continue
         far = " / ".join(f"{100 * _f(m['far_pooled'][a]):.1f} %" for a in ALPHAS) if "far_pooled" in m else "–"
         if "far_pooled" in m:
             far += f" of {m['verdict_frames']}"
         rows.append(
             f"| {s['scenario']} | {mode} | {m['seeds_run']} × {s['frames']} | {len(m['lost'])} "
-            f"| {len(m['meets_all_targets'])} | {_cell(m, 'offset_rmse_ms', '{:.1f}')} "
+            f"| {len(m.get('honest_no_evidence', []))} | {len(m['meets_all_targets'])} "
+            f"| {_cell(m, 'offset_rmse_ms', '{:.1f}')} "
             f"| {_cell(m, 'assignment', '{:.0f}', 100)} | {_cell(m, 'nees_offset', '{:.2g}')} "
             f"| {_cell(m, 'nees_pose', '{:.2g}')} | {_cell(m, 'position_rmse_m', '{:.1f}', 100)} "
             f"| {_cell(m, 'rotation_rmse_deg', '{:.2f}')} | {far} |")
@@ -340,7 +370,8 @@ def failures_markdown(results: dict) -> str:
         lost = [k for k in m["fails"] if int(k) in m["lost"]]
         for seed in lost + [k for k in m["fails"] if k not in lost]:  # lost seeds (and crashes) first
             scene = s["per_seed"][seed]["scene"]
-            tag = "LOST " if seed in lost else ""
+            tag = "LOST " if seed in lost else ("NO EVIDENCE, SAID SO " if int(seed) in m.get("honest_no_evidence", [])
+                                                   else "")
             lines.append(f"- {s['scenario']} {mode} seed {seed} {tag}({scene['reference']} vs {scene['target']}"
                          f"{', mobile' if scene['target_mobile'] else ', fixed'}"
                          f"{'' if scene['gnss'] or not scene['target_mobile'] else ', no GNSS'}): "

@@ -25,6 +25,9 @@ class PoseConfig(Config):
     degenerate_ratio: float = 1e-3  # > 0: keep the initial pose along information directions weaker than
     # this fraction of the strongest (solution remapping; flat decks leave x, y, yaw unobservable)
     lever_m: float = 10.0  # rotation -> displacement scale used to compare rotation and translation information
+    probe_m: float = 0.3  # a navigated target's frames are registered again from the initial pose moved this far
+    # along the velocity, to measure how much of its start the registration keeps (position.probe_basin); 0: off
+    max_retained: float = 0.5  # keeping more than this fraction of the start: no information along the velocity
 
 
 @dataclass

@@ -36,6 +36,7 @@ class OffsetLikelihood:
     second_offset: float = float("nan")  # the best separated competitor
     n_target: int = 0  # dynamic target points used
     n_reference: int = 0  # reference moving points in view (at the peak)
+    sigma_pose: float = 0.0  # part of ``sigma`` (in quadrature) due to the target position's uncertainty
     seconds: float = 0.0
 
     @property

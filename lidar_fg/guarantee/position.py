@@ -8,7 +8,8 @@ docs/simulator.md): the sweep is deskewed to its start with a constant-velocity 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -35,6 +36,9 @@ class TargetPose:
     index: np.ndarray = field(repr=False)  # into the raw frame's points
     seconds: float = 0.0
     problem: str = ""  # why the frame could not be registered ("" when it was)
+    retained: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)  # per probe: the fraction of
+    # an initial displacement the registration kept (probe_basin)
+    probe: np.ndarray | None = field(default=None, repr=False)  # (n, 3) the probes (map frame, m), or None
 
     @property
     def points_map(self) -> np.ndarray:
@@ -49,6 +53,36 @@ class TargetPose:
         )
 
 
+@dataclass
+class Placement:
+    """Where a registered frame's points lie for a candidate clock offset ``d`` (s), and how well.
+
+    A target with navigation is placed where its GNSS says it was at ``stamp + d``, fused with the registration
+    (which constrains some directions strongly and others, on a flat deck or in a corridor, hardly at all):
+    ``shift(d)`` is the map-frame translation to add to the registered pose for candidate ``d`` (None: the
+    registered pose for every ``d``). ``covariance`` is the 3x3 map-frame covariance of the sensor position at a
+    fixed offset; the time match turns it into offset uncertainty (``docs/similarity.md``, pose coupling)."""
+
+    covariance: np.ndarray
+    shift: Callable[[float], np.ndarray] | None = None
+
+    def at(self, d: float) -> np.ndarray:
+        return np.zeros(3) if self.shift is None else np.asarray(self.shift(d), float)
+
+
+def translation_covariance(pose: TargetPose, inflation: float = 1.0) -> np.ndarray:
+    """3x3 map-frame covariance of a registered sensor position (rotation marginalised out); huge when the
+    registration failed. ``inflation`` divides the G-ICP information (``SyncConfig.map_inflation``)."""
+    r = pose.result
+    if not r.ok or r.information is None or not np.all(np.isfinite(r.information)):
+        return np.eye(3) * 1e6
+    info = r.information / inflation
+    cov = np.linalg.inv(info + np.eye(6) * 1e-9 * max(np.trace(info), 1.0))[3:, 3:]  # regularised: a null
+    # direction (no structure along it) gets a huge variance, not the zero a pseudo-inverse would give
+    R = pose.T_map_sensor[:3, :3]
+    return R @ cov @ R.T
+
+
 def prepare_map(ref: ReferenceModel, cfg: PoseConfig | None = None) -> PreparedCloud:
     """The reference static map (base map + filled ground) prepared once for G-ICP."""
     cfg = cfg or PoseConfig()
@@ -61,8 +95,13 @@ def register_target_frame(
     T_map_sensor_init: np.ndarray,
     cfg: PoseConfig | None = None,
     twist: np.ndarray | None = None,
+    probe: np.ndarray | None = None,
 ) -> TargetPose:
     """G-ICP of one target frame against the prepared base map from its initial pose.
+
+    ``probe`` ((n, 3) or (3,), map frame, m): register again from the initial pose moved by each and correct the
+    information for what the registration kept of its start along it (:func:`probe_basin`; the callers probe a
+    navigated target along and across its velocity, where a clock error moves its start).
 
     ``twist`` (body [omega, v] per second) deskews the sweep to its start; the returned pose is
     ``T_map_sensor`` at the stamp instant.
@@ -83,8 +122,46 @@ def register_target_frame(
     T = res.T_target_source
     if cfg.degenerate_ratio > 0 and res.ok:
         T = remap_degenerate(T_map_sensor_init, T, res.information, cfg.degenerate_ratio, cfg.lever_m)
+    retained = np.full(0, np.nan)
+    if probe is not None and res.ok:
+        probe = np.atleast_2d(np.asarray(probe, float))
+        probe = probe[np.linalg.norm(probe, axis=1) > 0]
+        retained = np.full(len(probe), np.nan)
+        for i, p in enumerate(probe):
+            res, retained[i] = probe_basin(map_cloud, pts, T_map_sensor_init, T, res, p, cfg)
+    ok = np.isfinite(retained)
     return TargetPose(frame.index, frame.stamp, T, res, pts, t, prep.index, time.perf_counter() - t0,
-                      "" if res.ok else frame_problem(frame, len(res.source_points), res, cfg))
+                      "" if res.ok else frame_problem(frame, len(res.source_points), res, cfg), retained[ok],
+                      probe[ok] if ok.any() else None)
+
+
+def probe_basin(
+    map_cloud: PreparedCloud, pts: np.ndarray, T_init: np.ndarray, T: np.ndarray, res: RegistrationResult,
+    probe: np.ndarray, cfg: PoseConfig,
+) -> tuple[RegistrationResult, float]:
+    """How much of its start a registration keeps along ``probe`` (map frame, m), and its information corrected.
+
+    G-ICP's information is the cost's curvature at the optimum; on a flat deck or along a corridor the cost is flat
+    over decimetres and the result stays near wherever it started, though the curvature claims centimetres. For a
+    navigated target the start is GNSS at a guessed time, so that bias moves the offset (docs/similarity.md, pose
+    coupling). Registered again from ``T_init + probe``, the result moves by ``r |probe|`` along it
+    (``x = (1 - r) x_true + r x_init`` to first order): the information along the probe is scaled by ``(1 - r)^2``,
+    and removed beyond ``cfg.max_retained``. Returns (result, r); r is NaN when the probe did not register."""
+    T_b = T_init.copy()
+    T_b[:3, 3] += probe
+    res_b = register(map_cloud, pts, T_b, cfg.registration)
+    if not res_b.ok:
+        return res, float("nan")
+    Tb = res_b.T_target_source
+    if cfg.degenerate_ratio > 0:
+        Tb = remap_degenerate(T_b, Tb, res_b.information, cfg.degenerate_ratio, cfg.lever_m)
+    n = float(np.linalg.norm(probe))
+    u = probe / n
+    r = float(np.clip((Tb[:3, 3] - T[:3, 3]) @ u / n, 0.0, 1.0))
+    scale = 1.0 - r if r <= cfg.max_retained else 0.0
+    e = np.concatenate([np.zeros(3), T[:3, :3].T @ u])  # the probe direction in the body tangent [rot, trans]
+    A = np.eye(6) + (scale - 1.0) * np.outer(e, e)
+    return replace(res, information=A @ res.information @ A), r
 
 
 def frame_problem(frame: Frame, n_usable: int, res: RegistrationResult, cfg: PoseConfig) -> str:

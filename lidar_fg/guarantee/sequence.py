@@ -4,6 +4,7 @@ then each mode's offset likelihood (``frame``, ``continuous``, ``paper``); see `
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -12,7 +13,7 @@ from lidar_fg.guarantee.config import SimilarityConfig
 from lidar_fg.guarantee.deskew import twists_from_poses
 from lidar_fg.guarantee.likelihood import OffsetLikelihood
 from lidar_fg.guarantee.paper import PaperConfig, PaperTimeGuarantee
-from lidar_fg.guarantee.position import TargetPose, prepare_map, register_relative, register_target_frame
+from lidar_fg.guarantee.position import Placement, TargetPose, prepare_map, register_relative, register_target_frame
 from lidar_fg.guarantee.time_similarity import TimeSimilarity
 from lidar_fg.pipeline.run import ReferenceModel
 from lidar_fg.registration import RegistrationResult
@@ -46,9 +47,13 @@ def run_sequence(
     modes: tuple[str, ...] = ("frame", "continuous", "paper"),
     rig_track_ids: list[int] | None = None,
     paper_cfg: PaperConfig | None = None,
+    placement: Callable[[TargetPose], Placement] | None = None,
+    probes: list[np.ndarray | None] | None = None,
 ) -> SequenceResult:
     """Stage d over a target recording: register every frame against the base map (deskewed with the
-    twist of the initial poses), relative poses, the persistence filter, then each mode's likelihood."""
+    twist of the initial poses), relative poses, the persistence filter, then each mode's likelihood
+    (``placement(pose)``: where a frame lies for each candidate offset, see :meth:`TimeSimilarity.curve`;
+    ``probes``: per frame, map-frame basin probes or None, see :func:`register_target_frame`)."""
     cfg = cfg or SimilarityConfig()
     frames = np.arange(len(target)) if frames is None else np.asarray(frames)
     map_cloud = prepare_map(ref, cfg.pose)
@@ -56,7 +61,8 @@ def run_sequence(
     timings: dict[str, list[float]] = {"registration": [], "relative": []}
     poses, rel = [], []
     for k in frames:
-        p = register_target_frame(map_cloud, target[int(k)], T_map_sensor_init[int(k)], cfg.pose, twists[int(k)])
+        p = register_target_frame(map_cloud, target[int(k)], T_map_sensor_init[int(k)], cfg.pose, twists[int(k)],
+                                  None if probes is None else probes[int(k)])
         timings["registration"].append(p.seconds)
         r = None
         if cfg.relative and poses and poses[-1].frame == p.frame - 1:
@@ -73,7 +79,10 @@ def run_sequence(
     for p in poses:
         for m in modes:
             t0 = time.perf_counter()
-            lk = paper.assign(p, (-cfg.time.window_s, cfg.time.window_s)) if m == "paper" else sim.curve(p, m)
+            if m == "paper":
+                lk = paper.assign(p, (-cfg.time.window_s, cfg.time.window_s))
+            else:
+                lk = sim.curve(p, m, placement=None if placement is None else placement(p))
             timings.setdefault(f"similarity.{m}", []).append(time.perf_counter() - t0)
             liks[m].append(lk)
     return SequenceResult(frames, poses, rel, liks, timings)

@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from lidar_fg.guarantee.config import TimeConfig
 from lidar_fg.guarantee.deskew import push_back
 from lidar_fg.guarantee.likelihood import OffsetLikelihood, summarise
-from lidar_fg.guarantee.position import TargetPose
+from lidar_fg.guarantee.position import Placement, TargetPose
 from lidar_fg.pipeline.basemap import voxel_keys
 from lidar_fg.pipeline.clean import Region
 from lidar_fg.pipeline.motion import euclidean_clusters
@@ -229,20 +229,27 @@ class TimeSimilarity:
         variant: str = "continuous",
         window: tuple[float, float] | None = None,
         frames: np.ndarray | None = None,
+        placement: Placement | None = None,
     ) -> OffsetLikelihood:
         """The cost curve over candidate offsets in ``window`` (default stamp +- window_s) and its summary.
 
-        ``frames`` restricts the reference frames used (Figure 15: every k-th frame)."""
+        ``frames`` restricts the reference frames used (Figure 15: every k-th frame). ``placement``: where the
+        frame's points lie for each candidate offset (a navigated target, :mod:`lidar_fg.estimation.coupling`)
+        and the covariance of its position, which widens the sigma (see :meth:`pose_sigma`)."""
         cfg = self.cfg
         t0 = time.perf_counter()
         lo, hi = window if window is not None else (-cfg.window_s, cfg.window_s)
         s = pose.stamp
         Q, tq, _ = self.target_dynamic(pose)
         view = self.target_view(pose)
-        excl = pose.T_map_sensor[:2, 3]
         self._allowed = np.arange(len(self.ref.frames)) if frames is None else np.asarray(frames)
         informative_input = len(Q) >= cfg.min_dynamic_points
-        Q_tree = cKDTree(Q) if informative_input else None
+
+        def placed(d: float) -> tuple[np.ndarray, cKDTree, np.ndarray]:
+            """Target points, their tree and the sensor's xy for candidate offset ``d``."""
+            sh = np.zeros(3) if placement is None else placement.at(d)
+            return Q + sh, cKDTree(Q + sh), pose.T_map_sensor[:2, 3] + sh[:2]
+
         if variant == "frame":
             ks = self._allowed[(self.ref.times[self._allowed] - s >= lo) & (self.ref.times[self._allowed] - s <= hi)]
             offsets = self.ref.times[ks] - s
@@ -250,8 +257,9 @@ class TimeSimilarity:
             n_ref = np.zeros(len(offsets), np.int64)
             if informative_input:
                 for i, k in enumerate(ks):
+                    Qd, Qd_tree, excl = placed(float(offsets[i]))
                     P = self._reference_at(0.0, excl, view, False, k=int(k))
-                    cost[i], n_ref[i] = self._cost(Q, Q_tree, P), len(P)
+                    cost[i], n_ref[i] = self._cost(Qd, Qd_tree, P), len(P)
         elif variant == "continuous":
             evaluated: dict[float, tuple[float, int]] = {}
 
@@ -259,7 +267,8 @@ class TimeSimilarity:
                 for d in grid:
                     d = round(float(d), 6)
                     if d not in evaluated:
-                        evaluated[d] = self._cost_sliced(Q, tq, Q_tree, s + d, excl, view)
+                        Qd, Qd_tree, excl = placed(d)
+                        evaluated[d] = self._cost_sliced(Qd, tq, Qd_tree, s + d, excl, view)
 
             def grid(a: float, b: float, step: float) -> np.ndarray:
                 return np.arange(np.ceil(a / step - 1e-9), np.floor(b / step + 1e-9) + 1) * step
@@ -281,7 +290,35 @@ class TimeSimilarity:
         else:
             raise ValueError(f"variant must be frame or continuous, got {variant!r}")
         self._allowed = np.arange(len(self.ref.frames))
-        return summarise(pose.frame, s, variant, offsets, cost, n_ref, len(Q), cfg, time.perf_counter() - t0)
+        out = summarise(pose.frame, s, variant, offsets, cost, n_ref, len(Q), cfg, time.perf_counter() - t0)
+        if placement is not None and informative_input and np.isfinite(out.offset):
+            Qd, _, excl = placed(out.offset)
+            out.sigma_pose = self.pose_sigma(Qd, s + out.offset, excl, view, placement.covariance)
+            out.sigma = float(np.hypot(out.sigma, out.sigma_pose))
+        out.seconds = time.perf_counter() - t0
+        return out
 
-    def offset_likelihood(self, pose: TargetPose, window: tuple[float, float] | None = None) -> OffsetLikelihood:
-        return self.curve(pose, "continuous", window)
+    def pose_sigma(self, Q: np.ndarray, tau: float, exclude_xy: np.ndarray, view: Region, cov: np.ndarray) -> float:
+        """Offset sigma (s) that the target position's uncertainty ``cov`` (3x3, map) causes at reference time
+        ``tau``: displacing the target points by ``dx`` moves the best match by ``dt = J.dx`` with
+        ``J = sum_i v_i / sum_i |v_i|^2`` over the reference's moving points matched to them (least squares of
+        ``Q + dx = P + v t``); ``sqrt(J' cov J)``. Infinite when nothing matched moves."""
+        cfg = self.cfg
+        order = self._allowed[np.argsort(np.abs(self.mid[self._allowed] - tau))][: cfg.reference_frames_per_candidate]
+        P = [self.dyn[f].points + self.dyn[f].velocity * (tau - self.dyn[f].t_abs)[:, None] for f in order]
+        V = [self.dyn[f].velocity for f in order]
+        if not P or not sum(len(p) for p in P):
+            return float("inf")
+        P, V = np.vstack(P), np.vstack(V)
+        keep = view.contains(P) & (np.linalg.norm(P[:, :2] - exclude_xy, axis=1) > cfg.rig_radius_m)
+        d, _ = cKDTree(Q).query(P[keep], distance_upper_bound=cfg.truncation_m)
+        V = V[keep][np.isfinite(d)]
+        speed2 = float(np.sum(V**2))
+        if speed2 <= 0:
+            return float("inf")
+        J = V.sum(axis=0) / speed2
+        return float(np.sqrt(max(J @ cov @ J, 0.0)))
+
+    def offset_likelihood(self, pose: TargetPose, window: tuple[float, float] | None = None,
+                          placement: Placement | None = None) -> OffsetLikelihood:
+        return self.curve(pose, "continuous", window, placement=placement)

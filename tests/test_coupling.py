@@ -1,0 +1,76 @@
+"""Pose-time coupling: the registration's basin probe and where a navigated frame lies for a candidate offset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lidar_fg.estimation import Navigation
+from lidar_fg.estimation.coupling import placement
+from lidar_fg.estimation.factors import FactorConfig
+from lidar_fg.geometry import make_T
+from lidar_fg.guarantee import PoseConfig, TargetPose, register_target_frame
+from lidar_fg.registration import RegistrationResult, prepare
+from lidar_fg.types import Frame, GnssSeries
+
+
+def _corridor(rng: np.random.Generator, n: int = 20000) -> np.ndarray:
+    """Two walls at x = +-3 m and a floor, 60 m long along y: x and z are constrained, y is not."""
+    y = rng.uniform(-30, 30, n)
+    side = rng.integers(0, 3, n)
+    x = np.where(side == 0, -3.0, np.where(side == 1, 3.0, rng.uniform(-3, 3, n)))
+    z = np.where(side == 2, 0.0, rng.uniform(0, 3, n))
+    return np.column_stack([x, y, z]) + rng.normal(0, 0.005, (n, 3))
+
+
+def test_probe_measures_what_the_registration_keeps_of_its_start():
+    rng = np.random.default_rng(0)
+    cfg = PoseConfig()
+    map_cloud = prepare(_corridor(rng), cfg.registration)
+    T_true = make_T(t=[0.0, 0.0, 1.5])
+    frame = Frame(_corridor(rng, 8000) - T_true[:3, 3], 1_000_000_000, index=0)
+    T_init = make_T(t=[0.15, 0.25, 1.5])  # 15 cm off across the corridor, 25 cm along it
+    probes = np.array([[0.0, 0.3, 0.0], [0.3, 0.0, 0.0]])  # along (unconstrained) and across (constrained)
+    pose = register_target_frame(map_cloud, frame, T_init, cfg, probe=probes)
+    # across the corridor the registration converges from anywhere; along it, it keeps its start
+    assert abs(pose.T_map_sensor[0, 3]) < 0.02 and pose.T_map_sensor[1, 3] == pytest.approx(0.25, abs=0.05)
+    assert pose.retained[0] > 0.8 and pose.retained[1] < 0.1
+    # no information left along the corridor, the information across it kept (scaled by (1 - r)^2)
+    plain = register_target_frame(map_cloud, frame, T_init, cfg)
+    I, I0 = pose.result.information[3:, 3:], plain.result.information[3:, 3:]
+    assert I[1, 1] < 1e-6 * I0[1, 1]  # (the registered rotation tilts the probe axis in the body frame a hair)
+    assert I[0, 0] == pytest.approx((1 - pose.retained[1]) ** 2 * I0[0, 0], rel=1e-6)
+    np.testing.assert_array_equal(pose.probe, probes)
+
+
+def _pose(T: np.ndarray, info: np.ndarray, retained, probe) -> TargetPose:
+    res = RegistrationResult(T, info, 0.9, 0.05, True, 5, 500, 1.0, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0))
+    return TargetPose(0, 100.0, T, res, np.zeros((0, 3)), None, np.zeros(0, np.int64), 0.0, "",
+                      np.asarray(retained, float), None if probe is None else np.asarray(probe, float))
+
+
+def test_placement_follows_gnss_where_the_registration_kept_its_start():
+    # GNSS: 2 m/s along x on GNSS time, 2 cm; the registered pose is 0.3 m ahead of where GNSS puts t = 100.0
+    t = np.arange(95.0, 105.0, 0.1)
+    xyz = np.column_stack([2.0 * (t - 100.0), np.zeros_like(t), np.zeros_like(t)])
+    gnss = GnssSeries(t, xyz, np.full(len(t), 0.02))
+    nav = Navigation(gnss=gnss, gnss_smooth_s=0.0)
+    fcfg = FactorConfig()
+    T = make_T(t=[0.3, 0.05, 0.0])
+    info = np.diag([1e4] * 3 + [1e4, 1e4, 1e4])  # sigma 1 cm per axis (before inflation 1)
+    along, across = [0.3, 0.0, 0.0], [0.0, 0.3, 0.0]
+    p = placement(_pose(T, info, [1.0, 0.0], [along, across]), nav, fcfg, 1.0, 0.5)
+    for d in (-0.2, 0.0, 0.15):
+        # along x the frame goes where GNSS is at 100 + d; across (y) the registration stays
+        np.testing.assert_allclose(p.at(d), [2.0 * d - 0.3, 0.0, 0.0], atol=1e-9)
+    s = 0.02 * fcfg.gnss_sigma_inflation
+    assert p.covariance[0, 0] == pytest.approx(s**2) and p.covariance[1, 1] == pytest.approx(1e-4, rel=1e-3)
+    # half retained: half way between the two, variance blended
+    p = placement(_pose(T, info, [0.4, 0.0], [along, across]), nav, fcfg, 1.0, 0.5)
+    np.testing.assert_allclose(p.at(0.0), [0.4 * -0.3, 0.0, 0.0], atol=1e-9)
+    assert p.covariance[0, 0] == pytest.approx(0.6**2 * 1e-4 + 0.4**2 * s**2, rel=1e-3)
+    # not probed (a fixed target) or no GNSS: the registration for every offset, with its covariance
+    for q in (placement(_pose(T, info, [], None), nav, fcfg, 1.0, 0.5),
+              placement(_pose(T, info, [1.0, 0.0], [along, across]), Navigation(), fcfg, 1.0, 0.5)):
+        assert q.shift is None and np.allclose(q.at(0.3), 0.0)
+        np.testing.assert_allclose(np.diag(q.covariance), [1e-4] * 3, rtol=1e-3)
