@@ -192,7 +192,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from lidar_fg.bench.seeds import parse_seeds
 
     seeds = parse_seeds(args.seeds) if args.seeds else ()
-    run(args.names or None, out=Path(args.out), quick=args.quick, seeds=seeds, frames=args.frames or 0)
+    modes = tuple(m.strip() for m in args.modes.split(",") if m.strip()) if args.modes else ()
+    run(args.names or None, out=Path(args.out), quick=args.quick, seeds=seeds, frames=args.frames or 0, modes=modes)
     return 0
 
 
@@ -313,6 +314,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seeds", help="many-seed benchmarks (generality.*): N < 1001 (the first N evaluation "
                                    "seeds), one seed, 'A,B,...' or 'A-B'")
     s.add_argument("--frames", type=int, help="many-seed benchmarks: target frames per seed")
+    s.add_argument("--modes", help="many-seed benchmarks: comma-separated subset of their modes (generality: "
+                                   "offline,online,paper; default all)")
     s.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("demo", help="run the main job on an embedded default scenario")

@@ -29,7 +29,7 @@ from lidar_fg.estimation import (
     Smoother,
     SmootherConfig,
 )
-from lidar_fg.estimation.coupling import placement
+from lidar_fg.estimation.coupling import CoarseOffset, coarse_offset, placement
 from lidar_fg.estimation.factors import FactorConfig
 from lidar_fg.geometry import invert, orthonormalised
 from lidar_fg.guarantee import (
@@ -86,6 +86,12 @@ class SyncConfig(Config):
     # NEES ranges 50-16,000 across scenarios: one scalar cannot be honest everywhere).
     map_inflation: float = 4900.0
     odom_inflation: float = 570.0
+    # a navigated moving target's registration starts from GNSS at the offset where its frames, placed by GNSS and
+    # AHRS alone, best fit the static map (estimation.coupling.coarse_offset): offline once over the recording, online
+    # per frame while the clock's predicted sigma exceeds coarse_above_sigma_s
+    coarse_offset: bool = True
+    coarse_step_s: float = 0.02
+    coarse_above_sigma_s: float = 0.05
 
     choices = {"variant": ("frame", "continuous")}
 
@@ -232,18 +238,38 @@ def smooth_sequence(seq, stamps: np.ndarray, init, nav: Navigation, cfg: SyncCon
     return Smoother(cfg.smoother, nav, initial_pose=init.T_map_sensor[0]).run(meas)
 
 
+def _coarse_start(ref, frames, stamps, nav, init, window, cfg: SyncConfig) -> CoarseOffset | None:
+    """The map's coarse clock offset for a navigated moving target (:func:`coarse_offset`), or None."""
+    if init.method != "gnss_ahrs" or nav.track is None or not cfg.coarse_offset:
+        return None
+    return coarse_offset(ref.map_points, frames, stamps, nav, window, cfg.coarse_step_s)
+
+
 def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
     tgt = ds.target
+    T_init, coarse = init.T_map_sensor, None
+    with timings.timer("offline.coarse_offset"):
+        co = _coarse_start(ref, tgt, tgt.stamps, nav, init, (-cfg.similarity.time.window_s,
+                                                             cfg.similarity.time.window_s), cfg)
+    if co is not None and np.isfinite(co.offset):
+        coarse = co.offset
+        T_init = np.stack([pose_from_gnss_ahrs(s, coarse, nav.gnss, nav.ahrs, nav.lever_arm_sensor)
+                           for s in tgt.stamps])
+        log.info("coarse offset from the static map: %.3f s (contrast %.2f, %d frames); registration starts there",
+                 coarse, co.contrast, len(co.frames))
+    elif co is not None:
+        log.info("coarse offset from the static map: no clear minimum (contrast %.2f); registration starts at the "
+                 "raw stamps", co.contrast)
     with timings.timer("offline.stage_d"):
         seq = run_sequence(
             ref,
             tgt,
-            init.T_map_sensor,
+            T_init,
             cfg.similarity,
             modes=(cfg.variant,),
             rig_track_ids=init.rig.track_ids if init.rig else None,
             placement=_placer(nav, cfg.smoother.factors, cfg),
-            probes=[_probe(nav, init, s, cfg) for s in tgt.stamps],
+            probes=[_probe(nav, init, s + (coarse or 0.0), cfg) for s in tgt.stamps],
         )
     with timings.timer("offline.smoother"):
         res = smooth_sequence(seq, tgt.stamps, init, nav, cfg)
@@ -256,6 +282,7 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
         for s in seq.timings.get(k, []):
             timings.add(f"frame.{name}", s)
     return res.frames, {
+        "coarse_offset_s": coarse,
         "similarity": [lk.contrast for lk in liks],
         "ntp_steps_detected": res.n_steps,
         "sequence": seq,
@@ -281,10 +308,16 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
         while i_rig < len(rig_obs) and rig_obs[i_rig][0] <= frame.stamp + pred.offset + FRAME_PERIOD:
             sync.push_reference(*rig_obs[i_rig])  # what the reference has seen up to this frame's time
             i_rig += 1
-        T_init, twist = _predicted_pose(k, frame.stamp, pred.offset, estimates, init, nav)
+        start = pred.offset
+        if pred.sigma > cfg.coarse_above_sigma_s:  # the clock is not known yet: where the map says it is
+            with timings.timer("frame.coarse_offset"):
+                co = _coarse_start(ref, [frame], [frame.stamp], nav, init, pred.window, cfg)
+            if co is not None and np.isfinite(co.offset):
+                start = co.offset
+        T_init, twist = _predicted_pose(k, frame.stamp, start, estimates, init, nav)
         with timings.timer("frame.registration"):
             pose = register_target_frame(map_cloud, frame, T_init, cfg.similarity.pose, twist,
-                                         _probe(nav, init, frame.stamp + pred.offset, cfg))
+                                         _probe(nav, init, frame.stamp + start, cfg))
         rel = None
         if prev_pose is not None and cfg.similarity.relative:
             with timings.timer("frame.relative"):

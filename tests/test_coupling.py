@@ -69,8 +69,32 @@ def test_placement_follows_gnss_where_the_registration_kept_its_start():
     p = placement(_pose(T, info, [0.4, 0.0], [along, across]), nav, fcfg, 1.0, 0.5)
     np.testing.assert_allclose(p.at(0.0), [0.4 * -0.3, 0.0, 0.0], atol=1e-9)
     assert p.covariance[0, 0] == pytest.approx(0.6**2 * 1e-4 + 0.4**2 * s**2, rel=1e-3)
-    # not probed (a fixed target) or no GNSS: the registration for every offset, with its covariance
-    for q in (placement(_pose(T, info, [], None), nav, fcfg, 1.0, 0.5),
-              placement(_pose(T, info, [1.0, 0.0], [along, across]), Navigation(), fcfg, 1.0, 0.5)):
-        assert q.shift is None and np.allclose(q.at(0.3), 0.0)
-        np.testing.assert_allclose(np.diag(q.covariance), [1e-4] * 3, rtol=1e-3)
+    # not probed (a fixed target) or no GNSS: no placement, the registered pose as it is
+    assert placement(_pose(T, info, [], None), nav, fcfg, 1.0, 0.5) is None
+    assert placement(_pose(T, info, [1.0, 0.0], [along, across]), Navigation(), fcfg, 1.0, 0.5) is None
+
+
+def test_coarse_offset_finds_the_clock_where_the_frames_fit_the_map():
+    """Frames of a target driving at 5 m/s past random poles, stamped 0.3 s early: placed by GNSS at stamp + d
+    they fit the map only at d = 0.3 s (the raw stamp puts them 1.5 m off)."""
+    from lidar_fg.estimation.coupling import coarse_offset
+
+    rng = np.random.default_rng(1)
+    poles = np.column_stack([rng.uniform(-8, 8, 60), rng.uniform(-40, 40, 60)])
+    map_pts = np.vstack([np.column_stack([np.repeat(poles, 30, 0) + rng.normal(0, 0.05, (1800, 2)),
+                                          rng.uniform(0, 3, 1800)]),
+                         np.column_stack([rng.uniform(-8, 8, 4000), rng.uniform(-40, 40, 4000), np.zeros(4000)])])
+    t = np.arange(0.0, 6.0, 0.1)
+    gnss = GnssSeries(t, np.column_stack([np.zeros_like(t), 5.0 * (t - 3.0), np.zeros_like(t)]), np.full(len(t), 0.02))
+    nav = Navigation(gnss=gnss, gnss_smooth_s=0.0)
+    offset = 0.3
+    stamps = np.arange(1.0, 4.0, 0.1) - offset
+    frames = []
+    for s in stamps:
+        p = np.array([0.0, 5.0 * (s + offset - 3.0), 0.0])
+        near = map_pts[np.linalg.norm(map_pts[:, :2] - p[:2], axis=1) < 15]
+        frames.append(Frame(near - p, int(round(s * 1e9))))
+    co = coarse_offset(map_pts, frames, stamps, nav, (-0.6, 0.6))
+    assert co.offset == pytest.approx(offset, abs=0.021) and co.contrast > 0.2 and len(co.frames) == 8
+    # without navigation there is nothing to place the frames with
+    assert np.isnan(coarse_offset(map_pts, frames, stamps, Navigation(), (-0.6, 0.6)).offset)

@@ -30,6 +30,7 @@ import numpy as np
 
 from lidar_fg.bench.registry import BenchContext, benchmark, code_state
 from lidar_fg.bench.seeds import check_evaluation_seed, evaluation_seeds
+from lidar_fg.errors import ConfigError
 from lidar_fg.io.dataset import Dataset, load_dataset
 from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv, write_summary
 from lidar_fg.io.truth import read_scene
@@ -180,8 +181,9 @@ def is_lost(rec: dict) -> bool:
     return not honest_without_evidence(rec) and (not rec["offset_rmse_ms"] <= LOST_MS or not rec["assignment"] >= 0.5)
 
 
-def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
-    """Simulate one seed, run offline detect (its sync is the offline sync) and online sync, score both."""
+def run_seed(scenario: str, seed: int, frames: int, work: Path, modes: tuple[str, ...] = MODES) -> dict:
+    """Simulate one seed, run offline detect (its sync is the offline sync), online sync and the paper's method
+    (``modes``: a subset), score each."""
     from lidar_fg.integrity import DetectConfig, detect, write_detect_outputs
     from lidar_fg.sim import simulate
     from lidar_fg.sync import SyncConfig, synchronise, write_outputs
@@ -195,12 +197,12 @@ def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
     except Exception as e:  # the simulator failed on this seed: every mode is a crash of that seed
         err = {"error": f"simulate: {type(e).__name__}: {e}", "traceback": traceback.format_exc(limit=6)}
         rec["scene"] = {"reference": "?", "target": "?", "same_pattern": False, "target_mobile": False, "gnss": False}
-        for mode in MODES:
+        for mode in modes:
             rec[mode] = {**err, "fails": [f"crashed: {err['error']}"], "lost": True}
         rec["wall_s"] = {"simulate": time.perf_counter() - t0}
         return rec
     rec["wall_s"] = {"simulate": time.perf_counter() - t0}
-    for mode in MODES:
+    for mode in modes:
         t1 = time.perf_counter()
         out = work / mode
         try:
@@ -282,6 +284,9 @@ def run_generality(ctx: BenchContext, scenario: str) -> dict:
 
     seeds = ctx.seeds or evaluation_seeds(QUICK_SEEDS if ctx.quick else DEFAULT_SEEDS)
     frames = ctx.frames or (QUICK_FRAMES if ctx.quick else DEFAULT_FRAMES)
+    modes = tuple(m for m in MODES if m in ctx.modes) if ctx.modes else MODES  # offline first: online is judged by it
+    if unknown := sorted(set(ctx.modes) - set(MODES)):
+        raise ConfigError(f"generality modes are {', '.join(MODES)}; got {', '.join(unknown)}")
     for s in seeds:  # refuse before any work
         check_evaluation_seed(scenario, s)
     keep = ctx.keep / scenario if ctx.keep is not None else None
@@ -291,10 +296,11 @@ def run_generality(ctx: BenchContext, scenario: str) -> dict:
         path = keep / f"seed_{seed}.json" if keep is not None else None
         if path is not None and path.is_file():
             old = json.loads(path.read_text())
-            if old.get("code") == code and old.get("frames") == frames and "uncommitted" not in code:
+            if (old.get("code") == code and old.get("frames") == frames and "uncommitted" not in code
+                    and all(m in old for m in modes)):
                 records.append(old)
                 continue
-        rec = run_seed(scenario, seed, frames, ctx.tmp / f"{scenario}_s{seed}")
+        rec = run_seed(scenario, seed, frames, ctx.tmp / f"{scenario}_s{seed}", modes)
         ctx.add("seed", sum(rec["wall_s"].values()))
         if path is not None:  # strict JSON (NaN and inf as null), read back the same way as a reused record
             write_summary(path, rec)

@@ -64,6 +64,7 @@ class BenchContext(Timings):
     seeds: tuple[int, ...] = ()  # ``--seeds``: benchmarks over many seeds use these instead of their defaults
     frames: int = 0  # ``--frames``: sequence length instead of the benchmark's default (0: the default)
     keep: Path | None = None  # the output folder (``--out``): benchmarks may keep per-item records there
+    modes: tuple[str, ...] = ()  # ``--modes``: many-seed benchmarks run only these of their modes (() = all)
 
     def repeat(self, n: int) -> int:
         """``n`` repetitions, or a few when running quick (smoke) mode."""

@@ -32,11 +32,12 @@ def all_benchmarks() -> dict[str, Benchmark]:
 
 def run(
     patterns: list[str] | None = None, out: Path | None = None, quick: bool = False,
-    echo: Callable[[str], None] = print, seeds: tuple[int, ...] = (), frames: int = 0,
+    echo: Callable[[str], None] = print, seeds: tuple[int, ...] = (), frames: int = 0, modes: tuple[str, ...] = (),
 ) -> dict:
     """Run the benchmarks whose names match any glob in ``patterns``; write ``bench.json`` and ``bench.md``.
 
-    ``seeds`` and ``frames`` override the defaults of the benchmarks that run over many seeds (generality)."""
+    ``seeds``, ``frames`` and ``modes`` override the defaults of the benchmarks that run over many seeds
+    (generality)."""
     benches = all_benchmarks()
     chosen = [b for n, b in benches.items() if not patterns or any(fnmatch.fnmatch(n, p) for p in patterns)]
     if not chosen:
@@ -48,12 +49,14 @@ def run(
         "quick": quick,
         "seeds": list(seeds),
         "frames": int(frames),
+        "modes": list(modes),
         "benchmarks": {},
     }
     for b in chosen:
         echo(f"[bench] {b.name}: {b.description}")
         with tempfile.TemporaryDirectory(prefix="lidar_fg_bench_") as tmp:
-            ctx = BenchContext(tmp=Path(tmp), quick=quick, seeds=tuple(seeds), frames=int(frames), keep=out)
+            ctx = BenchContext(tmp=Path(tmp), quick=quick, seeds=tuple(seeds), frames=int(frames), keep=out,
+                               modes=tuple(modes))
             t0 = time.perf_counter()
             try:
                 metrics, error = b.func(ctx) or {}, None

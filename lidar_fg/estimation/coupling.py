@@ -13,11 +13,16 @@ pose coupling).
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
+from scipy.spatial import cKDTree
 
 from lidar_fg.estimation.factors import FactorConfig
 from lidar_fg.estimation.measurements import Navigation
 from lidar_fg.guarantee.position import Placement, TargetPose, translation_covariance
+from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
+from lidar_fg.pipeline.preprocess import PreprocessConfig, preprocess_target
 
 
 def gnss_sigmas(nav: Navigation, t: float, cfg: FactorConfig) -> np.ndarray | None:
@@ -29,16 +34,18 @@ def gnss_sigmas(nav: Navigation, t: float, cfg: FactorConfig) -> np.ndarray | No
 
 
 def placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflation: float,
-              max_retained: float) -> Placement:
+              max_retained: float) -> Placement | None:
     """The frame's position for candidate offsets (see the module docstring). Along each probed direction ``u``
     with retained fraction ``r`` the GNSS sensor position at ``stamp + d`` gets weight ``w = r`` (1 beyond
     ``max_retained``) against the registration, and variance ``(1 - w)^2 var_reg + w^2 var_gnss``; the other
     directions keep the registration's covariance (information / ``map_inflation``, as the map factor uses it).
-    Without probes or GNSS: the registration for every ``d`` (``shift`` None)."""
+    Without probes or GNSS (a fixed target, or one too slow for its clock to move it): None, the time match then
+    uses the registered pose as it is. (A fixed target's pose error is common to all its frames and its smoothed
+    pose far better than one frame's registration: that frame's covariance would not be its time match's.)"""
     cov = translation_covariance(pose, map_inflation)
     s_now = gnss_sigmas(nav, pose.stamp, cfg)
     if pose.probe is None or s_now is None:
-        return Placement(cov)
+        return None
     U = pose.probe / np.linalg.norm(pose.probe, axis=1, keepdims=True)
     w = np.where(pose.retained > max_retained, 1.0, pose.retained)
     rest = np.eye(3) - U.T @ U  # the probes are orthonormal (along and across the velocity)
@@ -56,3 +63,62 @@ def placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflatio
         return (w * (U @ (nav.track.position(t) - R @ lever - x_reg))) @ U
 
     return Placement(cov_out, shift)
+
+
+@dataclass
+class CoarseOffset:
+    """The clock offset at which a navigated target's frames, placed by GNSS and AHRS alone, best fit the static
+    map (:func:`coarse_offset`); ``offset`` NaN when no minimum stands out (``contrast`` below the threshold)."""
+
+    offset: float
+    offsets: np.ndarray = field(repr=False)
+    cost: np.ndarray = field(repr=False)  # summed over the sampled frames, per candidate
+    contrast: float = 0.0  # (median - min) / median of the summed cost
+    frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64), repr=False)
+
+
+def coarse_offset(map_points: np.ndarray, frames, stamps: np.ndarray, nav: Navigation, window: tuple[float, float],
+                  step: float = 0.02, n_frames: int = 8, n_points: int = 3000, truncation: float = 1.0,
+                  min_contrast: float = 0.05, preprocess: PreprocessConfig | None = None) -> CoarseOffset:
+    """Where the static map says the clock is, before any registration: for candidate offsets ``d`` in ``window``
+    (grid ``step``), ``n_frames`` of the target ``frames`` (indexable, with their ``stamps``) spread over them are
+    placed at GNSS(``stamp + d``) and AHRS(``stamp``) and scored by their truncated squared distance to
+    ``map_points``; the best ``d`` of the summed cost. A moving target's registration starts from that pose, so its
+    basin is not the raw stamp's (street development seed 201: 0.43 s at car speed, 4 m off, locked there). Needs
+    GNSS (else NaN)."""
+    offsets = np.arange(np.ceil(window[0] / step), np.floor(window[1] / step) + 1) * step
+    nothing = CoarseOffset(float("nan"), offsets, np.full(len(offsets), np.nan))
+    if nav.gnss is None or nav.track is None or not len(map_points):
+        return nothing
+    stamps = np.asarray(stamps, float)
+    covered = [k for k in range(len(stamps)) if nav.track.covers(stamps[k] + 0.5 * (window[0] + window[1]))]
+    if not covered:
+        return nothing
+    pick = np.unique(np.asarray(covered)[np.linspace(0, len(covered) - 1, min(n_frames, len(covered))).astype(int)])
+    tree = cKDTree(map_points)
+    rng = np.random.default_rng(0)
+    total = np.zeros(len(offsets))
+    used = []
+    for k in pick:
+        prep = preprocess_target(frames[int(k)], preprocess or PreprocessConfig(voxel_size=0.2), level=False)
+        pts = prep.points
+        if len(pts) < 50:
+            continue
+        dt = prep.t if prep.t is not None else np.zeros(len(pts))
+        if len(pts) > n_points:
+            sel = rng.choice(len(pts), n_points, replace=False)
+            pts, dt = pts[sel], dt[sel]
+        for i, d in enumerate(offsets):
+            # every point at its own time: a car moves a metre during a 10 Hz sweep
+            T = pose_from_gnss_ahrs(stamps[k], float(d), nav.gnss, nav.ahrs, nav.lever_arm_sensor)
+            moved = nav.gnss.position_at(stamps[k] + d + dt) - nav.gnss.position_at(stamps[k] + d)
+            moved[~np.isfinite(moved)] = 0.0
+            dist, _ = tree.query(pts @ T[:3, :3].T + T[:3, 3] + moved, distance_upper_bound=truncation)
+            total[i] += float(np.mean(np.minimum(dist, truncation) ** 2))
+        used.append(int(k))
+    if not used:
+        return nothing
+    med, i = float(np.median(total)), int(np.argmin(total))
+    contrast = (med - float(total[i])) / med if med > 0 else 0.0
+    best = float(offsets[i]) if contrast >= min_contrast else float("nan")
+    return CoarseOffset(best, offsets, total, contrast, np.asarray(used))
