@@ -178,7 +178,8 @@ def is_lost(rec: dict) -> bool:
     said so itself (:func:`honest_without_evidence`)."""
     if "error" in rec:
         return True
-    return not honest_without_evidence(rec) and (not rec["offset_rmse_ms"] <= LOST_MS or not rec["assignment"] >= 0.5)
+    return not honest_without_evidence(rec) and (not _f(rec["offset_rmse_ms"]) <= LOST_MS
+                                                 or not _f(rec["assignment"]) >= 0.5)
 
 
 def run_seed(scenario: str, seed: int, frames: int, work: Path, modes: tuple[str, ...] = MODES) -> dict:
