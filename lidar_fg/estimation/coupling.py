@@ -19,7 +19,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from lidar_fg.estimation.factors import FactorConfig
-from lidar_fg.estimation.measurements import Navigation
+from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.guarantee.position import Placement, TargetPose, translation_covariance
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
 from lidar_fg.pipeline.preprocess import PreprocessConfig, preprocess_target
@@ -122,3 +122,27 @@ def coarse_offset(map_points: np.ndarray, frames, stamps: np.ndarray, nav: Navig
     contrast = (med - float(total[i])) / med if med > 0 else 0.0
     best = float(offsets[i]) if contrast >= min_contrast else float("nan")
     return CoarseOffset(best, offsets, total, contrast, np.asarray(used))
+
+
+def single_frame_offset_sigma(m: FrameMeasurements, nav: Navigation, offset: float, cfg: FactorConfig,
+                              min_speed: float = 0.2) -> float:
+    """The offset sigma (s) that one frame's map registration and GNSS give on their own: the position sigmas
+    along the GNSS velocity over the speed. The graph's marginal for a frame without time evidence of its own
+    (``unverifiable``) averages this over many frames as if their registration errors were independent; they are
+    not (one deck, one facade, one bias: rooftop development seed 203 was 70 ms off with sigma 14 ms), so such a
+    frame's sigma is at least this. 0 when the target is slower than ``min_speed`` or lacks map or GNSS."""
+    if not m.has_map or nav.track is None:
+        return 0.0
+    t = m.stamp + offset
+    if not np.isfinite(t) or not nav.track.covers(t, cfg.gnss_max_gap):
+        return 0.0
+    v = nav.track.velocity(t)
+    speed = float(np.linalg.norm(v))
+    s = gnss_sigmas(nav, t, cfg)
+    if speed < min_speed or s is None:
+        return 0.0
+    info = m.map_information
+    cov = np.linalg.inv(info + np.eye(6) * 1e-9 * max(np.trace(info), 1.0))[3:, 3:]
+    R = m.T_map_sensor[:3, :3]
+    u = v / speed
+    return float(np.sqrt(u @ (R @ cov @ R.T) @ u + u @ np.diag(s**2) @ u) / speed)

@@ -28,11 +28,13 @@ import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockPrediction, ClockTracker
+from lidar_fg.estimation.coupling import single_frame_offset_sigma
 from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
 from lidar_fg.estimation.factors import PPM, B, D, FactorBuilder, FactorConfig, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
 from lidar_fg.timing import Timings
+from lidar_fg.types import FrameStatus
 
 
 @dataclass
@@ -181,7 +183,10 @@ class OnlineSynchronizer:
         self._bias_sigma = float(np.sqrt(max(off_var - self.cfg.factors.jitter_sigma**2, 0.0)))
         cov = s.marginalCovariance(X(k)) if self.cfg.pose_covariance else None
         st = frame_status(used, m.has_time_match)
-        return FrameEstimate(m.frame, m.stamp, offset, float(np.sqrt(off_var)), pose, cov, st,
+        sigma = float(np.sqrt(off_var))
+        if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
+            sigma = float(np.hypot(sigma, single_frame_offset_sigma(m, self.nav, offset, self.cfg.factors)))
+        return FrameEstimate(m.frame, m.stamp, offset, sigma, pose, cov, st,
                              nis=float("nan") if gate is None else gate.nis, used=used, reason=status_reason(st, m))
 
     def _restart(self, m: FrameMeasurements, ff, gate, T_guess: np.ndarray, offset_guess: float,

@@ -21,10 +21,12 @@ import numpy as np
 
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
+from lidar_fg.estimation.coupling import single_frame_offset_sigma
 from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
 from lidar_fg.estimation.factors import FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
+from lidar_fg.types import FrameStatus
 
 log = logging.getLogger(__name__)
 
@@ -208,6 +210,9 @@ class Smoother:
             off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
             cov = marg.marginalCovariance(X(k)) if marg else None
             st = frame_status(used[k], m.has_time_match)
+            if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
+                off_sigma = float(np.hypot(off_sigma, single_frame_offset_sigma(m, nav, result.atDouble(O(k)),
+                                                                                 cfg.factors)))
             out.append(FrameEstimate(m.frame, m.stamp, result.atDouble(O(k)), off_sigma,
                                      result.atPose3(X(k)).matrix(), cov, st, used=used[k],
                                      reason=status_reason(st, m)))

@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lidar_fg.config import Config
+from lidar_fg.guarantee.time_refine import TimeRefineConfig
 from lidar_fg.pipeline.preprocess import PreprocessConfig
 from lidar_fg.registration import RegistrationConfig
 
@@ -64,6 +65,7 @@ class TimeConfig(Config):
     # 9.0: 30 % of |z| > 3 are outliers, which the graph's Huber kernel takes). `python scripts/calibrate_sync.py
     # DATASET`; see docs/sync.md for the end-to-end offset NEES before/after.
     sigma_floor_s: float = 0.002
+    refine: TimeRefineConfig = field(default_factory=TimeRefineConfig)  # Gauss-Newton on co-visible surfaces
 
 
 @dataclass

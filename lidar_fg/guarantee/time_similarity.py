@@ -25,6 +25,7 @@ from lidar_fg.guarantee.config import TimeConfig
 from lidar_fg.guarantee.deskew import push_back
 from lidar_fg.guarantee.likelihood import OffsetLikelihood, summarise
 from lidar_fg.guarantee.position import Placement, TargetPose
+from lidar_fg.guarantee.time_refine import TimeRefinement, normals, refine_offset
 from lidar_fg.pipeline.basemap import voxel_keys
 from lidar_fg.pipeline.clean import Region
 from lidar_fg.pipeline.motion import euclidean_clusters
@@ -60,9 +61,11 @@ class PersistenceFilter:
 
 @dataclass
 class _RefFrameDyn:
-    points: np.ndarray  # moving points (map), rig removed
+    points: np.ndarray  # moving points (map), rig removed, pushed back by surface_offset_m
     t_abs: np.ndarray  # their reference-clock times
     velocity: np.ndarray  # (n, 3) track velocity of each point's cluster (0 when untracked)
+    raw: np.ndarray  # the same points where they were measured
+    normals: np.ndarray  # (n, 3) their surface normals, oriented toward the reference scanner
 
 
 class TimeSimilarity:
@@ -92,11 +95,14 @@ class TimeSimilarity:
                 v.append(np.tile(vel.get((c.track, k), np.zeros(3)), (len(c.index), 1)))
             idx = np.concatenate(idx) if idx else np.zeros(0, np.int64)
             tp = fr.t[idx] if fr.t is not None else np.full(len(idx), 0.05)
+            raw = fr.points[idx]
             self.dyn.append(
                 _RefFrameDyn(
-                    push_back(fr.points[idx], self.origin, self.cfg.surface_offset_m),
+                    push_back(raw, self.origin, self.cfg.surface_offset_m),
                     ref.times[k] + tp,
                     np.vstack(v) if v else np.zeros((0, 3)),
+                    raw,
+                    normals(raw, self.origin, self.cfg.refine.normal_neighbors),
                 )
             )
         self.mid = np.array(
@@ -291,12 +297,41 @@ class TimeSimilarity:
             raise ValueError(f"variant must be frame or continuous, got {variant!r}")
         self._allowed = np.arange(len(self.ref.frames))
         out = summarise(pose.frame, s, variant, offsets, cost, n_ref, len(Q), cfg, time.perf_counter() - t0)
+        if variant == "continuous" and cfg.refine.enabled and out.informative:
+            self._refine(pose, out, tq, view, placement)
         if placement is not None and informative_input and np.isfinite(out.offset):
             Qd, _, excl = placed(out.offset)
             out.sigma_pose = self.pose_sigma(Qd, s + out.offset, excl, view, placement.covariance)
             out.sigma = float(np.hypot(out.sigma, out.sigma_pose))
         out.seconds = time.perf_counter() - t0
         return out
+
+    def _refine(self, pose: TargetPose, out: OffsetLikelihood, tq: np.ndarray, view: Region,
+                placement: Placement | None) -> None:
+        """Gauss-Newton refinement of the curve's peak on co-visible moving surfaces (:mod:`time_refine`);
+        ``out`` takes the refined offset and sigma when it succeeds (``out.refinement`` either way)."""
+        cfg = self.cfg
+        _, _, idx = self.target_dynamic(pose)
+        q = pose.points_map[idx]
+        sensor = pose.T_map_sensor[:3, 3]
+        tau = pose.stamp + out.offset + float(np.mean(tq)) if len(tq) else pose.stamp + out.offset
+        order = self._allowed[np.argsort(np.abs(self.mid[self._allowed] - tau))][: cfg.reference_frames_per_candidate]
+        parts = [self.dyn[f] for f in order if len(self.dyn[f].raw)]
+        if not parts:
+            out.refinement = TimeRefinement(False, why="no reference moving points near the peak")
+            return
+        P = np.vstack([d.raw for d in parts])
+        T = np.concatenate([d.t_abs for d in parts])
+        V = np.vstack([d.velocity for d in parts])
+        N = np.vstack([d.normals for d in parts])
+        sh0 = np.zeros(3) if placement is None else placement.at(out.offset)
+        keep = view.contains(P) & (np.linalg.norm(P[:, :2] - (sensor[:2] + sh0[:2]), axis=1) > cfg.rig_radius_m)
+        ref = (P[keep], T[keep], V[keep], N[keep])
+        res = refine_offset(q, tq, normals(q, sensor, cfg.refine.normal_neighbors), pose.stamp, out.offset, ref,
+                            cfg.refine, None if placement is None else placement.at)
+        out.refinement = res
+        if res.ok:
+            out.offset, out.sigma = res.offset, max(res.sigma, cfg.sigma_floor_s)
 
     def pose_sigma(self, Q: np.ndarray, tau: float, exclude_xy: np.ndarray, view: Region, cov: np.ndarray) -> float:
         """Offset sigma (s) that the target position's uncertainty ``cov`` (3x3, map) causes at reference time
