@@ -208,7 +208,8 @@ def _probe(nav: Navigation, init: TargetInit, t: float, cfg: SyncConfig) -> np.n
     if speed < PROBE_MIN_SPEED:
         return None
     along = np.array([v[0], v[1], 0.0]) / speed
-    return np.stack([along, np.array([-along[1], along[0], 0.0])]) * cfg.similarity.pose.probe_m
+    probes = [along, np.array([-along[1], along[0], 0.0])] if cfg.similarity.pose.probe_across else [along]
+    return np.stack(probes) * cfg.similarity.pose.probe_m
 
 
 def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: SyncConfig) -> FrameMeasurements:

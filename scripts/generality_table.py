@@ -3,13 +3,14 @@
     .venv/bin/python scripts/generality_table.py            # rewrite the README section
     .venv/bin/python scripts/generality_table.py --check    # exit 1 when the README is out of date
 
-Reads every ``benchmarks/results/generality*/bench.json`` (one per run, each with its code state) and writes
-the table and the list of failing seeds between the README's ``generality:begin`` / ``generality:end``
-markers.
+Reads every ``bench.json`` under ``benchmarks/results/`` whose benchmarks are generality ones (one per run, each
+with its code state) and writes, per code state (newest first), the table and the list of failing seeds between
+the README's ``generality:begin`` / ``generality:end`` markers.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -24,8 +25,18 @@ def updated_readme(readme: str) -> str:
         raise SystemExit(f"README.md has no {BEGIN} ... {END} section")
     head, rest = readme.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    results = sorted((ROOT / "benchmarks" / "results").glob("generality*/bench.json"))
-    return head + BEGIN + "\n" + readme_section(results, ROOT) + END + tail
+    groups: dict[str, list[Path]] = {}
+    dates: dict[str, str] = {}
+    for p in sorted((ROOT / "benchmarks" / "results").glob("**/bench.json")):
+        res = json.loads(p.read_text())
+        if not any(k.startswith("generality.") for k in res.get("benchmarks", {})):
+            continue
+        groups.setdefault(res["code"], []).append(p)
+        dates[res["code"]] = max(dates.get(res["code"], ""), res["date"])
+    parts = []
+    for code in sorted(groups, key=lambda c: dates[c], reverse=True):
+        parts.append(f"#### Code {code} ({dates[code]})\n\n" + readme_section(groups[code], ROOT))
+    return head + BEGIN + "\n" + ("\n".join(parts) if parts else "No generality results kept yet.\n") + END + tail
 
 
 def main(argv: list[str]) -> int:

@@ -25,7 +25,7 @@ def _corridor(rng: np.random.Generator, n: int = 20000) -> np.ndarray:
 
 def test_probe_measures_what_the_registration_keeps_of_its_start():
     rng = np.random.default_rng(0)
-    cfg = PoseConfig()
+    cfg = PoseConfig(probe_scales_information=True)
     map_cloud = prepare(_corridor(rng), cfg.registration)
     T_true = make_T(t=[0.0, 0.0, 1.5])
     frame = Frame(_corridor(rng, 8000) - T_true[:3, 3], 1_000_000_000, index=0)
@@ -41,6 +41,10 @@ def test_probe_measures_what_the_registration_keeps_of_its_start():
     assert I[1, 1] < 1e-6 * I0[1, 1]  # (the registered rotation tilts the probe axis in the body frame a hair)
     assert I[0, 0] == pytest.approx((1 - pose.retained[1]) ** 2 * I0[0, 0], rel=1e-6)
     np.testing.assert_array_equal(pose.probe, probes)
+    # by default the probe only measures (the time match's placement uses it); the map factor keeps its information
+    kept = register_target_frame(map_cloud, frame, T_init, PoseConfig(), probe=probes)
+    np.testing.assert_allclose(kept.result.information, plain.result.information)
+    np.testing.assert_allclose(kept.retained, pose.retained, atol=0.05)
 
 
 def _pose(T: np.ndarray, info: np.ndarray, retained, probe) -> TargetPose:

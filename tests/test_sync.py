@@ -134,7 +134,9 @@ def test_online_outage_is_unverifiable_with_growing_sigma(outage):
     status, sigma = rows["status"], rows["offset_sigma"]
     assert np.isfinite(rows["offset"]).all() and np.isfinite(sigma).all()  # no skipped frame, always an estimate
     inside = np.arange(OUTAGE[0] + 3, OUTAGE[1])  # 3 frames of margin: rig sightings and matches just before the gap
-    assert np.all(status[inside] == "unverifiable"), status[inside]
+    # no frame claims a clock in the gap: unverifiable, or rejected where a match against the sweeps after the gap
+    # (inside the predicted window near its end) contradicted the clock
+    assert np.all(np.isin(status[inside], ["unverifiable", "rejected"])), status[inside]
     # only the clock model carries the offset through the outage: its sigma grows frame by frame
     # (measured: 18.6 ms at frame 3 -> 67.7 ms at frame 20, no reference evidence from frame 3 to 20)
     assert np.all(np.diff(sigma[inside]) > 0), sigma[inside]

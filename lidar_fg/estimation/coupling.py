@@ -120,7 +120,10 @@ def coarse_offset(map_points: np.ndarray, frames, stamps: np.ndarray, nav: Navig
         return nothing
     med, i = float(np.median(total)), int(np.argmin(total))
     contrast = (med - float(total[i])) / med if med > 0 else 0.0
-    best = float(offsets[i]) if contrast >= min_contrast else float("nan")
+    # a minimum on the window's edge is a slope, not a fit (randomised evaluation seed 1002: -0.6 s at the edge,
+    # truth +0.02 s; trusted, it locked the clock 0.6 s off)
+    interior = 2 <= i <= len(total) - 3
+    best = float(offsets[i]) if contrast >= min_contrast and interior else float("nan")
     return CoarseOffset(best, offsets, total, contrast, np.asarray(used))
 
 
@@ -133,6 +136,7 @@ def single_frame_offset_sigma(m: FrameMeasurements, nav: Navigation, offset: flo
     frame's sigma is at least this. 0 when the target is slower than ``min_speed`` or lacks map or GNSS."""
     if not m.has_map or nav.track is None:
         return 0.0
+    cap = cfg.prior_offset_sigma  # a frame whose own map says nothing along the velocity: no more than the prior
     t = m.stamp + offset
     if not np.isfinite(t) or not nav.track.covers(t, cfg.gnss_max_gap):
         return 0.0
@@ -145,4 +149,4 @@ def single_frame_offset_sigma(m: FrameMeasurements, nav: Navigation, offset: flo
     cov = np.linalg.inv(info + np.eye(6) * 1e-9 * max(np.trace(info), 1.0))[3:, 3:]
     R = m.T_map_sensor[:3, :3]
     u = v / speed
-    return float(np.sqrt(u @ (R @ cov @ R.T) @ u + u @ np.diag(s**2) @ u) / speed)
+    return float(min(np.sqrt(u @ (R @ cov @ R.T) @ u + u @ np.diag(s**2) @ u) / speed, cap))

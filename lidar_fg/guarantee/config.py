@@ -28,6 +28,10 @@ class PoseConfig(Config):
     lever_m: float = 10.0  # rotation -> displacement scale used to compare rotation and translation information
     probe_m: float = 0.3  # a navigated target's frames are registered again from the initial pose moved this far
     # along the velocity, to measure how much of its start the registration keeps (position.probe_basin); 0: off
+    probe_across: bool = True  # probe across the velocity too
+    probe_scales_information: bool = False  # also scale the map factor's information along a probe by (1 - r)^2
+    # (off: measured worse on every development seed it changed, e.g. rooftop seed 1, 22 frames: 24.6 vs 7.8 ms; the
+    # probe then only places the frame for the time match, see estimation.coupling.placement)
     max_retained: float = 0.5  # keeping more than this fraction of the start: no information along the velocity
 
 

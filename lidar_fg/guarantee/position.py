@@ -145,8 +145,9 @@ def probe_basin(
     over decimetres and the result stays near wherever it started, though the curvature claims centimetres. For a
     navigated target the start is GNSS at a guessed time, so that bias moves the offset (docs/similarity.md, pose
     coupling). Registered again from ``T_init + probe``, the result moves by ``r |probe|`` along it
-    (``x = (1 - r) x_true + r x_init`` to first order): the information along the probe is scaled by ``(1 - r)^2``,
-    and removed beyond ``cfg.max_retained``. Returns (result, r); r is NaN when the probe did not register."""
+    (``x = (1 - r) x_true + r x_init`` to first order). With ``cfg.probe_scales_information`` the information along
+    the probe is scaled by ``(1 - r)^2`` and removed beyond ``cfg.max_retained`` (off by default: the placement of
+    the time match uses ``r``). Returns (result, r); r is NaN when the probe did not register."""
     T_b = T_init.copy()
     T_b[:3, 3] += probe
     res_b = register(map_cloud, pts, T_b, cfg.registration)
@@ -159,6 +160,8 @@ def probe_basin(
     u = probe / n
     r = float(np.clip((Tb[:3, 3] - T[:3, 3]) @ u / n, 0.0, 1.0))
     scale = 1.0 - r if r <= cfg.max_retained else 0.0
+    if not cfg.probe_scales_information:
+        scale = 1.0
     e = np.concatenate([np.zeros(3), T[:3, :3].T @ u])  # the probe direction in the body tangent [rot, trans]
     A = np.eye(6) + (scale - 1.0) * np.outer(e, e)
     return replace(res, information=A @ res.information @ A), r

@@ -105,6 +105,10 @@ class TimeSimilarity:
                     normals(raw, self.origin, self.cfg.refine.normal_neighbors),
                 )
             )
+        # only reference sweeps around an instant are moved to it: across a gap in the reference the nearest sweeps
+        # are far, and moving them along their velocity that far is a guess, not a measurement (a reference outage
+        # gave informative matches inside the gap)
+        self._reach = 1.5 * (float(np.median(np.diff(ref.times))) if len(ref.times) > 1 else 0.1)
         self.mid = np.array(
             [np.mean(d.t_abs) if len(d.t_abs) else t + 0.05 for d, t in zip(self.dyn, ref.times, strict=True)]
         )
@@ -170,15 +174,17 @@ class TimeSimilarity:
         return Region.from_points(pose.points_map, self.cfg.region_cell_m, 1)
 
     # -- reference at candidate times ---------------------------------------------------------------------
+    def _frames_near(self, tau: float) -> list[int]:
+        """The (allowed) reference sweeps nearest to reference time ``tau``, at most ``reference_frames_per_candidate``
+        and none farther than 1.5 sweep periods."""
+        n = self.cfg.reference_frames_per_candidate
+        near = self._allowed[np.argsort(np.abs(self.mid[self._allowed] - tau))][:n]
+        return [int(f) for f in near if abs(self.mid[f] - tau) <= self._reach]
+
     def _reference_at(self, tau: float, exclude_xy: np.ndarray, view: Region, shift: bool, k: int | None = None):
         """Reference moving points predicted at reference time ``tau`` (or frame ``k`` as it is)."""
         cfg = self.cfg
-        if k is not None:
-            frames = [k]
-        else:
-            allowed = self._allowed
-            order = allowed[np.argsort(np.abs(self.mid[allowed] - tau))]
-            frames = order[: cfg.reference_frames_per_candidate]
+        frames = [k] if k is not None else self._frames_near(tau)
         parts = []
         for f in frames:
             d = self.dyn[f]
@@ -315,8 +321,7 @@ class TimeSimilarity:
         q = pose.points_map[idx]
         sensor = pose.T_map_sensor[:3, 3]
         tau = pose.stamp + out.offset + float(np.mean(tq)) if len(tq) else pose.stamp + out.offset
-        order = self._allowed[np.argsort(np.abs(self.mid[self._allowed] - tau))][: cfg.reference_frames_per_candidate]
-        parts = [self.dyn[f] for f in order if len(self.dyn[f].raw)]
+        parts = [self.dyn[f] for f in self._frames_near(tau) if len(self.dyn[f].raw)]
         if not parts:
             out.refinement = TimeRefinement(False, why="no reference moving points near the peak")
             return
@@ -339,7 +344,7 @@ class TimeSimilarity:
         ``J = sum_i v_i / sum_i |v_i|^2`` over the reference's moving points matched to them (least squares of
         ``Q + dx = P + v t``); ``sqrt(J' cov J)``. Infinite when nothing matched moves."""
         cfg = self.cfg
-        order = self._allowed[np.argsort(np.abs(self.mid[self._allowed] - tau))][: cfg.reference_frames_per_candidate]
+        order = self._frames_near(tau)
         P = [self.dyn[f].points + self.dyn[f].velocity * (tau - self.dyn[f].t_abs)[:, None] for f in order]
         V = [self.dyn[f].velocity for f in order]
         if not P or not sum(len(p) for p in P):

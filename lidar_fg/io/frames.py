@@ -234,21 +234,33 @@ def _read_o3d(path: Path, stamp_ns: int) -> Frame:
     if path.suffix.lower() == ".pcd":
         h = _check_pcd(path, data)
         n = h["n"]
-        if h["kind"] == "binary" and n:  # numpy is ~20x faster than Open3D for uncompressed binary PCD
+        if h["kind"] == "binary":  # numpy is ~20x faster than Open3D for uncompressed binary PCD
             a = np.frombuffer(data, dtype=_pcd_dtype(path, h), count=n, offset=h["body_start"])
             xyz = np.column_stack([a["x"], a["y"], a["z"]])
             fields = {k: a[k].copy() for k in a.dtype.names if k not in ("x", "y", "z") and not k.startswith("_pad")}
             return frame_from_fields(path, xyz, fields, stamp_ns)
     else:
         n = _check_ply(path, data)
-    if n == 0:
-        return frame_from_fields(path, np.zeros((0, 3)), {}, stamp_ns)
+    if n == 0:  # an empty cloud keeps its declared fields (fuzz: an empty PLY with t read back without t)
+        return frame_from_fields(path, np.zeros((0, 3)), {k: np.zeros(0) for k in _ply_fields(data)}, stamp_ns)
     pc = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in pc.point or len(pc.point.positions) != n:
         got = len(pc.point.positions) if "positions" in pc.point else 0
         raise InputError(f"corrupt file: header declares {n} points, Open3D read {got}", path)
     fields = {k: _squeeze(v.numpy()) for k, v in pc.point.items() if k != "positions"}
     return frame_from_fields(path, pc.point.positions.numpy(), fields, stamp_ns)
+
+
+def _ply_fields(data: bytes) -> list[str]:
+    """Scalar properties of a PLY header's vertex element other than x, y, z."""
+    out, in_vertex = [], False
+    for line in data[: data.find(b"end_header")].decode("ascii", "replace").splitlines():
+        p = line.split()
+        if p[:1] == ["element"]:
+            in_vertex = p[1:2] == ["vertex"]
+        elif in_vertex and p[:1] == ["property"] and len(p) == 3 and p[2] not in ("x", "y", "z"):
+            out.append(p[2])
+    return out
 
 
 def _read_npz(path: Path, stamp_ns: int) -> Frame:
