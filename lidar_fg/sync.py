@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from lidar_fg.config import Config
 from lidar_fg.errors import InputError
@@ -239,11 +240,11 @@ def smooth_sequence(seq, stamps: np.ndarray, init, nav: Navigation, cfg: SyncCon
     return Smoother(cfg.smoother, nav, initial_pose=init.T_map_sensor[0]).run(meas)
 
 
-def _coarse_start(ref, frames, stamps, nav, init, window, cfg: SyncConfig) -> CoarseOffset | None:
+def _coarse_start(ref, frames, stamps, nav, init, window, cfg: SyncConfig, tree=None) -> CoarseOffset | None:
     """The map's coarse clock offset for a navigated moving target (:func:`coarse_offset`), or None."""
     if init.method != "gnss_ahrs" or nav.track is None or not cfg.coarse_offset:
         return None
-    return coarse_offset(ref.map_points, frames, stamps, nav, window, cfg.coarse_step_s)
+    return coarse_offset(ref.map_points, frames, stamps, nav, window, cfg.coarse_step_s, tree=tree)
 
 
 def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
@@ -297,6 +298,7 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
     sim = TimeSimilarity(ref, cfg.similarity.time, init.rig.track_ids if init.rig else None)
     rig_obs = sorted(_rig_observations(init, cfg.rig_sigma), key=lambda o: o[0])
     place = _placer(nav, cfg.online.factors, cfg)
+    map_tree = None  # the static map's KD-tree for the coarse offset, built on first use
     estimates: list[FrameEstimate] = []
     contrast: list[float] = []
     poses, rels, liks = [], [], []
@@ -310,9 +312,12 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
             sync.push_reference(*rig_obs[i_rig])  # what the reference has seen up to this frame's time
             i_rig += 1
         start = pred.offset
-        if pred.sigma > cfg.coarse_above_sigma_s:  # the clock is not known yet: where the map says it is
+        # the clock is not known yet: where the map says it is (a navigated moving target only)
+        if pred.sigma > cfg.coarse_above_sigma_s and init.method == "gnss_ahrs" and nav.track is not None:
             with timings.timer("frame.coarse_offset"):
-                co = _coarse_start(ref, [frame], [frame.stamp], nav, init, pred.window, cfg)
+                if map_tree is None:
+                    map_tree = cKDTree(ref.map_points)
+                co = _coarse_start(ref, [frame], [frame.stamp], nav, init, pred.window, cfg, map_tree)
             if co is not None and np.isfinite(co.offset):
                 start = co.offset
         T_init, twist = _predicted_pose(k, frame.stamp, start, estimates, init, nav)

@@ -79,13 +79,14 @@ class CoarseOffset:
 
 def coarse_offset(map_points: np.ndarray, frames, stamps: np.ndarray, nav: Navigation, window: tuple[float, float],
                   step: float = 0.02, n_frames: int = 8, n_points: int = 3000, truncation: float = 1.0,
-                  min_contrast: float = 0.05, preprocess: PreprocessConfig | None = None) -> CoarseOffset:
+                  min_contrast: float = 0.05, preprocess: PreprocessConfig | None = None,
+                  tree: cKDTree | None = None) -> CoarseOffset:
     """Where the static map says the clock is, before any registration: for candidate offsets ``d`` in ``window``
     (grid ``step``), ``n_frames`` of the target ``frames`` (indexable, with their ``stamps``) spread over them are
     placed at GNSS(``stamp + d``) and AHRS(``stamp``) and scored by their truncated squared distance to
     ``map_points``; the best ``d`` of the summed cost. A moving target's registration starts from that pose, so its
     basin is not the raw stamp's (street development seed 201: 0.43 s at car speed, 4 m off, locked there). Needs
-    GNSS (else NaN)."""
+    GNSS (else NaN). ``tree``: a prebuilt ``cKDTree(map_points)`` (online, called per frame)."""
     offsets = np.arange(np.ceil(window[0] / step), np.floor(window[1] / step) + 1) * step
     nothing = CoarseOffset(float("nan"), offsets, np.full(len(offsets), np.nan))
     if nav.gnss is None or nav.track is None or not len(map_points):
@@ -95,7 +96,7 @@ def coarse_offset(map_points: np.ndarray, frames, stamps: np.ndarray, nav: Navig
     if not covered:
         return nothing
     pick = np.unique(np.asarray(covered)[np.linspace(0, len(covered) - 1, min(n_frames, len(covered))).astype(int)])
-    tree = cKDTree(map_points)
+    tree = tree if tree is not None else cKDTree(map_points)
     rng = np.random.default_rng(0)
     total = np.zeros(len(offsets))
     used = []
