@@ -78,7 +78,7 @@ class CoarseOffset:
 
 
 def coarse_offset(map_points: np.ndarray, frames, stamps: np.ndarray, nav: Navigation, window: tuple[float, float],
-                  step: float = 0.02, n_frames: int = 8, n_points: int = 3000, truncation: float = 1.0,
+                  step: float = 0.02, n_frames: int = 8, n_points: int = 1000, truncation: float = 1.0,
                   min_contrast: float = 0.05, preprocess: PreprocessConfig | None = None,
                   tree: cKDTree | None = None) -> CoarseOffset:
     """Where the static map says the clock is, before any registration: for candidate offsets ``d`` in ``window``
