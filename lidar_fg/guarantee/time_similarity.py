@@ -252,7 +252,7 @@ class TimeSimilarity:
         t0 = time.perf_counter()
         lo, hi = window if window is not None else (-cfg.window_s, cfg.window_s)
         s = pose.stamp
-        Q, tq, _ = self.target_dynamic(pose)
+        Q, tq, idx = self.target_dynamic(pose)
         view = self.target_view(pose)
         self._allowed = np.arange(len(self.ref.frames)) if frames is None else np.asarray(frames)
         informative_input = len(Q) >= cfg.min_dynamic_points
@@ -304,7 +304,7 @@ class TimeSimilarity:
         self._allowed = np.arange(len(self.ref.frames))
         out = summarise(pose.frame, s, variant, offsets, cost, n_ref, len(Q), cfg, time.perf_counter() - t0)
         if variant == "continuous" and cfg.refine.enabled and out.informative:
-            self._refine(pose, out, tq, view, placement)
+            self._refine(pose, out, idx, tq, view, placement)
         if placement is not None and informative_input and np.isfinite(out.offset):
             Qd, _, excl = placed(out.offset)
             out.sigma_pose = self.pose_sigma(Qd, s + out.offset, excl, view, placement.covariance)
@@ -312,13 +312,12 @@ class TimeSimilarity:
         out.seconds = time.perf_counter() - t0
         return out
 
-    def _refine(self, pose: TargetPose, out: OffsetLikelihood, tq: np.ndarray, view: Region,
+    def _refine(self, pose: TargetPose, out: OffsetLikelihood, idx: np.ndarray, tq: np.ndarray, view: Region,
                 placement: Placement | None) -> None:
         """Gauss-Newton refinement of the curve's peak on co-visible moving surfaces (:mod:`time_refine`);
         ``out`` takes the refined offset and sigma when it succeeds (``out.refinement`` either way)."""
         cfg = self.cfg
-        _, _, idx = self.target_dynamic(pose)
-        q = pose.points_map[idx]
+        q = pose.points_map[idx]  # the dynamic points where they were measured (not pushed back)
         sensor = pose.T_map_sensor[:3, 3]
         tau = pose.stamp + out.offset + float(np.mean(tq)) if len(tq) else pose.stamp + out.offset
         parts = [self.dyn[f] for f in self._frames_near(tau) if len(self.dyn[f].raw)]
