@@ -20,7 +20,7 @@ from scipy.spatial import cKDTree
 
 from lidar_fg.estimation.factors import FactorConfig
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
-from lidar_fg.guarantee.position import Placement, TargetPose, translation_covariance
+from lidar_fg.guarantee.position import Placement, TargetPose, position_covariance, translation_covariance
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
 from lidar_fg.pipeline.preprocess import PreprocessConfig, preprocess_target
 
@@ -42,10 +42,10 @@ def placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflatio
     Without probes or GNSS (a fixed target, or one too slow for its clock to move it): None, the time match then
     uses the registered pose as it is. (A fixed target's pose error is common to all its frames and its smoothed
     pose far better than one frame's registration: that frame's covariance would not be its time match's.)"""
-    cov = translation_covariance(pose, map_inflation)
-    s_now = gnss_sigmas(nav, pose.stamp, cfg)
-    if pose.probe is None or s_now is None:
+    s_now = None if pose.probe is None else gnss_sigmas(nav, pose.stamp, cfg)
+    if s_now is None:
         return None
+    cov = translation_covariance(pose, map_inflation)
     U = pose.probe / np.linalg.norm(pose.probe, axis=1, keepdims=True)
     w = np.where(pose.retained > max_retained, 1.0, pose.retained)
     rest = np.eye(3) - U.T @ U  # the probes are orthonormal (along and across the velocity)
@@ -146,8 +146,6 @@ def single_frame_offset_sigma(m: FrameMeasurements, nav: Navigation, offset: flo
     s = gnss_sigmas(nav, t, cfg)
     if speed < min_speed or s is None:
         return 0.0
-    info = m.map_information
-    cov = np.linalg.inv(info + np.eye(6) * 1e-9 * max(np.trace(info), 1.0))[3:, 3:]
-    R = m.T_map_sensor[:3, :3]
+    cov = position_covariance(m.map_information, m.T_map_sensor[:3, :3])
     u = v / speed
-    return float(min(np.sqrt(u @ (R @ cov @ R.T) @ u + u @ np.diag(s**2) @ u) / speed, cap))
+    return float(min(np.sqrt(u @ cov @ u + u @ np.diag(s**2) @ u) / speed, cap))

@@ -29,7 +29,7 @@ class PoseConfig(Config):
     probe_m: float = 0.0  # > 0: a navigated target's frames are registered again from the initial pose moved this far
     # along (and across) the velocity, to measure how much of its start the registration keeps (position.probe_basin),
     # and the time match places them by it (estimation.coupling.placement). Off by default: 0.3 m helped on rooftop
-    # development seed 202 (14.6 -> 2.8 ms), street 201 (5.3 -> 2.5 ms) and rooftop evaluation seed 1004 (188 -> 60 ms)
+    # development seed 202 (14.6 -> 3.0 ms), street 201 (5.3 -> 2.5 ms) and rooftop evaluation seed 1004 (188 -> 60 ms)
     # but hurt rooftop seed 201 (5.8 -> 10.0 ms) and seed 1 (45 frames: 4.1 -> 28.3 ms, which made clean frames fail the
     # integrity tests); docs/similarity.md
     probe_across: bool = True  # probe across the velocity too

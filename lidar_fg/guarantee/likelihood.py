@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lidar_fg.guarantee.config import TimeConfig
+from lidar_fg.guarantee.time_refine import TimeRefinement
 
 
 @dataclass
@@ -37,7 +38,7 @@ class OffsetLikelihood:
     n_target: int = 0  # dynamic target points used
     n_reference: int = 0  # reference moving points in view (at the peak)
     sigma_pose: float = 0.0  # part of ``sigma`` (in quadrature) due to the target position's uncertainty
-    refinement: object | None = field(default=None, repr=False)  # time_refine.TimeRefinement, when attempted
+    refinement: TimeRefinement | None = field(default=None, repr=False)  # when the refinement was attempted
     seconds: float = 0.0
 
     @property

@@ -70,17 +70,21 @@ class Placement:
         return np.zeros(3) if self.shift is None else np.asarray(self.shift(d), float)
 
 
+def position_covariance(information: np.ndarray, R_map_sensor: np.ndarray) -> np.ndarray:
+    """3x3 map-frame covariance of a sensor position from a 6x6 body-frame [rot, trans] information, rotation
+    marginalised out. Regularised: a null direction (no structure along it) gets a huge variance, not the zero a
+    pseudo-inverse would give."""
+    cov = np.linalg.inv(information + np.eye(6) * 1e-9 * max(np.trace(information), 1.0))[3:, 3:]
+    return R_map_sensor @ cov @ R_map_sensor.T
+
+
 def translation_covariance(pose: TargetPose, inflation: float = 1.0) -> np.ndarray:
-    """3x3 map-frame covariance of a registered sensor position (rotation marginalised out); huge when the
-    registration failed. ``inflation`` divides the G-ICP information (``SyncConfig.map_inflation``)."""
+    """3x3 map-frame covariance of a registered sensor position; huge when the registration failed.
+    ``inflation`` divides the G-ICP information (``SyncConfig.map_inflation``)."""
     r = pose.result
     if not r.ok or r.information is None or not np.all(np.isfinite(r.information)):
         return np.eye(3) * 1e6
-    info = r.information / inflation
-    cov = np.linalg.inv(info + np.eye(6) * 1e-9 * max(np.trace(info), 1.0))[3:, 3:]  # regularised: a null
-    # direction (no structure along it) gets a huge variance, not the zero a pseudo-inverse would give
-    R = pose.T_map_sensor[:3, :3]
-    return R @ cov @ R.T
+    return position_covariance(r.information / inflation, pose.T_map_sensor[:3, :3])
 
 
 def prepare_map(ref: ReferenceModel, cfg: PoseConfig | None = None) -> PreparedCloud:
@@ -159,9 +163,9 @@ def probe_basin(
     n = float(np.linalg.norm(probe))
     u = probe / n
     r = float(np.clip((Tb[:3, 3] - T[:3, 3]) @ u / n, 0.0, 1.0))
-    scale = 1.0 - r if r <= cfg.max_retained else 0.0
     if not cfg.probe_scales_information:
-        scale = 1.0
+        return res, r
+    scale = 1.0 - r if r <= cfg.max_retained else 0.0
     e = np.concatenate([np.zeros(3), T[:3, :3].T @ u])  # the probe direction in the body tangent [rot, trans]
     A = np.eye(6) + (scale - 1.0) * np.outer(e, e)
     return replace(res, information=A @ res.information @ A), r

@@ -257,9 +257,13 @@ class TimeSimilarity:
         self._allowed = np.arange(len(self.ref.frames)) if frames is None else np.asarray(frames)
         informative_input = len(Q) >= cfg.min_dynamic_points
 
+        fixed = (Q, cKDTree(Q), pose.T_map_sensor[:2, 3]) if informative_input and placement is None else None
+
         def placed(d: float) -> tuple[np.ndarray, cKDTree, np.ndarray]:
             """Target points, their tree and the sensor's xy for candidate offset ``d``."""
-            sh = np.zeros(3) if placement is None else placement.at(d)
+            if fixed is not None:
+                return fixed
+            sh = placement.at(d)
             return Q + sh, cKDTree(Q + sh), pose.T_map_sensor[:2, 3] + sh[:2]
 
         if variant == "frame":
