@@ -93,6 +93,11 @@ class SyncConfig(Config):
     coarse_offset: bool = True
     coarse_step_s: float = 0.02
     coarse_above_sigma_s: float = 0.05
+    # offline, a navigated moving target's frames are registered again from GNSS at their smoothed time when that
+    # moves some frame's starting pose by more than this (m): one offset for the whole recording starts the frames
+    # after an NTP step speed x step away (1.4 m for 200 ms at 7 m/s), where G-ICP along a street converges short
+    # and biases the clock (20 ms, street dev seed 7); 0: never
+    second_pass_m: float = 0.3
 
     choices = {"variant": ("frame", "continuous")}
 
@@ -222,6 +227,7 @@ def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: Sync
     if lik is not None and np.isfinite(lik.offset):
         m.offset_peak, m.offset_sigma = float(lik.offset), float(lik.sigma)
         m.offset_informative = bool(lik.informative)
+        m.offset_on_edge = bool(lik.on_edge)
     return m
 
 
@@ -262,19 +268,33 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
     elif co is not None:
         log.info("coarse offset from the static map: no clear minimum (contrast %.2f); registration starts at the "
                  "raw stamps", co.contrast)
-    with timings.timer("offline.stage_d"):
-        seq = run_sequence(
-            ref,
-            tgt,
-            T_init,
-            cfg.similarity,
-            modes=(cfg.variant,),
-            rig_track_ids=init.rig.track_ids if init.rig else None,
-            placement=_placer(nav, cfg.smoother.factors, cfg),
-            probes=[_probe(nav, init, s + (coarse or 0.0), cfg) for s in tgt.stamps],
-        )
-    with timings.timer("offline.smoother"):
-        res = smooth_sequence(seq, tgt.stamps, init, nav, cfg)
+    offsets, second_pass = np.full(len(tgt), coarse or 0.0), 0
+    for pass_no in range(2):  # the second pass only when the smoothed clock moves a start pose (second_pass_m)
+        with timings.timer("offline.stage_d"):
+            seq = run_sequence(
+                ref,
+                tgt,
+                T_init,
+                cfg.similarity,
+                modes=(cfg.variant,),
+                rig_track_ids=init.rig.track_ids if init.rig else None,
+                placement=_placer(nav, cfg.smoother.factors, cfg),
+                probes=[_probe(nav, init, s + o, cfg) for s, o in zip(tgt.stamps, offsets, strict=True)],
+            )
+        with timings.timer("offline.smoother"):
+            res = smooth_sequence(seq, tgt.stamps, init, nav, cfg)
+        if pass_no == 1 or init.method != "gnss_ahrs" or nav.gnss is None or cfg.second_pass_m <= 0:
+            break
+        smoothed = np.array([e.offset if np.isfinite(e.offset) else o for e, o in zip(res.frames, offsets,
+                                                                                        strict=True)])
+        T_again = np.stack([pose_from_gnss_ahrs(s, o, nav.gnss, nav.ahrs, nav.lever_arm_sensor)
+                            for s, o in zip(tgt.stamps, smoothed, strict=True)])
+        moved = np.linalg.norm(T_again[:, :3, 3] - T_init[:, :3, 3], axis=1)
+        if not np.any(moved > cfg.second_pass_m):
+            break
+        log.info("second registration pass: the smoothed clock moves %d frames' start poses by more than %.2f m "
+                 "(up to %.2f m)", int(np.sum(moved > cfg.second_pass_m)), cfg.second_pass_m, float(moved.max()))
+        T_init, offsets, second_pass = T_again, smoothed, int(np.sum(moved > cfg.second_pass_m))
     liks = seq.likelihoods[cfg.variant]
     for k, name in [
         ("registration", "registration"),
@@ -285,6 +305,7 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
             timings.add(f"frame.{name}", s)
     return res.frames, {
         "coarse_offset_s": coarse,
+        "second_pass_frames": second_pass,  # frames whose start pose the smoothed clock moved (0: one pass)
         "similarity": [lk.contrast for lk in liks],
         "ntp_steps_detected": res.n_steps,
         "sequence": seq,
@@ -341,7 +362,8 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
         prev_pose = pose
         timings.add("frame.total", time.perf_counter() - t0)
     seq = SequenceResult(np.arange(len(tgt)), poses, rels, {cfg.variant: liks})
-    return estimates, {"similarity": contrast, "online_restarts": getattr(sync, "n_restarts", 0), "sequence": seq}
+    return estimates, {"similarity": contrast, "online_restarts": sync.n_restarts,
+                       "ntp_steps_detected": sync.tracker.n_steps, "sequence": seq}
 
 
 def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray, np.ndarray | None]:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from lidar_fg.bench import (  # noqa: F401  (each registers its benchmarks on import)
     estimation_bench,
+    fault_bench,
     generality_bench,
     integrity_bench,
     integrity_real_bench,

@@ -16,7 +16,12 @@ accepted match ends the run; uninformative frames neither extend nor end it). Wh
 ``reinit_after`` rejected matches agree with each other (chi-square of their spread about their weighted
 mean, drift-corrected, below the ``consistency_p`` quantile), the filter is re-initialised at that mean
 with covariance ``reinit_inflation`` x the mean's variance (+ jitter) on the bias and the drift
-variance kept, and :meth:`gate` reports ``step=True`` so the graph loosens its clock link. While matches
+variance kept, and :meth:`gate` reports ``step=True`` so the graph loosens its clock link. A run further than
+``max_step_s`` from the track is still a clock step when the frame stamps account for it (:meth:`explains`):
+a clock that steps changes the stamps, not the sweeps, so the true time between the last accepted frame and
+the run's first, ``(s_b + O_b) - (s_a + O_a)``, is still a whole number of sweep periods, at least one per
+frame between them. Content delayed or replayed under regular stamps breaks that (a 100 ms delay at 10 Hz puts
+two frames at the same true time). While matches
 are being rejected or missing, the search window widens (x ``window_growth`` per such frame) so that
 the similarity stage can find the new peak after a step.
 """
@@ -52,7 +57,9 @@ class ClockConfig(Config):
     reinit_after: int = 3  # consistent rejected matches that re-initialise the filter
     consistency_p: float = 0.99
     reinit_inflation: float = 4.0
-    max_step_s: float = float("inf")  # a consistent run further than this from the track is not a clock step
+    max_step_s: float = float("inf")  # a consistent run further than this from the track is not a clock step,
+    # unless the stamps account for it (``explained_step_sigmas``; 0: never)
+    explained_step_sigmas: float = 4.0  # tolerance of :meth:`ClockTracker.explains`, in sigmas of the time gap
     max_innovation_s: float = float("inf")  # a match further than this from the prediction is never accepted
 
 
@@ -75,6 +82,7 @@ class GateResult:
     threshold: float
     step: bool = False
     run_start: float | None = None  # on a re-initialisation: stamp of the first match of the consistent run
+    explained: bool = False  # a step beyond ``max_step_s`` that the stamps account for
 
 
 class ClockTracker:
@@ -89,9 +97,13 @@ class ClockTracker:
         self.stamp: float | None = None
         self.threshold = float(chi2.ppf(c.gate_p, 1))
         self.n_matches = 0
-        self._rejected: deque[tuple[float, float, float]] = deque(maxlen=max(c.reinit_after, 1))
+        self._rejected: deque[tuple[float, float, float, int]] = deque(maxlen=max(c.reinit_after, 1))
         self._misses = 0  # frames since the last accepted match (when at least one was rejected)
         self.n_steps = 0
+        self.n_frames = 0  # frames seen (distinct stamps passed to predict)
+        self._gaps: deque[float] = deque(maxlen=201)  # recent stamp spacings: the sweep period is their median
+        self._last_accepted: tuple[float, int, float, float] | None = None  # stamp, frame, offset, variance
+        self._explained = False
 
     @property
     def bias(self) -> float:
@@ -104,8 +116,11 @@ class ClockTracker:
     def predict(self, stamp: float) -> ClockPrediction:
         """Propagate to ``stamp`` (no-op for the same stamp) and return the predicted frame offset."""
         c = self.cfg
+        if self.stamp is None or stamp > self.stamp:
+            self.n_frames += 1
         if self.stamp is not None and stamp > self.stamp:
             dt = stamp - self.stamp
+            self._gaps.append(dt)
             self.kf.F = np.array([[1.0, dt], [0.0, 1.0]])
             self.kf.Q = clock_process_covariance(dt, c.clock_bias_rw**2, c.clock_drift_rw**2)
             self.kf.predict()
@@ -134,18 +149,44 @@ class ClockTracker:
             self.n_matches += 1
             self._rejected.clear()
             self._misses = 0
+            self._accepted()
             return GateResult(True, nis, self.threshold)
         self.kf.x, self.kf.P = x0, P0
         self._misses += 1
-        self._rejected.append((float(self.stamp), float(peak), float(sigma)))
+        self._rejected.append((float(self.stamp), float(peak), float(sigma), self.n_frames))
         if len(self._rejected) >= c.reinit_after:
             acquiring = self.n_matches == 0
             run_start = self._rejected[0][0]
             if self._reinit():
                 self.n_matches += 1
                 self.n_steps += 0 if acquiring else 1
-                return GateResult(True, nis, self.threshold, step=not acquiring, run_start=run_start)
+                explained, self._explained = self._explained, False
+                self._accepted()
+                return GateResult(True, nis, self.threshold, step=not acquiring, run_start=run_start,
+                                  explained=explained)
         return GateResult(False, nis, self.threshold)
+
+    @property
+    def period(self) -> float:
+        """The sweep period: the median spacing of the recent stamps (NaN before two frames)."""
+        return float(np.median(self._gaps)) if self._gaps else float("nan")
+
+    def explains(self, stamp: float, frame: int, offset: float, sigma: float) -> bool:
+        """Do the stamps account for a change of the offset to ``offset`` (sigma) at the frame ``frame`` stamped
+        ``stamp``, since the last accepted match: is the true time between the two a whole number of sweep
+        periods, at least one per frame between them, within ``explained_step_sigmas``?"""
+        c = self.cfg
+        P = self.period
+        if self._last_accepted is None or not np.isfinite(P) or c.explained_step_sigmas <= 0:
+            return False
+        s_a, f_a, o_a, var_a = self._last_accepted
+        gap = (stamp + offset) - (s_a + o_a)
+        n = int(np.round(gap / P))
+        tol = c.explained_step_sigmas * np.sqrt(var_a + sigma**2 + 2 * c.jitter_sigma**2)
+        return n >= frame - f_a and abs(gap - n * P) <= tol
+
+    def _accepted(self) -> None:
+        self._last_accepted = (float(self.stamp), self.n_frames, self.bias, float(self.kf.P[0, 0]))
 
     def seed(self, bias: float, sigma: float, drift: float) -> None:
         """Acquire from an outside estimate (the factor graph's offset from GNSS / rig sightings) instead of
@@ -155,10 +196,13 @@ class ClockTracker:
         self.n_matches = max(self.n_matches, 1)
         self._rejected.clear()
         self._misses = 0
+        if self.stamp is not None:
+            self._accepted()
 
-    def miss(self) -> None:
-        """A frame without an informative match (widens the window only after a rejection)."""
-        if self._misses:
+    def miss(self, widen: bool = False) -> None:
+        """A frame without an informative match: widens the window after a rejection, or when ``widen`` (the
+        match's best offset lay on the window's edge: the clock may have left the window)."""
+        if self._misses or widen:
             self._misses += 1
 
     def _reinit(self) -> bool:
@@ -170,8 +214,12 @@ class ClockTracker:
         spread = float(np.sum(w * (z - mean) ** 2))
         if spread > chi2.ppf(c.consistency_p, len(z) - 1):
             return False
+        self._explained = False
         if self.n_matches > 0 and abs(mean - self.bias) > c.max_step_s:
-            return False
+            s_b, z_b, sig_b, f_b = self._rejected[0]
+            if not self.explains(s_b, f_b, z_b, sig_b):
+                return False
+            self._explained = True
         var = 1.0 / np.sum(w) + c.jitter_sigma**2
         self.kf.x = np.array([[mean], [self.drift]])
         self.kf.P = np.diag([c.reinit_inflation * var, max(self.kf.P[1, 1], c.prior_drift_sigma**2 / 4)])

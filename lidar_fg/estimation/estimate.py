@@ -37,6 +37,8 @@ def status_reason(status: FrameStatus, m) -> str:
         return m.problem + "; estimate from the clock model"
     if status == FrameStatus.REJECTED:
         return "time match rejected as an outlier (gate); estimate from the clock model"
+    if m.offset_peak is not None and m.offset_on_edge:
+        return "best time match on the edge of the search window (the clock may lie outside it); no rig sighting"
     if m.offset_peak is not None and not m.offset_informative:
         return "time match not informative (flat or ambiguous similarity); no rig sighting"
     return "no time match and no rig sighting from the reference"

@@ -35,6 +35,8 @@ class FrameMeasurements:
         offset_peak, offset_sigma: the time match, the peak of the similarity likelihood over the clock
             offset (s, ``t = stamp + offset``) and its standard deviation (s).
         offset_informative: False when the likelihood was flat / ambiguous (the peak is then ignored).
+        offset_on_edge: the likelihood's best offset lay on the edge of its search window (the clock may be
+            outside it: the tracker widens the next window).
         rig_observations: the reference saw the target rig as a moving cluster: tuples of
             (reference time t_c (s), cluster centroid xyz in the map frame (m), horizontal sigma (m)).
         problem: why the frame's points could not be used (empty, invalid, no registration), or "".
@@ -49,6 +51,7 @@ class FrameMeasurements:
     offset_peak: float | None = None
     offset_sigma: float | None = None
     offset_informative: bool = False
+    offset_on_edge: bool = False
     rig_observations: list[tuple[float, np.ndarray, float]] = field(default_factory=list)
     problem: str = ""  # why the frame's own data could not be used ("" when it could)
 

@@ -113,7 +113,7 @@ class OnlineSynchronizer:
         if m.has_time_match:
             gate = self.tracker.gate(m.offset_peak, m.offset_sigma)
         else:
-            self.tracker.miss()
+            self.tracker.miss(widen=m.offset_on_edge)
         accepted = gate is not None and gate.accepted
         dt = 0.0 if last is None else m.stamp - last.stamp
         if accepted or last is None or self.tracker.n_matches == 0 and not self._in_graph:

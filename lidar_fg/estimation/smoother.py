@@ -158,7 +158,7 @@ class Smoother:
                     if g.step and j < k:
                         step[k], step[j] = False, True
             else:
-                tracker.miss()
+                tracker.miss(widen=m.offset_on_edge)
                 accept.append(False)
                 step.append(False)
             off_guess.append(tracker.bias)

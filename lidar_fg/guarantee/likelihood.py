@@ -19,8 +19,10 @@ class OffsetLikelihood:
     ``offsets``/``cost`` is the curve (lower cost = better match); ``log_likelihood`` its normalised
     ``-(cost - min) / temperature``. ``offset`` is the refined peak, ``sigma`` its standard deviation
     (curvature at the peak, times the calibrated ``sigma_scale``). ``informative`` is False when the
-    curve is flat (no dynamic points, or nothing changes); ``multimodal`` when a second, separated minimum
-    is nearly as deep: the frame's time information is then ambiguous and the factor should be robust.
+    curve is flat (no dynamic points, or nothing changes) or its minimum lies on the edge of the search window
+    (``on_edge``: the cost may go on falling outside, so the peak is a bound, not a measurement);
+    ``multimodal`` when a second, separated minimum is nearly as deep: the frame's time information is then
+    ambiguous and the factor should be robust.
     """
 
     frame: int
@@ -32,6 +34,7 @@ class OffsetLikelihood:
     offset_grid: float = float("nan")  # best grid candidate
     sigma: float = float("nan")
     informative: bool = False
+    on_edge: bool = False  # the minimum is the first or last grid point of the window
     multimodal: bool = False
     contrast: float = 0.0  # median(cost) - min(cost)
     second_offset: float = float("nan")  # the best separated competitor
@@ -128,5 +131,8 @@ def summarise(
         j = cand[np.argmin(cost[cand])]
         out.second_offset = float(offsets[j])
         out.multimodal = bool(cost[j] - cmin < (1 - cfg.multimodal_ratio) * max(out.contrast, 1e-9))
-    out.informative = bool(out.contrast >= cfg.flat_contrast and n_target >= cfg.min_dynamic_points)
+    fin = np.flatnonzero(ok)
+    out.on_edge = bool(i in (fin[0], fin[-1]))
+    out.informative = bool(out.contrast >= cfg.flat_contrast and n_target >= cfg.min_dynamic_points
+                           and not out.on_edge)
     return out

@@ -135,8 +135,7 @@ class BetaBinomialNull:
     def threshold(self, n: int, alpha: float) -> float:
         """Smallest count k with P(K >= k) <= alpha for a cluster of ``n`` points."""
         a, b = self._ab()
-        k = np.arange(n + 1)
-        ok = np.flatnonzero(betabinom.sf(k - 1, n, a, b) <= alpha)
+        ok = np.flatnonzero(_betabinom_tails(n, a, b)[1] <= alpha)
         return float(ok[0]) if len(ok) else float("inf")
 
     @classmethod
@@ -178,6 +177,14 @@ class BetaBinomialNull:
         return null
 
 
+def _betabinom_tails(n: int, a: float, b: float) -> tuple[np.ndarray, np.ndarray]:
+    """P(K <= k) and P(K >= k) for every k in 0..n, from one pmf (scipy's cdf and sf sum the pmf anew for each k:
+    O(n^2), 10 s of a 45-frame detect run). Each tail is summed from its own end, so small tails keep their
+    precision."""
+    pmf = betabinom.pmf(np.arange(n + 1), n, a, b)
+    return np.minimum(np.cumsum(pmf), 1.0), np.minimum(np.cumsum(pmf[::-1])[::-1], 1.0)
+
+
 @dataclass
 class GapNull:
     """Scan gap of an object: ``k`` of the ``n`` target rays of its footprint and ring fall in the footprint,
@@ -207,7 +214,7 @@ class GapNull:
     def threshold(self, n: int, p0: float, alpha: float) -> float:
         """Largest footprint count ``k`` with P(K <= k) <= alpha (-1: none)."""
         a, b = self._ab(np.asarray(p0))
-        ok = np.flatnonzero(betabinom.cdf(np.arange(n + 1), n, a, b) <= alpha)
+        ok = np.flatnonzero(_betabinom_tails(n, float(a), float(b))[0] <= alpha)
         return float(ok[-1]) if len(ok) else -1.0
 
     @classmethod

@@ -1,8 +1,11 @@
 """Time tampering: the offset track (Kalman, filterpy) against each frame's time-match likelihood.
 
 A causal :class:`~lidar_fg.estimation.clock.ClockTracker` predicts each frame's offset from the past
-matches and gates them; it accepts a consistent jump as a clock step only up to ``max_clock_step_s``,
-so a replay or delay (a jump of the *content* time) keeps being measured against the true clock.
+matches and gates them; it accepts a consistent jump as a clock step up to ``max_clock_step_s``, and beyond
+only when the frame stamps account for it (:meth:`~lidar_fg.estimation.clock.ClockTracker.explains`: a clock
+that steps moves the stamps, the sweeps stay a whole number of periods apart), so a replay or delay (a jump of
+the *content* time under regular stamps) keeps being measured against the true clock, while a legitimate NTP
+step of any size is followed, and the frames of its run are measured against the stepped clock.
 
 Two sources of evidence about a frame's time:
 
@@ -72,16 +75,24 @@ def time_evidence(
     K = len(stamps)
     pred, psig, glr, meas = (np.full(K, np.nan) for _ in range(4))
     acc = np.zeros(K, bool)
+    run: list[int] = []  # frames rejected since the last accepted match
     for k, (s, lk) in enumerate(zip(stamps, liks, strict=True)):
         p = tracker.predict(float(s))
         pred[k], psig[k] = p.offset, p.sigma
         if lk is None or not lk.informative or not np.isfinite(lk.offset) or not np.isfinite(lk.sigma):
-            tracker.miss()
+            tracker.miss(widen=lk is not None and lk.on_edge)
             continue
         meas[k] = lk.offset
         if tracker.n_matches > 0:
             glr[k] = glr_at(lk, p.offset)
-        acc[k] = tracker.gate(float(lk.offset), float(lk.sigma)).accepted
+        g = tracker.gate(float(lk.offset), float(lk.sigma))
+        acc[k] = g.accepted
+        if g.explained:  # a clock step the stamps account for: its run is measured against the clock it is on
+            run = run[len(run) - (clock.reinit_after - 1):]  # the rest of the consistent run
+            for j in run:
+                glr[j] = glr_at(liks[j], tracker.bias - tracker.drift * (float(s) - float(stamps[j])))
+            acc[run] = True
+        run = [] if g.accepted else [*run, k]
     return TimeEvidence(pred, psig, glr, meas, acc)
 
 
@@ -119,7 +130,15 @@ class TimeCalibration:
         return float((above + 1) / (n + 1))
 
     def cusum_threshold(self, alpha: float) -> float:
-        return float(np.quantile(self.cusum_sim, 1 - alpha)) if len(self.cusum_sim) else float("nan")
+        """The clean ``1 - alpha`` quantile (numpy's linear rule), read off the sorted sample: np.quantile
+        partitions all of it on every call, 8 of the 12 s of six 3,000-frame calibrations."""
+        sim, n = self.cusum_sim, len(self.cusum_sim)
+        if n == 0:
+            return float("nan")
+        pos = (n - 1) * (1.0 - alpha)
+        lo = int(np.floor(pos))
+        hi = min(lo + 1, n - 1)
+        return float(sim[lo] + (pos - lo) * (sim[hi] - sim[lo]))
 
 
 def cusum(z: np.ndarray, k: np.ndarray | float, cap: float = np.inf) -> np.ndarray:

@@ -24,7 +24,9 @@ class ClockConfig(Config):
 
     ``offset_s``: initial offset range; ``drift_ppm``: drift range; ``jitter_ms``: range of the stamping
     jitter sigma; NTP steps arrive at ``ntp_step_rate_hz`` (Poisson) with size ~ N(0, ``ntp_step_sigma_s``)
-    clipped to +/- ``ntp_step_max_s`` (keeps frame stamps increasing);
+    clipped to +/- ``ntp_step_max_s`` (keeps frame stamps increasing); ``steps`` adds steps of its own, each
+    (seconds after the recording's start, size in s), as a fault scenario needs (a size above the target's
+    period makes the stamps go backwards, which the dataset loader rejects);
     each target sweep is dropped with probability ``drop_rate``.
     """
 
@@ -35,6 +37,7 @@ class ClockConfig(Config):
     ntp_step_sigma_s: float = 0.03
     ntp_step_max_s: float = 0.08
     drop_rate: float = 0.01
+    steps: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass
@@ -56,6 +59,8 @@ class TargetClock:
         times = np.sort(rng.uniform(t_begin, t_begin + duration, n))
         sizes = np.clip(rng.normal(0.0, cfg.ntp_step_sigma_s, n), -cfg.ntp_step_max_s, cfg.ntp_step_max_s)
         steps = [(float(t), float(s)) for t, s in zip(times, sizes, strict=True)]
+        steps += [(t_begin + float(dt), float(size)) for dt, size in cfg.steps]  # after the draws: seeds unchanged
+        steps.sort()
         return cls(t_begin, offset0, drift, jitter, steps)
 
     def offset(self, t: np.ndarray | float) -> np.ndarray:
