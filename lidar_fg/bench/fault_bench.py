@@ -35,12 +35,14 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binom
 
+from lidar_fg.arrays import unique_keys
 from lidar_fg.bench.registry import BenchContext, benchmark, code_state
 from lidar_fg.bench.seeds import check_evaluation_seed, evaluation_seeds
 from lidar_fg.geometry import T_from_xyz_quat, transform_points
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.io.frames import read_frame, write_frame
 from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv, write_summary
+from lidar_fg.pipeline.basemap import neighbour_offsets, voxel_keys
 from lidar_fg.sim.scenarios import ScenarioConfig, default_config
 
 WINDOW_START_S, WINDOW_S = 4.0, 5.0  # the fault's window, seconds after the target's first frame
@@ -81,28 +83,20 @@ def _crop_shared_view(ds: Path, t0: float, t1: float) -> dict:
     """Remove from the target frames whose true time lies in [t0, t1] every point the reference could also have
     seen (within one voxel of a reference return, world frame, from the truth poses)."""
     d = load_dataset(ds)
-    ref = d.reference
-    T_world_ref = ref.info.T_world_sensor
-    covered = set()
-    for frame in ref:
-        keys = np.floor(transform_points(T_world_ref, frame.points) / COVERED_VOXEL_M).astype(np.int64)
-        covered.update(map(tuple, np.unique(keys, axis=0)))
-    shifts = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])
+    T_world_ref = d.reference.info.T_world_sensor
+    covered = unique_keys(np.concatenate([
+        unique_keys(voxel_keys(transform_points(T_world_ref, f.points), COVERED_VOXEL_M)) for f in d.reference]))
+    covered = unique_keys((covered[:, None] + neighbour_offsets(1)[None, :]).ravel())
     tf = d.truth().frames
-    tgt_dir = ds / "target" / "frames"
-    files = {int(p.stem): p for p in tgt_dir.iterdir()}
-    kept, removed, n_frames = 0, 0, 0
+    files = {int(p.stem): p for p in (ds / "target" / "frames").iterdir()}
+    kept = removed = n_frames = 0
     for k in np.flatnonzero((tf["t_true"] >= t0) & (tf["t_true"] <= t1)):
         stamp_ns = int(d.target.stamps_ns[k])
-        path = files[stamp_ns]
-        frame = read_frame(path, stamp_ns)
+        frame = read_frame(files[stamp_ns], stamp_ns)
         T = T_from_xyz_quat(np.array([tf[c][k] for c in "xyz"]), np.array([tf[c][k] for c in ("qx", "qy", "qz", "qw")]))
-        keys = np.floor(transform_points(T, frame.points) / COVERED_VOXEL_M).astype(np.int64)
-        seen = np.array([any(tuple(key + s) in covered for s in shifts) for key in keys], bool)
-        write_frame(path, frame.select(~seen))
-        kept += int((~seen).sum())
-        removed += int(seen.sum())
-        n_frames += 1
+        seen = np.isin(voxel_keys(transform_points(T, frame.points), COVERED_VOXEL_M), covered)
+        write_frame(files[stamp_ns], frame.select(~seen))
+        kept, removed, n_frames = kept + int((~seen).sum()), removed + int(seen.sum()), n_frames + 1
     return {"frames_cropped": n_frames, "points_removed": removed, "points_kept": kept}
 
 

@@ -56,7 +56,7 @@ def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
     return pack_keys(np.floor(points / voxel))
 
 
-def _neighbour_offsets(r: int) -> np.ndarray:
+def neighbour_offsets(r: int) -> np.ndarray:
     g = np.arange(-r, r + 1)
     off = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
     return (off[:, 0] << (2 * _B)) + (off[:, 1] << _B) + off[:, 2]
@@ -241,7 +241,7 @@ class BaseMapBuilder:
             static = n_occ >= need
         keys = uk[static]
         centroids = s[static] / c[static, None]
-        dil = unique_keys((keys[:, None] + _neighbour_offsets(cfg.neighbour_voxels)[None, :]).ravel())
+        dil = unique_keys((keys[:, None] + neighbour_offsets(cfg.neighbour_voxels)[None, :]).ravel())
         grid = self._elevation_grid() if cfg.method == "elevation_grid" else None
         ground = GroundGrid.from_points(centroids, cfg.cell_size * 2) if len(centroids) else None
         return BaseMap(cfg, centroids, keys, dil, n_w, ratio[static], grid, ground)
