@@ -4,7 +4,8 @@
     lidar-fg bench faults.ntp_step --seeds 1001-1002 --frames 120 --out /tmp/f
 
 Each fault is a clean recording with one thing gone wrong over a window (from :data:`WINDOW_START_S` for
-:data:`WINDOW_S` seconds of the target's recording):
+:data:`WINDOW_S` seconds of the target's recording); ``clean`` is the same recording without a fault, the
+baseline each fault is read against (a fault that only repeats the baseline's figures did no harm):
 
 * ``reference_outage``: the reference's frames in the window are deleted (a reference that stops recording);
 * ``gnss_outage``: the target's GNSS fixes in the window are deleted (a tunnel, an urban canyon);
@@ -108,6 +109,7 @@ def _with_clock(**changes) -> Callable[[ScenarioConfig], ScenarioConfig]:
 
 
 FAULTS: dict[str, Fault] = {
+    "clean": Fault("street", "no fault: the baseline the others are read against (same seeds, same window)"),
     "reference_outage": Fault("street", f"the reference records nothing for {WINDOW_S:g} s",
                               apply=_delete_reference_frames),
     "gnss_outage": Fault("street", f"the moving car's GNSS is lost for {WINDOW_S:g} s", apply=_delete_gnss),
