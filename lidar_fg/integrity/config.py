@@ -18,6 +18,10 @@ class IntegrityConfig(Config):
     tests: tuple[str, ...] = TESTS
     max_range_m: float = 40.0  # reference objects this far from the target at most are tested
     window_frames: int = 2  # reference frames either side of the frame's time: their union is "now"
+    # a frame farther than this many reference periods from the nearest reference sweep has nothing to be checked
+    # against (a reference outage): no spatial evidence, so no verdict (the time similarity's reach, 1.5 periods).
+    # Before this rule a 5 s outage on street seed 1001 gave 6 spoofed verdicts in the gap (faults.reference_outage)
+    max_reference_gap_periods: float = 1.5
     support_m: float = 0.35  # a target point within this of a reference point "now" is explained
     cluster_eps_m: float = 0.3  # unexplained target points are clustered with this link distance ...
     cluster_eps_per_m: float = 0.02  # ... plus this per metre of range (PJLab: 0.3-0.5 m ray spacing at 12 m)

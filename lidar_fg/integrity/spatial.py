@@ -114,6 +114,11 @@ class ReferenceViews:
         w = self.cfg.window_frames
         return [self[i] for i in range(max(0, j - w), min(len(times), j + w + 1))]
 
+    @property
+    def period(self) -> float:
+        """The reference's sweep period: the median spacing of its frames (inf for a single frame)."""
+        return float(np.median(np.diff(self.ref.times))) if len(self.ref.times) > 1 else float("inf")
+
     def nearest(self, t: float) -> int:
         return int(np.argmin(np.abs(self.ref.times - t)))
 
@@ -180,8 +185,12 @@ def frame_evidence(
     if not np.isfinite(t) or len(points_map) == 0 or not np.all(np.isfinite(origin_map)):
         ev.problem = "no pose, time or points"
         return ev
-    window = views.window(t)
     ev.ref_frame = views.nearest(t)
+    gap = abs(float(ref.times[ev.ref_frame]) - t)
+    if gap > cfg.max_reference_gap_periods * views.period:
+        ev.problem = f"no reference sweep within {gap:.2f} s of the frame's time (a gap in the reference)"
+        return ev
+    window = views.window(t)
     static = ref.basemap.static_mask(points_map) | near_ground(points_map, cfg.min_height_m)
 
     def supported(P: np.ndarray) -> np.ndarray:
