@@ -37,12 +37,12 @@ import numpy as np
 from scipy.stats import binom
 
 from lidar_fg.arrays import unique_keys
-from lidar_fg.bench.registry import BenchContext, benchmark, code_state
+from lidar_fg.bench.registry import BenchContext, benchmark, code_state, kept_or_run
 from lidar_fg.bench.seeds import check_evaluation_seed, evaluation_seeds
 from lidar_fg.geometry import T_from_xyz_quat, transform_points
 from lidar_fg.io.dataset import load_dataset
 from lidar_fg.io.frames import read_frame, write_frame
-from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv, write_summary
+from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv
 from lidar_fg.pipeline.basemap import neighbour_offsets, voxel_keys
 from lidar_fg.sim.scenarios import ScenarioConfig, default_config
 
@@ -255,17 +255,10 @@ def _run(ctx: BenchContext, name: str) -> dict:
     frames = ctx.frames or (60 if ctx.quick else DEFAULT_FRAMES)
     records = []
     for seed in seeds:
-        keep = ctx.keep / "faults" / name / f"seed_{seed}.json" if ctx.keep else None
-        if keep is not None and keep.is_file():
-            old = json.loads(keep.read_text())
-            if old.get("code") == code_state() and old.get("frames") == frames:
-                records.append(old)
-                continue
-        with ctx.timer("fault_run"):
-            rec = run_fault(name, seed, frames, ctx.tmp / f"{name}_{seed}")
-        if keep is not None:
-            keep.parent.mkdir(parents=True, exist_ok=True)
-            write_summary(keep, rec)
+        rec, reused = kept_or_run(ctx.keep / "faults" / name / f"seed_{seed}.json" if ctx.keep else None, frames,
+                                  lambda s=seed: run_fault(name, s, frames, ctx.tmp / f"{name}_{s}"))
+        if not reused:
+            ctx.add("fault_run", sum(rec["wall_s"].values()))
         records.append(rec)
     return {"per_seed": records}
 

@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from lidar_fg.bench.registry import BenchContext, benchmark, code_state
+from lidar_fg.bench.registry import BenchContext, benchmark, code_state, kept_or_run
 from lidar_fg.bench.seeds import check_evaluation_seed, evaluation_seeds
 from lidar_fg.errors import ConfigError
 from lidar_fg.io.dataset import Dataset, load_dataset
-from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv, write_summary
+from lidar_fg.io.outputs import read_integrity_csv, read_sync_csv
 from lidar_fg.io.truth import read_scene
 from lidar_fg.metrics.evaluate import evaluate_run
 from lidar_fg.sim.scenarios import SCENARIOS
@@ -294,18 +294,11 @@ def run_generality(ctx: BenchContext, scenario: str) -> dict:
     code = code_state()
     records = []
     for seed in tqdm(seeds, desc=f"generality {scenario}", unit="seed"):
-        path = keep / f"seed_{seed}.json" if keep is not None else None
-        if path is not None and path.is_file():
-            old = json.loads(path.read_text())
-            if (old.get("code") == code and old.get("frames") == frames and "uncommitted" not in code
-                    and all(m in old for m in modes)):
-                records.append(old)
-                continue
-        rec = run_seed(scenario, seed, frames, ctx.tmp / f"{scenario}_s{seed}", modes)
-        ctx.add("seed", sum(rec["wall_s"].values()))
-        if path is not None:  # strict JSON (NaN and inf as null), read back the same way as a reused record
-            write_summary(path, rec)
-            rec = json.loads(path.read_text())
+        rec, reused = kept_or_run(keep / f"seed_{seed}.json" if keep is not None else None, frames,
+                                  lambda s=seed: run_seed(scenario, s, frames, ctx.tmp / f"{scenario}_s{s}", modes),
+                                  lambda old: all(m in old for m in modes))
+        if not reused:
+            ctx.add("seed", sum(rec["wall_s"].values()))
         records.append(rec)
     summary = summarise(records)
     summary["scenario"] = scenario

@@ -16,6 +16,7 @@ describing the machine.
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import subprocess
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lidar_fg.io.outputs import write_summary
 from lidar_fg.timing import Timings
 
 _REGISTRY: dict[str, Benchmark] = {}
@@ -103,6 +105,23 @@ def code_state() -> str:
     if head.returncode != 0:
         return "unknown (not a git checkout)"
     return head.stdout.strip() + (" + uncommitted changes in lidar_fg/" if dirty.stdout.strip() else "")
+
+
+def kept_or_run(path: Path | None, frames: int, run: Callable[[], dict],
+                reusable: Callable[[dict], bool] = lambda rec: True) -> tuple[dict, bool]:
+    """One seed's record: the one kept at ``path`` when the same committed code wrote it for as many ``frames``
+    (and ``reusable`` accepts it), else ``run()``, kept at ``path`` (strict JSON, read back as a kept record is).
+    Returns (record, reused)."""
+    code = code_state()
+    if path is not None and path.is_file():
+        old = json.loads(path.read_text())
+        if old.get("code") == code and old.get("frames") == frames and "uncommitted" not in code and reusable(old):
+            return old, True
+    rec = run()
+    if path is not None:
+        write_summary(path, rec)
+        rec = json.loads(path.read_text())
+    return rec, False
 
 
 #: metrics kept in bench.json only (too long for the table)

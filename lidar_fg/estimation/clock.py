@@ -103,7 +103,6 @@ class ClockTracker:
         self.n_frames = 0  # frames seen (distinct stamps passed to predict)
         self._gaps: deque[float] = deque(maxlen=201)  # recent stamp spacings: the sweep period is their median
         self._last_accepted: tuple[float, int, float, float] | None = None  # stamp, frame, offset, variance
-        self._explained = False
 
     @property
     def bias(self) -> float:
@@ -157,10 +156,10 @@ class ClockTracker:
         if len(self._rejected) >= c.reinit_after:
             acquiring = self.n_matches == 0
             run_start = self._rejected[0][0]
-            if self._reinit():
+            explained = self._reinit()
+            if explained is not None:
                 self.n_matches += 1
                 self.n_steps += 0 if acquiring else 1
-                explained, self._explained = self._explained, False
                 self._accepted()
                 return GateResult(True, nis, self.threshold, step=not acquiring, run_start=run_start,
                                   explained=explained)
@@ -205,7 +204,9 @@ class ClockTracker:
         if self._misses or widen:
             self._misses += 1
 
-    def _reinit(self) -> bool:
+    def _reinit(self) -> bool | None:
+        """Re-initialise on the consistent run of rejected matches: None when it is refused (inconsistent, or a step
+        beyond ``max_step_s`` the stamps do not account for), else whether the stamps had to explain it."""
         c = self.cfg
         s = np.array([r[0] for r in self._rejected])
         z = np.array([r[1] for r in self._rejected]) + self.drift * (self.stamp - s)  # to the current stamp
@@ -213,16 +214,16 @@ class ClockTracker:
         mean = float(np.sum(w * z) / np.sum(w))
         spread = float(np.sum(w * (z - mean) ** 2))
         if spread > chi2.ppf(c.consistency_p, len(z) - 1):
-            return False
-        self._explained = False
+            return None
+        explained = False
         if self.n_matches > 0 and abs(mean - self.bias) > c.max_step_s:
             s_b, z_b, sig_b, f_b = self._rejected[0]
             if not self.explains(s_b, f_b, z_b, sig_b):
-                return False
-            self._explained = True
+                return None
+            explained = True
         var = 1.0 / np.sum(w) + c.jitter_sigma**2
         self.kf.x = np.array([[mean], [self.drift]])
         self.kf.P = np.diag([c.reinit_inflation * var, max(self.kf.P[1, 1], c.prior_drift_sigma**2 / 4)])
         self._rejected.clear()
         self._misses = 0
-        return True
+        return explained

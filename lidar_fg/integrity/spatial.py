@@ -57,6 +57,8 @@ class ReferenceViews:
     def __init__(self, ref: ReferenceModel, cfg: IntegrityConfig, cache: int = 16):
         self.ref, self.cfg = ref, cfg
         self.origin = ref.T_map_sensor[:3, 3]
+        #: the reference's sweep period: the median spacing of its frames (inf for a single frame)
+        self.period = float(np.median(np.diff(ref.times))) if len(ref.times) > 1 else float("inf")
         self._cache: OrderedDict[int, ReferenceView] = OrderedDict()
         self._size = cache
 
@@ -113,11 +115,6 @@ class ReferenceViews:
             j -= 1
         w = self.cfg.window_frames
         return [self[i] for i in range(max(0, j - w), min(len(times), j + w + 1))]
-
-    @property
-    def period(self) -> float:
-        """The reference's sweep period: the median spacing of its frames (inf for a single frame)."""
-        return float(np.median(np.diff(self.ref.times))) if len(self.ref.times) > 1 else float("inf")
 
     def nearest(self, t: float) -> int:
         return int(np.argmin(np.abs(self.ref.times - t)))

@@ -88,7 +88,7 @@ def time_evidence(
         g = tracker.gate(float(lk.offset), float(lk.sigma))
         acc[k] = g.accepted
         if g.explained:  # a clock step the stamps account for: its run is measured against the clock it is on
-            run = run[len(run) - (clock.reinit_after - 1):]  # the rest of the consistent run
+            run = run[-(clock.reinit_after - 1):] if clock.reinit_after > 1 else []  # the rest of the consistent run
             for j in run:
                 glr[j] = glr_at(liks[j], tracker.bias - tracker.drift * (float(s) - float(stamps[j])))
             acc[run] = True
@@ -131,7 +131,7 @@ class TimeCalibration:
 
     def cusum_threshold(self, alpha: float) -> float:
         """The clean ``1 - alpha`` quantile (numpy's linear rule), read off the sorted sample: np.quantile
-        partitions all of it on every call, 8 of the 12 s of six 3,000-frame calibrations."""
+        partitions all of it on every call: 8 of the 12 s of the seven 3,000-frame time-test runs of a unit test."""
         sim, n = self.cusum_sim, len(self.cusum_sim)
         if n == 0:
             return float("nan")
