@@ -24,6 +24,10 @@ frame between them. Content delayed or replayed under regular stamps breaks that
 two frames at the same true time). While matches
 are being rejected or missing, the search window widens (x ``window_growth`` per such frame) so that
 the similarity stage can find the new peak after a step.
+
+Scale. Each match is gated with its sigma times :attr:`ClockTracker.match_scale`, the robust scatter of the
+recent innovations beyond their own sigmas (>= 1, :mod:`lidar_fg.estimation.scale`), and the graph
+takes it with the same sigma: matches that scatter more than they claim count for less.
 """
 
 from __future__ import annotations
@@ -37,6 +41,7 @@ from scipy.stats import chi2
 
 from lidar_fg.config import Config
 from lidar_fg.estimation.factors import clock_process_covariance
+from lidar_fg.estimation.scale import mad_scale
 
 
 @dataclass
@@ -61,6 +66,9 @@ class ClockConfig(Config):
     # unless the stamps account for it (``explained_step_sigmas``; 0: never)
     explained_step_sigmas: float = 4.0  # tolerance of :meth:`ClockTracker.explains`, in sigmas of the time gap
     max_innovation_s: float = float("inf")  # a match further than this from the prediction is never accepted
+    rescale_matches: bool = True  # gate (and report) each match with its sigma x the scale of the recent innovations
+    scale_window: int = 50  # gated matches (while locked) whose innovations the scale is estimated from
+    scale_min_matches: int = 5  # fewer: scale 1
 
 
 @dataclass
@@ -83,6 +91,7 @@ class GateResult:
     step: bool = False
     run_start: float | None = None  # on a re-initialisation: stamp of the first match of the consistent run
     explained: bool = False  # a step beyond ``max_step_s`` that the stamps account for
+    sigma: float = float("nan")  # the match's sigma as gated: its own x :attr:`ClockTracker.match_scale`
 
 
 class ClockTracker:
@@ -103,6 +112,7 @@ class ClockTracker:
         self.n_frames = 0  # frames seen (distinct stamps passed to predict)
         self._gaps: deque[float] = deque(maxlen=201)  # recent stamp spacings: the sweep period is their median
         self._last_accepted: tuple[float, int, float, float] | None = None  # stamp, frame, offset, variance
+        self._innovations: deque[float] = deque(maxlen=max(c.scale_window, 1))  # whitened by their own sigma
 
     @property
     def bias(self) -> float:
@@ -136,20 +146,35 @@ class ClockTracker:
         S = self.kf.P[0, 0] + sigma**2 + self.cfg.jitter_sigma**2
         return float((peak - self.bias) ** 2 / S)
 
-    def gate(self, peak: float, sigma: float) -> GateResult:
-        """Gate the match (peak, sigma) at the current stamp; update the filter when it is accepted."""
+    @property
+    def match_scale(self) -> float:
+        """How much the recent matches scatter beyond their own sigmas (>= 1): the robust scale
+        (:func:`lidar_fg.estimation.scale.mad_scale`) of the innovations of the last ``scale_window`` matches gated
+        while locked, accepted or not, each whitened by its own sigma; 1 until ``scale_min_matches`` were gated,
+        or when ``rescale_matches`` is off."""
         c = self.cfg
-        R = np.array([[sigma**2 + c.jitter_sigma**2]])
+        if not c.rescale_matches or len(self._innovations) < c.scale_min_matches:
+            return 1.0
+        return mad_scale(np.array(self._innovations))
+
+    def gate(self, peak: float, sigma: float) -> GateResult:
+        """Gate the match (peak, sigma x :attr:`match_scale`) at the current stamp; update the filter when it is
+        accepted. The result's ``sigma`` is the sigma it was gated with (for the factor graph)."""
+        c = self.cfg
+        used_sigma = sigma * self.match_scale
+        R = np.array([[used_sigma**2 + c.jitter_sigma**2]])
         x0, P0 = self.kf.x.copy(), self.kf.P.copy()
         self.kf.update(np.array([[peak]]), R=R)
         nis = (self.kf.y.T @ self.kf.SI @ self.kf.y).item()
         close = abs(peak - float(x0[0, 0])) <= c.max_innovation_s
+        if self.n_matches > 0:
+            self._innovations.append((peak - float(x0[0, 0])) / np.sqrt(P0[0, 0] + sigma**2 + c.jitter_sigma**2))
         if self.n_matches > 0 and nis <= self.threshold and close:
             self.n_matches += 1
             self._rejected.clear()
             self._misses = 0
             self._accepted()
-            return GateResult(True, nis, self.threshold)
+            return GateResult(True, nis, self.threshold, sigma=used_sigma)
         self.kf.x, self.kf.P = x0, P0
         self._misses += 1
         self._rejected.append((float(self.stamp), float(peak), float(sigma), self.n_frames))
@@ -162,8 +187,8 @@ class ClockTracker:
                 self.n_steps += 0 if acquiring else 1
                 self._accepted()
                 return GateResult(True, nis, self.threshold, step=not acquiring, run_start=run_start,
-                                  explained=explained)
-        return GateResult(False, nis, self.threshold)
+                                  explained=explained, sigma=used_sigma)
+        return GateResult(False, nis, self.threshold, sigma=used_sigma)
 
     @property
     def period(self) -> float:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -115,6 +115,8 @@ class OnlineSynchronizer:
         else:
             self.tracker.miss(widen=m.offset_on_edge)
         accepted = gate is not None and gate.accepted
+        if accepted and gate.sigma != m.offset_sigma:  # the tracker's scale of the recent matches
+            m = replace(m, offset_sigma=gate.sigma)
         dt = 0.0 if last is None else m.stamp - last.stamp
         if accepted or last is None or self.tracker.n_matches == 0 and not self._in_graph:
             offset_guess = self.tracker.bias

@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -23,8 +23,9 @@ from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
 from lidar_fg.estimation.coupling import single_frame_offset_sigma
 from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
-from lidar_fg.estimation.factors import FactorBuilder, FactorConfig, L, O, X, pose_guess
+from lidar_fg.estimation.factors import B, FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
+from lidar_fg.estimation.scale import variance_factor
 from lidar_fg.geometry import invert
 from lidar_fg.types import FrameStatus
 
@@ -33,11 +34,16 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class SmootherConfig(Config):
-    factors: FactorConfig = field(default_factory=FactorConfig)
+    # the rig's body offset is estimated (L(0)) with a 1 m prior: a hand-held sensor is ~0.4 m in front of its
+    # carrier's body, a roof sensor a metre or more from a car's centre, and a 0.1 m constant treated as independent
+    # noise per sighting averaged into a small, wrong sigma (rooftop development seed 204: 22 ms off with a 7.9 ms
+    # sigma; estimated: 7 ms off, sigma 8 ms)
+    factors: FactorConfig = field(default_factory=lambda: FactorConfig(estimate_rig_offset=True, rig_offset_sigma=1.0))
     clock: ClockConfig = field(default_factory=ClockConfig)
     max_iterations: int = 100
     relative_error_tol: float = 1e-7
     covariances: bool = True  # marginal covariances (offset sigma, pose covariance) per frame
+    rescale_matches: bool = True  # solve again with the time matches' sigmas x their a posteriori scale when > 1
 
 
 @dataclass
@@ -49,6 +55,7 @@ class SmootherResult:
     error_final: float
     seconds: dict[str, float]
     n_steps: int  # NTP steps detected by the clock pass
+    match_scale: float = 1.0  # a posteriori scale of the time matches' sigmas (>= 1; applied when rescale_matches)
 
     @property
     def offsets(self) -> np.ndarray:
@@ -136,8 +143,50 @@ class Smoother:
             raise ValueError("Smoother.run: no frames")
         if any(f.frame != i for i, f in enumerate(frames)):
             raise ValueError("Smoother.run: frames must be numbered 0..N-1 in order")
-        cfg, nav, t0 = self.cfg, self.nav, time.perf_counter()
+        cfg, nav = self.cfg, self.nav
 
+        # 1.-4. clock pass, pose guesses, factors and Levenberg-Marquardt; once more with every time match's sigma x
+        # the matches' a posteriori scale when they scatter about the smoothed clock more than their sigmas say (the
+        # gate then judges them by their real scatter too)
+        t1 = time.perf_counter()
+        lin = self._linearisation(frames)
+        graph, values, result, used, iterations = self._solve(frames, *lin)
+        scale = self._match_scale(frames, result, used, lin[-1].n_steps)
+        if cfg.rescale_matches and scale > 1.0:
+            log.info("smoother: time matches scatter %.2fx their sigmas about the smoothed clock; sigmas scaled", scale)
+            frames = [replace(m, offset_sigma=m.offset_sigma * scale) if m.has_time_match else m for m in frames]
+            lin = self._linearisation(frames)
+            graph, values, result, used, more = self._solve(frames, *lin)
+            iterations += more
+        tracker = lin[-1]
+        err0 = graph.error(values)
+        t2 = time.perf_counter()
+        marg = None
+        if cfg.covariances:
+            try:
+                marg = gtsam.Marginals(graph, result)
+            except RuntimeError as e:  # an ill-conditioned graph: estimates stand, sigmas become NaN
+                log.warning("smoother: no marginal covariances (%s)", str(e).strip().splitlines()[0])
+        out = []
+        for k, m in enumerate(frames):
+            off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
+            cov = marg.marginalCovariance(X(k)) if marg else None
+            st = frame_status(used[k], m.has_time_match)
+            if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
+                off_sigma = float(np.hypot(off_sigma, single_frame_offset_sigma(m, nav, result.atDouble(O(k)),
+                                                                                 cfg.factors)))
+            out.append(FrameEstimate(m.frame, m.stamp, result.atDouble(O(k)), off_sigma,
+                                     result.atPose3(X(k)).matrix(), cov, st, used=used[k],
+                                     reason=status_reason(st, m)))
+        t3 = time.perf_counter()
+        rig_offset = result.atPoint3(L(0)) if result.exists(L(0)) else None
+        return SmootherResult(out, rig_offset, iterations, err0, graph.error(result),
+                              {"build_and_optimise": t2 - t1, "marginals": t3 - t2}, tracker.n_steps, scale)
+
+    def _linearisation(self, frames: list[FrameMeasurements]):
+        """Steps 1-2: the clock pass (gate verdicts, steps, offset and drift guesses), the pose guesses and the rig
+        velocity; the tracker last."""
+        cfg, nav = self.cfg, self.nav
         # 1. clock pass: gate matches, detect steps, offset linearisation point
         tracker = ClockTracker(cfg.clock)
         accept, step, off_guess, drift_guess = [], [], [], []
@@ -179,7 +228,11 @@ class Smoother:
                 return nav.track.velocity(t_c)
             return np.array([np.interp(t_c, t_guess, v_guess[:, i]) for i in range(3)])
 
-        # 3. factors
+        return accept, step, off_guess, drift_guess, T_guess, rig_velocity, tracker
+
+    def _solve(self, frames, accept, step, off_guess, drift_guess, T_guess, rig_velocity, _tracker):
+        """Every frame's factors (:class:`FactorBuilder`), then Levenberg-Marquardt from the guesses."""
+        cfg = self.cfg
         graph, values, used = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
         for k, m in enumerate(frames):
             dt = m.stamp - frames[k - 1].stamp if k else 0.0
@@ -193,30 +246,13 @@ class Smoother:
         if cfg.factors.estimate_rig_offset and any(u["rig"] for u in used):
             graph.add(self.builder.rig_offset_prior())
             values.insertPoint3(L(0), self.builder.rig_offset_sensor)
-        t1 = time.perf_counter()
-
-        # 4. optimise
-        err0 = graph.error(values)
         result, iterations = levenberg_marquardt(graph, values, cfg.max_iterations, cfg.relative_error_tol)
-        t2 = time.perf_counter()
-        marg = None
-        if cfg.covariances:
-            try:
-                marg = gtsam.Marginals(graph, result)
-            except RuntimeError as e:  # an ill-conditioned graph: estimates stand, sigmas become NaN
-                log.warning("smoother: no marginal covariances (%s)", str(e).strip().splitlines()[0])
-        out = []
-        for k, m in enumerate(frames):
-            off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
-            cov = marg.marginalCovariance(X(k)) if marg else None
-            st = frame_status(used[k], m.has_time_match)
-            if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
-                off_sigma = float(np.hypot(off_sigma, single_frame_offset_sigma(m, nav, result.atDouble(O(k)),
-                                                                                 cfg.factors)))
-            out.append(FrameEstimate(m.frame, m.stamp, result.atDouble(O(k)), off_sigma,
-                                     result.atPose3(X(k)).matrix(), cov, st, used=used[k],
-                                     reason=status_reason(st, m)))
-        t3 = time.perf_counter()
-        rig_offset = result.atPoint3(L(0)) if result.exists(L(0)) else None
-        return SmootherResult(out, rig_offset, iterations, err0, graph.error(result),
-                              {"build": t1 - t0, "optimise": t2 - t1, "marginals": t3 - t2}, tracker.n_steps)
+        return graph, values, result, used, iterations
+
+    def _match_scale(self, frames, result: gtsam.Values, used: list[dict], n_steps: int) -> float:
+        """Variance factor (:mod:`lidar_fg.estimation.scale`) of the accepted time matches about the smoothed clock
+        bias ``B(k)`` (their sigma with the jitter's), with a bias and a drift per clock segment as parameters."""
+        c = self.cfg.factors
+        z = [(m.offset_peak - result.atDouble(B(k))) / np.hypot(m.offset_sigma, c.jitter_sigma)
+             for k, (m, u) in enumerate(zip(frames, used, strict=True)) if u["time_match"]]
+        return float(np.sqrt(variance_factor(np.array(z), 2 * (1 + n_steps), c.time_match_kernel_k)))

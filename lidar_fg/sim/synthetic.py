@@ -51,6 +51,7 @@ class SyntheticConfig(Config):
     odom_sigma_rot_deg: float = 0.03
     match_rate: float = 1.0  # fraction of frames with an informative time match
     match_sigma: tuple[float, float] = (0.002, 0.005)  # s, drawn per frame
+    match_sigma_reported: float = 1.0  # the match reports this x its true sigma (< 1: over-confident matches)
     outlier_rate: float = 0.05
     outlier_range: tuple[float, float] = (0.02, 0.3)  # s, |error| of a wrong match
     gnss: bool = True
@@ -191,7 +192,8 @@ def make_sequence(cfg: SyntheticConfig | None = None) -> SyntheticSequence:
                 peak = offset_true[k] + rng.choice([-1.0, 1.0]) * rng.uniform(*cfg.outlier_range)
             else:
                 peak = offset_true[k] + rng.normal(0.0, sigma)
-            m.offset_peak, m.offset_sigma, m.offset_informative = float(peak), float(sigma), True
+            m.offset_peak, m.offset_informative = float(peak), True
+            m.offset_sigma = float(sigma * cfg.match_sigma_reported)
         if not in_outage[k] and cfg.rig_rate > 0 and rng.uniform() < cfg.rig_rate:
             t_c = float(ref_times[np.argmin(np.abs(ref_times - t_true[k]))])
             T_c = traj.T_at(t_c)[0]

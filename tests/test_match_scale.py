@@ -1,0 +1,93 @@
+"""A posteriori scale of the time matches (lidar_fg.estimation.scale): the robust variance factor, the clock
+tracker's running scale, and both estimators on synthetic matches that claim 3x too small a sigma."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import integrate, stats
+
+from lidar_fg.estimation import OnlineConfig, OnlineSynchronizer, Smoother, SmootherConfig
+from lidar_fg.estimation.clock import ClockTracker
+from lidar_fg.estimation.scale import expected_huber, huber_rho, variance_factor
+from lidar_fg.metrics.estimation import evaluate_estimates
+from lidar_fg.sim.synthetic import SyntheticConfig, make_sequence
+
+
+@pytest.mark.parametrize("k", [1.0, 1.345, 3.0])
+def test_expected_huber_is_the_gaussian_mean_of_rho(k: float) -> None:
+    num = integrate.quad(lambda z: float(huber_rho(np.array(z), k)) * stats.norm.pdf(z), -12, 12, points=[-k, k])[0]
+    assert expected_huber(k) == pytest.approx(num, rel=1e-6)
+
+
+@pytest.mark.parametrize("scale", [1.0, 2.0, 5.0])
+def test_variance_factor_recovers_the_scale_of_gaussian_residuals(scale: float) -> None:
+    z = scale * np.random.default_rng(3).standard_normal(20_000)
+    assert np.sqrt(variance_factor(z, 0, 1.345)) == pytest.approx(scale, rel=0.03)
+
+
+def test_variance_factor_never_shrinks_and_needs_degrees_of_freedom() -> None:
+    assert variance_factor(0.2 * np.random.default_rng(4).standard_normal(500), 0, 1.345) == 1.0
+    assert variance_factor(np.array([5.0, -5.0]), 2, 1.345) == 1.0  # no degree of freedom left
+    # one gross outlier among well-scaled residuals inflates half as much as a plain chi-square would (the gate
+    # keeps such matches out of the graph and of the scale)
+    z = np.r_[np.random.default_rng(5).standard_normal(40), 30.0]
+    assert np.sqrt(variance_factor(z, 0, 1.345)) < 0.55 * np.sqrt(np.mean(z**2))
+
+
+def test_tracker_scale_follows_the_innovations() -> None:
+    rng = np.random.default_rng(6)
+    tr = ClockTracker()
+    tr.predict(0.0)
+    tr.seed(0.1, 0.003, 0.0)
+    for k in range(1, 60):
+        tr.predict(0.1 * k)
+        before = tr.match_scale
+        g = tr.gate(0.1 + rng.normal(0.0, 0.009), 0.003)  # claims 3 ms, scatters 9 ms
+        assert g.sigma == pytest.approx(0.003 * before)  # gated (and handed to the graph) with the scale so far
+    assert 2.0 < tr.match_scale < 4.5
+    assert ClockTracker(tr.cfg.replace(rescale_matches=False)).match_scale == 1.0
+
+
+@pytest.fixture(scope="module")
+def overconfident():
+    """Time matches whose reported sigma is a third of their true scatter (fixed scanner: the matches are the
+    only time evidence)."""
+    return make_sequence(SyntheticConfig(motion="fixed", n_frames=200, seed=22, match_sigma=(0.006, 0.012),
+                                         match_sigma_reported=1 / 3, outlier_rate=0.0))
+
+
+def test_smoother_sigmas_honest_with_overconfident_matches() -> None:
+    """Pooled over 24 short sequences (one clock-bias error each, so one sequence says little): the offset NEES of
+    the middle frame, without and with the scale."""
+    nees: dict[str, list[float]] = {"plain": [], "scaled": []}
+    scales = []
+    plain_cfg = SmootherConfig(rescale_matches=False)
+    plain_cfg = plain_cfg.replace(clock=plain_cfg.clock.replace(rescale_matches=False))
+    for seed in range(24):
+        seq = make_sequence(SyntheticConfig(motion="fixed", n_frames=30, seed=100 + seed, match_sigma=(0.02, 0.04),
+                                            match_sigma_reported=1 / 3, outlier_rate=0.0))
+        for name, cfg in (("plain", plain_cfg), ("scaled", SmootherConfig())):
+            res = Smoother(cfg, nav=seq.nav).run(seq.frames)
+            f = res.frames[15]
+            nees[name].append(((f.offset - seq.offset_true[15]) / f.offset_sigma) ** 2)
+            if name == "scaled":
+                scales.append(res.match_scale)
+    assert np.mean(nees["plain"]) > 4.0  # the defect this guards against
+    assert 0.5 < np.mean(nees["scaled"]) < 2.0, np.mean(nees["scaled"])
+    assert 2.0 < np.median(scales) < 4.0
+
+
+def test_online_sigmas_honest_with_overconfident_matches(overconfident) -> None:
+    """Online the first matches enter the graph before the scale is known (it needs ``scale_min_matches``), and
+    their over-confident information stays in the marginalised prior: the NEES comes close to 1 over a longer run."""
+    seq = overconfident
+    plain_cfg = OnlineConfig()
+    plain_cfg = plain_cfg.replace(clock=plain_cfg.clock.replace(rescale_matches=False))
+    plain = OnlineSynchronizer(plain_cfg, nav=seq.nav)
+    nees_plain = evaluate_estimates([plain.push_target(m) for m in seq.frames], seq, skip=30)["offset_nees"]
+    sync = OnlineSynchronizer(nav=seq.nav)
+    m = evaluate_estimates([sync.push_target(m) for m in seq.frames], seq, skip=30)
+    assert nees_plain > 2.5  # the defect this guards against
+    assert 0.4 < m["offset_nees"] < 2.0, m
+    assert 2.0 < sync.tracker.match_scale < 4.5
