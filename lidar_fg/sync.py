@@ -308,6 +308,8 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
         "second_pass_frames": second_pass,  # frames whose start pose the smoothed clock moved (0: one pass)
         "similarity": [lk.contrast for lk in liks],
         "ntp_steps_detected": res.n_steps,
+        "match_scale": res.match_scale,  # the time matches' a posteriori scale (>= 1; their sigmas were x this)
+        "rig_offset_sensor": None if res.rig_offset_sensor is None else [float(x) for x in res.rig_offset_sensor],
         "sequence": seq,
     }
 
@@ -363,7 +365,8 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
         timings.add("frame.total", time.perf_counter() - t0)
     seq = SequenceResult(np.arange(len(tgt)), poses, rels, {cfg.variant: liks})
     return estimates, {"similarity": contrast, "online_restarts": sync.n_restarts,
-                       "ntp_steps_detected": sync.tracker.n_steps, "sequence": seq}
+                       "ntp_steps_detected": sync.tracker.n_steps, "match_scale": sync.tracker.match_scale,
+                       "sequence": seq}
 
 
 def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray, np.ndarray | None]:
