@@ -67,7 +67,7 @@ class ClockConfig(Config):
     explained_step_sigmas: float = 4.0  # tolerance of :meth:`ClockTracker.explains`, in sigmas of the time gap
     max_innovation_s: float = float("inf")  # a match further than this from the prediction is never accepted
     rescale_matches: bool = True  # gate (and report) each match with its sigma x the scale of the recent innovations
-    scale_window: int = 50  # gated matches (while locked) whose innovations the scale is estimated from
+    scale_window: int = 50  # accepted matches whose innovations the scale is estimated from
     scale_min_matches: int = 5  # fewer: scale 1
 
 
@@ -149,9 +149,10 @@ class ClockTracker:
     @property
     def match_scale(self) -> float:
         """How much the recent matches scatter beyond their own sigmas (>= 1): the robust scale
-        (:func:`lidar_fg.estimation.scale.mad_scale`) of the innovations of the last ``scale_window`` matches gated
-        while locked, accepted or not, each whitened by its own sigma; 1 until ``scale_min_matches`` were gated,
-        or when ``rescale_matches`` is off."""
+        (:func:`lidar_fg.estimation.scale.mad_scale`) of the innovations of the last ``scale_window`` accepted
+        matches, each whitened by its own sigma; 1 until ``scale_min_matches`` were accepted, or when
+        ``rescale_matches`` is off. Rejected matches do not count: a delay attack's run of rejected matches would
+        otherwise widen the gate until it lets the delayed clock in."""
         c = self.cfg
         if not c.rescale_matches or len(self._innovations) < c.scale_min_matches:
             return 1.0
@@ -167,9 +168,8 @@ class ClockTracker:
         self.kf.update(np.array([[peak]]), R=R)
         nis = (self.kf.y.T @ self.kf.SI @ self.kf.y).item()
         close = abs(peak - float(x0[0, 0])) <= c.max_innovation_s
-        if self.n_matches > 0:
-            self._innovations.append((peak - float(x0[0, 0])) / np.sqrt(P0[0, 0] + sigma**2 + c.jitter_sigma**2))
         if self.n_matches > 0 and nis <= self.threshold and close:
+            self._innovations.append((peak - float(x0[0, 0])) / np.sqrt(P0[0, 0] + sigma**2 + c.jitter_sigma**2))
             self.n_matches += 1
             self._rejected.clear()
             self._misses = 0

@@ -10,8 +10,8 @@ twice, and it only ever inflates: with a few matches its estimate is noisy, and 
 noise would be a confident answer the data do not support.
 
 Two estimators: :func:`variance_factor` (Huber, efficient) for the residuals of accepted matches about a fit,
-:func:`mad_scale` (median absolute deviation, robust to half the sample being wrong) for innovations of every
-gated match, accepted or not, where the wrong ones are still among them.
+:func:`mad_scale` (median absolute deviation, robust to half the sample being wrong) for the innovations of the
+clock tracker's accepted matches.
 """
 
 from __future__ import annotations
