@@ -98,6 +98,8 @@ class SyncConfig(Config):
     # after an NTP step speed x step away (1.4 m for 200 ms at 7 m/s), where G-ICP along a street converges short
     # and biases the clock (20 ms, street dev seed 7); 0: never
     second_pass_m: float = 0.3
+    fused_placement: bool = False  # without probes, place a navigated frame for each candidate offset at the fusion
+    # of its registration and GNSS at that time (estimation.coupling.fused_placement)
 
     choices = {"variant": ("frame", "continuous")}
 
@@ -196,7 +198,8 @@ def _rig_observations(init, sigma: float) -> list[tuple[float, np.ndarray, float
 
 def _placer(nav: Navigation, factors: FactorConfig, cfg: SyncConfig):
     """Where each registered frame lies for a candidate offset (:func:`lidar_fg.estimation.coupling.placement`)."""
-    return lambda pose: placement(pose, nav, factors, cfg.map_inflation, cfg.similarity.pose.max_retained)
+    return lambda pose: placement(pose, nav, factors, cfg.map_inflation, cfg.similarity.pose.max_retained,
+                                  cfg.fused_placement)
 
 
 #: a navigated target slower than this (m/s) is not probed: its pose hardly depends on the clock

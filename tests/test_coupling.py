@@ -102,3 +102,25 @@ def test_coarse_offset_finds_the_clock_where_the_frames_fit_the_map():
     assert co.offset == pytest.approx(offset, abs=0.021) and co.contrast > 0.2 and len(co.frames) == 8
     # without navigation there is nothing to place the frames with
     assert np.isnan(coarse_offset(map_pts, frames, stamps, Navigation(), (-0.6, 0.6)).offset)
+
+
+def test_fused_placement_follows_gnss_where_the_registration_is_weak():
+    # the same GNSS track; the registration constrains y to 1 mm but x only to 1 m (a deck along the track)
+    t = np.arange(95.0, 105.0, 0.1)
+    xyz = np.column_stack([2.0 * (t - 100.0), np.zeros_like(t), np.zeros_like(t)])
+    gnss = GnssSeries(t, xyz, np.full(len(t), 0.02))
+    nav = Navigation(gnss=gnss, gnss_smooth_s=0.0)
+    fcfg = FactorConfig()
+    T = make_T(t=[0.3, 0.05, 0.0])
+    info = np.diag([1e4] * 3 + [1.0, 1e6, 1e6])
+    pose = _pose(T, info, [], None)
+    assert placement(pose, nav, fcfg, 1.0, 0.5) is None  # without probes only when asked to fuse
+    p = placement(pose, nav, fcfg, 1.0, 0.5, fuse=True)
+    s2 = (0.02 * fcfg.gnss_sigma_inflation) ** 2
+    w_x, w_y = 1.0 / (1.0 + s2), 1e-6 / (1e-6 + s2)  # C_r (C_r + C_g)^-1 per axis
+    for d in (-0.2, 0.0, 0.15):
+        np.testing.assert_allclose(p.at(d), [w_x * (2.0 * d - 0.3), w_y * -0.05, 0.0], atol=1e-5)  # regularised inverse
+    # the fused variance is the smaller of the two, per axis: 1 / (1 / C_r + 1 / C_g)
+    assert p.covariance[0, 0] == pytest.approx(1.0 / (1.0 + 1.0 / s2), rel=1e-4)
+    assert p.covariance[1, 1] == pytest.approx(1.0 / (1e6 + 1.0 / s2), rel=1e-4)
+    assert placement(pose, Navigation(), fcfg, 1.0, 0.5, fuse=True) is None  # no GNSS

@@ -25,9 +25,10 @@ two frames at the same true time). While matches
 are being rejected or missing, the search window widens (x ``window_growth`` per such frame) so that
 the similarity stage can find the new peak after a step.
 
-Scale. Each match is gated with its sigma times :attr:`ClockTracker.match_scale`, the robust scatter of the
-recent innovations beyond their own sigmas (>= 1, :mod:`lidar_fg.estimation.scale`), and the graph
-takes it with the same sigma: matches that scatter more than they claim count for less.
+Scale. :attr:`ClockTracker.match_scale` is the robust scatter of the recent accepted innovations beyond their
+own sigmas (>= 1, :mod:`lidar_fg.estimation.scale`); the gate and the graph take each match with its sigma
+times that scale (``GateResult.sigma``): matches that scatter more than they claim count for less. The step
+rule keeps the matches' own sigmas.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ class ClockConfig(Config):
     # unless the stamps account for it (``explained_step_sigmas``; 0: never)
     explained_step_sigmas: float = 4.0  # tolerance of :meth:`ClockTracker.explains`, in sigmas of the time gap
     max_innovation_s: float = float("inf")  # a match further than this from the prediction is never accepted
-    rescale_matches: bool = True  # gate (and report) each match with its sigma x the scale of the recent innovations
+    rescale_matches: bool = True  # gate (and hand the graph) each match with its sigma x the recent innovations' scale
     scale_window: int = 50  # accepted matches whose innovations the scale is estimated from
     scale_min_matches: int = 5  # fewer: scale 1
 
@@ -159,8 +160,10 @@ class ClockTracker:
         return mad_scale(np.array(self._innovations))
 
     def gate(self, peak: float, sigma: float) -> GateResult:
-        """Gate the match (peak, sigma x :attr:`match_scale`) at the current stamp; update the filter when it is
-        accepted. The result's ``sigma`` is the sigma it was gated with (for the factor graph)."""
+        """Gate the match (peak, sigma x :attr:`match_scale`, the scale as it stood before this match) at the current
+        stamp; update the filter when it is accepted. The result's ``sigma`` is that scaled sigma, for the factor
+        graph. The step rule (:meth:`_reinit`) judges a run of rejected matches by their own sigmas: scaled, a run of
+        wrong matches looked consistent (rooftop seed 1: a spurious step, 49 ms off)."""
         c = self.cfg
         used_sigma = sigma * self.match_scale
         R = np.array([[used_sigma**2 + c.jitter_sigma**2]])

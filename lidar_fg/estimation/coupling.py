@@ -33,8 +33,32 @@ def gnss_sigmas(nav: Navigation, t: float, cfg: FactorConfig) -> np.ndarray | No
     return np.array([s, s, s * cfg.gnss_sigma_vertical_ratio])
 
 
+def fused_placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflation: float) -> Placement | None:
+    """Without probes: the frame placed, for each candidate offset ``d``, at the minimum-variance fusion of its
+    registration (covariance ``C_r``: information / ``map_inflation``) and the GNSS sensor position at
+    ``stamp + d`` (``C_g``): ``x(d) = x_r + W (g(stamp + d) - x_r)``, ``W = C_r (C_r + C_g)^-1``, covariance
+    ``(I - W) C_r (I - W)' + W C_g W'``. Along a direction the registration barely constrains (a flat deck) the
+    frame follows GNSS at the candidate time, so the time match no longer measures the registration's start.
+    None without GNSS at the stamp."""
+    s_now = gnss_sigmas(nav, pose.stamp, cfg)
+    if s_now is None or not pose.result.ok:
+        return None
+    C_r, C_g = translation_covariance(pose, map_inflation), np.diag(s_now**2)
+    W = C_r @ np.linalg.inv(C_r + C_g)
+    I_W = np.eye(3) - W
+    x_reg, R, lever = pose.T_map_sensor[:3, 3], pose.T_map_sensor[:3, :3], nav.lever_arm_sensor
+
+    def shift(d: float) -> np.ndarray:
+        t = pose.stamp + d
+        if gnss_sigmas(nav, t, cfg) is None:
+            return np.zeros(3)
+        return W @ (nav.track.position(t) - R @ lever - x_reg)
+
+    return Placement(I_W @ C_r @ I_W.T + W @ C_g @ W.T, shift)
+
+
 def placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflation: float,
-              max_retained: float) -> Placement | None:
+              max_retained: float, fuse: bool = False) -> Placement | None:
     """The frame's position for candidate offsets (see the module docstring). Along each probed direction ``u``
     with retained fraction ``r`` the GNSS sensor position at ``stamp + d`` gets weight ``w = r`` (1 beyond
     ``max_retained``) against the registration, and variance ``(1 - w)^2 var_reg + w^2 var_gnss``; the other
@@ -42,6 +66,8 @@ def placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflatio
     Without probes or GNSS (a fixed target, or one too slow for its clock to move it): None, the time match then
     uses the registered pose as it is. (A fixed target's pose error is common to all its frames and its smoothed
     pose far better than one frame's registration: that frame's covariance would not be its time match's.)"""
+    if pose.probe is None and fuse:
+        return fused_placement(pose, nav, cfg, map_inflation)
     s_now = None if pose.probe is None else gnss_sigmas(nav, pose.stamp, cfg)
     if s_now is None:
         return None

@@ -146,8 +146,9 @@ class Smoother:
         cfg, nav = self.cfg, self.nav
 
         # 1.-4. clock pass, pose guesses, factors and Levenberg-Marquardt; once more with every time match's sigma x
-        # the matches' a posteriori scale when they scatter about the smoothed clock more than their sigmas say (the
-        # gate then judges them by their real scatter too)
+        # the matches' a posteriori scale when they scatter about the smoothed clock more than their sigmas say. The
+        # clock pass's verdicts stand: gated again with larger sigmas, a run of wrong matches looked consistent and
+        # made a spurious step (rooftop seed 1, 40 frames: 49 ms off, 25 frames confidently wrong)
         t1 = time.perf_counter()
         lin = self._linearisation(frames)
         graph, values, result, used, iterations = self._solve(frames, *lin)
@@ -155,8 +156,7 @@ class Smoother:
         if cfg.rescale_matches and scale > 1.0:
             log.info("smoother: time matches scatter %.2fx their sigmas about the smoothed clock; sigmas scaled", scale)
             frames = [replace(m, offset_sigma=m.offset_sigma * scale) if m.has_time_match else m for m in frames]
-            lin = self._linearisation(frames)
-            graph, values, result, used, more = self._solve(frames, *lin)
+            graph, values, result, used, more = self._solve(frames, *lin)  # the clock pass's verdicts stand
             iterations += more
         tracker = lin[-1]
         err0 = graph.error(values)

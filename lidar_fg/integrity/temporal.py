@@ -68,7 +68,9 @@ def time_evidence(
     clock: ClockConfig | None = None,
 ) -> TimeEvidence:
     """Run the tracker over the frames; ``seed`` = (offset, sigma, drift) from the smoother, if any."""
-    clock = (clock or ClockConfig()).replace(max_step_s=cfg.max_clock_step_s, max_innovation_s=cfg.max_innovation_s)
+    # matches are judged by their own sigmas: a scale learnt from accepted matches is one an attacker could grow
+    clock = (clock or ClockConfig()).replace(max_step_s=cfg.max_clock_step_s, max_innovation_s=cfg.max_innovation_s,
+                                             rescale_matches=False)
     tracker = ClockTracker(clock)
     if seed is not None and all(np.isfinite(seed)):
         tracker.seed(*seed)
