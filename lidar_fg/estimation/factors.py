@@ -73,7 +73,7 @@ class FactorConfig(Config):
     gnss_max_gap: float = 0.5  # s: no GNSS factor across a longer gap between fixes
     rig_offset_sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rig centroid in the sensor frame (m)
     rig_offset_sigma: float = 0.1  # m: horizontal uncertainty of that constant (when not estimated)
-    estimate_rig_offset: bool = False  # estimate it as L(0) (batch smoother; online keeps the constant)
+    estimate_rig_offset: bool = False  # estimate it as L(0) (the smoother's and the online defaults do)
     rig_kernel: str = "huber"
     rig_kernel_k: float = 2.0
     ahrs_sigma_roll_pitch_deg: float | None = 0.3  # None: the series' sigma

@@ -7,7 +7,8 @@
 2. the frame's factors come from :class:`FactorBuilder` (the code path shared with the batch smoother),
    with reference rig observations buffered by :meth:`push_reference` attached when they fall in the frame;
 3. ``gtsam.IncrementalFixedLagSmoother`` (iSAM2 inside; present in the GTSAM 4.3 wheel) adds them and
-   marginalises every variable older than ``lag`` seconds into a prior, so the number of variables and
+   marginalises every variable older than ``lag`` seconds into a prior (the rig's body offset ``L(0)``, when
+   estimated, is re-stamped every frame and stays), so the number of variables and
    factors stays bounded over streams of hours (``findUnusedFactorSlots`` reuses freed factor slots);
 4. the estimate and marginal covariances of ``X(k)`` and ``O(k)`` give the row.
 
@@ -30,7 +31,7 @@ from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockPrediction, ClockTracker
 from lidar_fg.estimation.coupling import single_frame_offset_sigma
 from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
-from lidar_fg.estimation.factors import PPM, B, D, FactorBuilder, FactorConfig, O, X, pose_guess
+from lidar_fg.estimation.factors import PPM, B, D, FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
 from lidar_fg.timing import Timings
@@ -39,7 +40,10 @@ from lidar_fg.types import FrameStatus
 
 @dataclass
 class OnlineConfig(Config):
-    factors: FactorConfig = field(default_factory=FactorConfig)
+    # the rig's body offset L(0) estimated (1 m prior), as in the batch smoother, and kept in the window: taken as a
+    # 0.1 m constant, a rig seen 0.4 m from its sensor put synthetic rig-only runs 14-16 ms off with offset NEES 6-8
+    # (estimated: 2.1-3.1 ms, NEES 0.15-0.3); rooftop development seed 204 online 33.9 -> 16.7 ms
+    factors: FactorConfig = field(default_factory=lambda: FactorConfig(estimate_rig_offset=True, rig_offset_sigma=1.0))
     clock: ClockConfig = field(default_factory=ClockConfig)
     lag: float = 2.0  # s of frames kept in the fixed-lag window (older ones are marginalised)
     relinearize_threshold: float = 1e-3
@@ -63,8 +67,6 @@ class OnlineSynchronizer:
     def __init__(self, cfg: OnlineConfig | None = None, nav: Navigation | None = None,
                  initial_pose: np.ndarray | None = None):
         self.cfg = cfg or OnlineConfig()
-        if self.cfg.factors.estimate_rig_offset:  # a global variable would never leave the window
-            self.cfg = self.cfg.replace(factors=self.cfg.factors.replace(estimate_rig_offset=False))
         self.nav = nav or Navigation()
         self.builder = FactorBuilder(self.cfg.factors, self.nav)
         self.tracker = ClockTracker(self.cfg.clock)
@@ -79,6 +81,7 @@ class OnlineSynchronizer:
         self._bias = self._drift = 0.0
         self._bias_sigma = self.cfg.factors.prior_offset_sigma
         self._in_graph = False
+        self._rig_offset_in_graph = False  # L(0) inserted (estimate_rig_offset): re-stamped every frame to stay
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -153,6 +156,7 @@ class OnlineSynchronizer:
                                 step=gate is not None and gate.step, rig_velocity=rig_velocity,
                                 initial_pose=self.initial_pose, restart_priors=restart_priors)
         keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if cfg.factors.estimate_drift else [])
+        keys += self._rig_offset_key(ff)
         stamps = {k: m.stamp for k in keys}
         t1 = time.perf_counter()
         try:
@@ -171,6 +175,19 @@ class OnlineSynchronizer:
         self._prev_stamp = float("nan") if last is None else last.stamp
         self._last = est
         return est
+
+    def _rig_offset_key(self, ff) -> list[int]:
+        """The rig's body offset ``L(0)`` (``FactorConfig.estimate_rig_offset``): inserted with its prior with the
+        first rig sighting, then re-stamped with every frame so that the fixed-lag window never marginalises it."""
+        if not self.cfg.factors.estimate_rig_offset:
+            return []
+        if not self._rig_offset_in_graph:
+            if not ff.used["rig"]:
+                return []
+            ff.graph.add(self.builder.rig_offset_prior())
+            ff.values.insertPoint3(L(0), self.builder.rig_offset_sensor)
+            self._rig_offset_in_graph = True
+        return [L(0)]
 
     # --- outputs ------------------------------------------------------------------------------------------
 
@@ -196,7 +213,7 @@ class OnlineSynchronizer:
         """Re-root on a fresh smoother at this frame, priors from the last estimate; else the prediction."""
         self.n_restarts += 1
         self._smoother = self._new_smoother()
-        self._in_graph = False
+        self._in_graph = self._rig_offset_in_graph = False
         last = self._last
         cov = last.pose_covariance if last is not None and last.pose_covariance is not None else np.eye(6)
         priors = (max(self._bias_sigma, 1e-4), self.cfg.factors.prior_drift_sigma, cov)
@@ -204,6 +221,7 @@ class OnlineSynchronizer:
                                  T_guess=T_guess, T_prev_curr_guess=None,
                                  accept_match=gate is not None and gate.accepted, restart_priors=priors)
         keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if self.cfg.factors.estimate_drift else [])
+        keys += self._rig_offset_key(ff2)
         try:
             self._smoother.update(ff2.graph, ff2.values, {k: m.stamp for k in keys})
             self._in_graph = True

@@ -1,5 +1,6 @@
-"""A posteriori scale of the time matches (lidar_fg.estimation.scale): the robust variance factor, the clock
-tracker's running scale, and both estimators on synthetic matches that claim 3x too small a sigma."""
+"""Honest offset sigmas: the time matches' a posteriori scale (lidar_fg.estimation.scale: the robust variance
+factor, the clock tracker's running scale, both estimators on synthetic matches that claim 3x too small a sigma),
+and the rig's body offset estimated online."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from scipy import integrate, stats
 
 from lidar_fg.estimation import OnlineConfig, OnlineSynchronizer, Smoother, SmootherConfig
 from lidar_fg.estimation.clock import ClockTracker
+from lidar_fg.estimation.factors import FactorConfig, L
 from lidar_fg.estimation.scale import expected_huber, huber_rho, variance_factor
 from lidar_fg.metrics.estimation import evaluate_estimates
 from lidar_fg.sim.synthetic import SyntheticConfig, make_sequence
@@ -93,3 +95,20 @@ def test_online_sigmas_honest_with_overconfident_matches(overconfident) -> None:
     assert nees_plain > 2.5  # the defect this guards against
     assert 0.4 < m["offset_nees"] < 2.0, m
     assert 2.0 < sync.tracker.match_scale < 4.5
+
+
+def test_online_estimates_the_rig_body_offset_and_keeps_it_in_the_window() -> None:
+    """Rig sightings the only time evidence, the rig's centroid 0.4 m behind the sensor (a hand-held scanner):
+    taken as the configured constant (0 +- 0.1 m) the clock is biased and over-confident; estimated (L(0), kept in
+    the fixed-lag window by re-stamping) it is not, and the window stays bounded."""
+    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=120, seed=1, rig_rate=0.5, match_rate=0.0,
+                                        rig_offset_sensor=(-0.4, 0.0, -0.8)))
+    const = OnlineSynchronizer(OnlineConfig(factors=FactorConfig(estimate_rig_offset=False)), nav=seq.nav)
+    m_const = evaluate_estimates([const.push_target(m) for m in seq.frames], seq, skip=30)
+    sync = OnlineSynchronizer(nav=seq.nav)
+    m = evaluate_estimates([sync.push_target(f) for f in seq.frames], seq, skip=30)
+    assert m_const["offset_nees"] > 3.0 and m_const["offset_rmse_ms"] > 8.0  # the defect this guards against
+    assert m["offset_rmse_ms"] < 5.0 and m["offset_nees"] < 2.0, m
+    assert sync.n_restarts == 0 and sync.n_variables < 100
+    est = sync._smoother.calculateEstimatePoint3(L(0))
+    assert est[0] == pytest.approx(-0.4, abs=0.1) and abs(est[1]) < 0.1
