@@ -112,3 +112,35 @@ def test_online_estimates_the_rig_body_offset_and_keeps_it_in_the_window() -> No
     assert sync.n_restarts == 0 and sync.n_variables < 100
     est = sync._smoother.calculateEstimatePoint3(L(0))
     assert est[0] == pytest.approx(-0.4, abs=0.1) and abs(est[1]) < 0.1
+
+
+def test_a_failed_restart_does_not_leave_the_rig_offset_marked_in_the_graph() -> None:
+    """The update of frame 20 and the restarted smoother's first update both throw: the next frames must still get
+    their rows (L(0) was not left marked as present in a smoother that never received it)."""
+    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=40, seed=1, rig_rate=1.0, match_rate=0.5))
+    sync = OnlineSynchronizer(nav=seq.nav)
+    fails = {"n": 0}
+    make = sync._new_smoother
+
+    class Flaky:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def update(self, *args):
+            if fails["n"] > 0:
+                fails["n"] -= 1
+                raise RuntimeError("forced failure")
+            return self.inner.update(*args)
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+    sync._new_smoother = lambda: Flaky(make())
+    sync._smoother = sync._new_smoother()
+    out = []
+    for m in seq.frames:
+        if m.frame == 20:
+            fails["n"] = 2
+        out.append(sync.push_target(m))
+    assert [e.frame for e in out] == list(range(40)) and sync.n_restarts == 1
+    assert abs(out[-1].offset - seq.offset_true[-1]) < 3 * out[-1].offset_sigma

@@ -26,8 +26,8 @@ are being rejected or missing, the search window widens (x ``window_growth`` per
 the similarity stage can find the new peak after a step.
 
 Scale. :attr:`ClockTracker.match_scale` is the robust scatter of the recent accepted innovations beyond their
-own sigmas (>= 1, :mod:`lidar_fg.estimation.scale`); the gate and the graph take each match with its sigma
-times that scale (``GateResult.sigma``): matches that scatter more than they claim count for less. The step
+predicted sigmas (>= 1, :mod:`lidar_fg.estimation.scale`); the gate and the online graph take each match with its
+sigma times that scale (``GateResult.sigma``): matches that scatter more than they claim count for less. The step
 rule keeps the matches' own sigmas.
 """
 
@@ -67,7 +67,7 @@ class ClockConfig(Config):
     # unless the stamps account for it (``explained_step_sigmas``; 0: never)
     explained_step_sigmas: float = 4.0  # tolerance of :meth:`ClockTracker.explains`, in sigmas of the time gap
     max_innovation_s: float = float("inf")  # a match further than this from the prediction is never accepted
-    rescale_matches: bool = True  # gate (and hand the graph) each match with its sigma x the recent innovations' scale
+    rescale_matches: bool = True  # gate (and online, hand the graph) each match with sigma x the innovations' scale
     scale_window: int = 50  # accepted matches whose innovations the scale is estimated from
     scale_min_matches: int = 5  # fewer: scale 1
 

@@ -72,7 +72,7 @@ class FactorConfig(Config):
     gnss_kernel_k: float = 3.0
     gnss_max_gap: float = 0.5  # s: no GNSS factor across a longer gap between fixes
     rig_offset_sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rig centroid in the sensor frame (m)
-    rig_offset_sigma: float = 0.1  # m: horizontal uncertainty of that constant (when not estimated)
+    rig_offset_sigma: float = 0.1  # m: its uncertainty: added to each sighting's sigma, or the prior of L(0)
     estimate_rig_offset: bool = False  # estimate it as L(0) (the smoother's and the online defaults do)
     rig_kernel: str = "huber"
     rig_kernel_k: float = 2.0

@@ -161,7 +161,7 @@ class OnlineSynchronizer:
         t1 = time.perf_counter()
         try:
             self._smoother.update(ff.graph, ff.values, stamps)
-            self._in_graph = True
+            self._updated(keys)
             est = self._estimate(m, ff.used, gate)
         except RuntimeError:
             est = self._restart(m, ff, gate, T_guess, offset_guess, drift_guess)
@@ -186,8 +186,11 @@ class OnlineSynchronizer:
                 return []
             ff.graph.add(self.builder.rig_offset_prior())
             ff.values.insertPoint3(L(0), self.builder.rig_offset_sensor)
-            self._rig_offset_in_graph = True
-        return [L(0)]
+        return [L(0)]  # in the graph once an update with it succeeds (:meth:`_updated`)
+
+    def _updated(self, keys: list[int]) -> None:
+        self._in_graph = True
+        self._rig_offset_in_graph = self._rig_offset_in_graph or L(0) in keys
 
     # --- outputs ------------------------------------------------------------------------------------------
 
@@ -224,7 +227,7 @@ class OnlineSynchronizer:
         keys += self._rig_offset_key(ff2)
         try:
             self._smoother.update(ff2.graph, ff2.values, {k: m.stamp for k in keys})
-            self._in_graph = True
+            self._updated(keys)
             return self._estimate(m, ff2.used, gate)
         except RuntimeError:
             self._smoother = self._new_smoother()

@@ -33,9 +33,10 @@ def expected_huber(k: float) -> float:
 
 def variance_factor(z: np.ndarray, n_params: int, k: float, iterations: int = 60) -> float:
     """Robust variance factor (>= 1) of whitened residuals ``z`` of a fit with ``n_params`` parameters: the
-    ``s^2`` with ``sum rho(z / s) = E[rho] (n - n_params)`` (Huber's proposal 2, consistent for Gaussian
-    residuals of any scale); 1 when that sum is already below its expectation at ``s = 1``, or when the residuals
-    are too few to say (``n <= n_params``)."""
+    ``s^2`` with ``sum rho(z / s) = E[rho] (n - n_params)`` (an M-estimate of scale with Huber's rho, consistent for
+    Gaussian residuals of any scale; rho is unbounded, so a gross outlier still inflates it in proportion); 1 when
+    that sum is already below its expectation at ``s = 1``, or when the residuals are too few to say
+    (``n <= n_params``)."""
     z = np.asarray(z, dtype=np.float64)
     z = z[np.isfinite(z)]
     dof = len(z) - n_params
