@@ -53,13 +53,16 @@ def _pose(T: np.ndarray, info: np.ndarray, retained, probe) -> TargetPose:
                       np.asarray(retained, float), None if probe is None else np.asarray(probe, float))
 
 
-def test_placement_follows_gnss_where_the_registration_kept_its_start():
-    # GNSS: 2 m/s along x on GNSS time, 2 cm; the registered pose is 0.3 m ahead of where GNSS puts t = 100.0
+def _along_x() -> Navigation:
+    """GNSS: 2 m/s along x on GNSS time (x = 0 at t = 100 s), 2 cm."""
     t = np.arange(95.0, 105.0, 0.1)
     xyz = np.column_stack([2.0 * (t - 100.0), np.zeros_like(t), np.zeros_like(t)])
-    gnss = GnssSeries(t, xyz, np.full(len(t), 0.02))
-    nav = Navigation(gnss=gnss, gnss_smooth_s=0.0)
-    fcfg = FactorConfig()
+    return Navigation(gnss=GnssSeries(t, xyz, np.full(len(t), 0.02)), gnss_smooth_s=0.0)
+
+
+def test_placement_follows_gnss_where_the_registration_kept_its_start():
+    # the registered pose is 0.3 m ahead of where GNSS puts t = 100.0
+    nav, fcfg = _along_x(), FactorConfig()
     T = make_T(t=[0.3, 0.05, 0.0])
     info = np.diag([1e4] * 3 + [1e4, 1e4, 1e4])  # sigma 1 cm per axis (before inflation 1)
     along, across = [0.3, 0.0, 0.0], [0.0, 0.3, 0.0]
@@ -105,12 +108,8 @@ def test_coarse_offset_finds_the_clock_where_the_frames_fit_the_map():
 
 
 def test_fused_placement_follows_gnss_where_the_registration_is_weak():
-    # the same GNSS track; the registration constrains y to 1 mm but x only to 1 m (a deck along the track)
-    t = np.arange(95.0, 105.0, 0.1)
-    xyz = np.column_stack([2.0 * (t - 100.0), np.zeros_like(t), np.zeros_like(t)])
-    gnss = GnssSeries(t, xyz, np.full(len(t), 0.02))
-    nav = Navigation(gnss=gnss, gnss_smooth_s=0.0)
-    fcfg = FactorConfig()
+    # the registration constrains y to 1 mm but x only to 1 m (a deck along the track)
+    nav, fcfg = _along_x(), FactorConfig()
     T = make_T(t=[0.3, 0.05, 0.0])
     info = np.diag([1e4] * 3 + [1.0, 1e6, 1e6])
     pose = _pose(T, info, [], None)

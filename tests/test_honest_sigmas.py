@@ -103,7 +103,8 @@ def test_online_estimates_the_rig_body_offset_and_keeps_it_in_the_window() -> No
     the fixed-lag window by re-stamping) it is not, and the window stays bounded."""
     seq = make_sequence(SyntheticConfig(motion="walk", n_frames=120, seed=1, rig_rate=0.5, match_rate=0.0,
                                         rig_offset_sensor=(-0.4, 0.0, -0.8)))
-    const = OnlineSynchronizer(OnlineConfig(factors=FactorConfig(estimate_rig_offset=False)), nav=seq.nav)
+    const_cfg = OnlineConfig(factors=FactorConfig(estimate_rig_offset=False, rig_offset_sigma=0.1))
+    const = OnlineSynchronizer(const_cfg, nav=seq.nav)
     m_const = evaluate_estimates([const.push_target(m) for m in seq.frames], seq, skip=30)
     sync = OnlineSynchronizer(nav=seq.nav)
     m = evaluate_estimates([sync.push_target(f) for f in seq.frames], seq, skip=30)

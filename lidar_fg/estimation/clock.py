@@ -113,7 +113,7 @@ class ClockTracker:
         self.n_frames = 0  # frames seen (distinct stamps passed to predict)
         self._gaps: deque[float] = deque(maxlen=201)  # recent stamp spacings: the sweep period is their median
         self._last_accepted: tuple[float, int, float, float] | None = None  # stamp, frame, offset, variance
-        self._innovations: deque[float] = deque(maxlen=max(c.scale_window, 1))  # whitened by their own sigma
+        self._innovations: deque[float] = deque(maxlen=max(c.scale_window, 1))  # by their predicted sigma
 
     @property
     def bias(self) -> float:
@@ -149,11 +149,11 @@ class ClockTracker:
 
     @property
     def match_scale(self) -> float:
-        """How much the recent matches scatter beyond their own sigmas (>= 1): the robust scale
+        """How much the recent matches scatter beyond their sigmas (>= 1): the robust scale
         (:func:`lidar_fg.estimation.scale.mad_scale`) of the innovations of the last ``scale_window`` accepted
-        matches, each whitened by its own sigma; 1 until ``scale_min_matches`` were accepted, or when
-        ``rescale_matches`` is off. Rejected matches do not count: a delay attack's run of rejected matches would
-        otherwise widen the gate until it lets the delayed clock in."""
+        matches, each whitened by its predicted sigma (prediction, match and jitter); 1 until ``scale_min_matches``
+        were accepted, or when ``rescale_matches`` is off. Rejected matches do not count: a delay attack's run of
+        rejected matches would otherwise widen the gate until it lets the delayed clock in."""
         c = self.cfg
         if not c.rescale_matches or len(self._innovations) < c.scale_min_matches:
             return 1.0

@@ -33,6 +33,20 @@ def gnss_sigmas(nav: Navigation, t: float, cfg: FactorConfig) -> np.ndarray | No
     return np.array([s, s, s * cfg.gnss_sigma_vertical_ratio])
 
 
+def _gnss_displacement(pose: TargetPose, nav: Navigation, cfg: FactorConfig):
+    """``d -> g(stamp + d) - R lever - x_reg``: from the registered sensor position to where GNSS puts the sensor at
+    candidate offset ``d`` (zero where GNSS does not cover that time)."""
+    x_reg, R, lever = pose.T_map_sensor[:3, 3], pose.T_map_sensor[:3, :3], nav.lever_arm_sensor
+
+    def displacement(d: float) -> np.ndarray:
+        t = pose.stamp + d
+        if gnss_sigmas(nav, t, cfg) is None:
+            return np.zeros(3)
+        return nav.track.position(t) - R @ lever - x_reg
+
+    return displacement
+
+
 def fused_placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflation: float) -> Placement | None:
     """Without probes: the frame placed, for each candidate offset ``d``, at the minimum-variance fusion of its
     registration (covariance ``C_r``: information / ``map_inflation``) and the GNSS sensor position at
@@ -46,15 +60,8 @@ def fused_placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_in
     C_r, C_g = translation_covariance(pose, map_inflation), np.diag(s_now**2)
     W = C_r @ np.linalg.inv(C_r + C_g)
     I_W = np.eye(3) - W
-    x_reg, R, lever = pose.T_map_sensor[:3, 3], pose.T_map_sensor[:3, :3], nav.lever_arm_sensor
-
-    def shift(d: float) -> np.ndarray:
-        t = pose.stamp + d
-        if gnss_sigmas(nav, t, cfg) is None:
-            return np.zeros(3)
-        return W @ (nav.track.position(t) - R @ lever - x_reg)
-
-    return Placement(I_W @ C_r @ I_W.T + W @ C_g @ W.T, shift)
+    displacement = _gnss_displacement(pose, nav, cfg)
+    return Placement(I_W @ C_r @ I_W.T + W @ C_g @ W.T, lambda d: W @ displacement(d))
 
 
 def placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflation: float,
@@ -80,15 +87,8 @@ def placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflatio
     for u, wi in zip(U, w, strict=True):
         var_reg = float(u @ cov @ u) if wi < 1 else 0.0
         cov_out += ((1 - wi) ** 2 * var_reg + wi**2 * float(u @ var_gnss @ u)) * np.outer(u, u)
-    x_reg, R, lever = pose.T_map_sensor[:3, 3], pose.T_map_sensor[:3, :3], nav.lever_arm_sensor
-
-    def shift(d: float) -> np.ndarray:
-        t = pose.stamp + d
-        if gnss_sigmas(nav, t, cfg) is None:
-            return np.zeros(3)
-        return (w * (U @ (nav.track.position(t) - R @ lever - x_reg))) @ U
-
-    return Placement(cov_out, shift)
+    displacement = _gnss_displacement(pose, nav, cfg)
+    return Placement(cov_out, lambda d: (w * (U @ displacement(d))) @ U)
 
 
 @dataclass

@@ -72,8 +72,13 @@ class FactorConfig(Config):
     gnss_kernel_k: float = 3.0
     gnss_max_gap: float = 0.5  # s: no GNSS factor across a longer gap between fixes
     rig_offset_sensor: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rig centroid in the sensor frame (m)
-    rig_offset_sigma: float = 0.1  # m: its uncertainty: added to each sighting's sigma, or the prior of L(0)
-    estimate_rig_offset: bool = False  # estimate it as L(0) (the smoother's and the online defaults do)
+    # the body offset is estimated (L(0)) with a 1 m prior, offline and online (the fixed-lag window keeps L(0)): a
+    # hand-held sensor is ~0.4 m in front of its carrier's body, a roof sensor a metre or more from a car's centre. A
+    # 0.1 m constant treated as independent noise per sighting averaged into a small, wrong sigma: rooftop development
+    # seed 204 offline 22 ms off with a 7.9 ms sigma (estimated: 7 ms, sigma 8 ms), online 33.9 -> 16.7 ms; synthetic
+    # rig-only walks with the centroid 0.4 m behind the sensor, online 14-16 ms / NEES 6-8 -> 2.1-3.1 ms / NEES 0.15-0.3
+    rig_offset_sigma: float = 1.0  # m: its uncertainty: the prior of L(0), or (not estimated) added to each sighting
+    estimate_rig_offset: bool = True  # estimate it as L(0)
     rig_kernel: str = "huber"
     rig_kernel_k: float = 2.0
     ahrs_sigma_roll_pitch_deg: float | None = 0.3  # None: the series' sigma

@@ -40,10 +40,7 @@ from lidar_fg.types import FrameStatus
 
 @dataclass
 class OnlineConfig(Config):
-    # the rig's body offset L(0) estimated (1 m prior), as in the batch smoother, and kept in the window: taken as a
-    # 0.1 m constant, a rig seen 0.4 m from its sensor put synthetic rig-only runs 14-16 ms off with offset NEES 6-8
-    # (estimated: 2.1-3.1 ms, NEES 0.15-0.3); rooftop development seed 204 online 33.9 -> 16.7 ms
-    factors: FactorConfig = field(default_factory=lambda: FactorConfig(estimate_rig_offset=True, rig_offset_sigma=1.0))
+    factors: FactorConfig = field(default_factory=FactorConfig)
     clock: ClockConfig = field(default_factory=ClockConfig)
     lag: float = 2.0  # s of frames kept in the fixed-lag window (older ones are marginalised)
     relinearize_threshold: float = 1e-3

@@ -20,6 +20,11 @@ import numpy as np
 from scipy.stats import norm
 
 
+def _finite(z: np.ndarray) -> np.ndarray:
+    z = np.asarray(z, dtype=np.float64)
+    return z[np.isfinite(z)]
+
+
 def huber_rho(z: np.ndarray, k: float) -> np.ndarray:
     """Huber's rho scaled as a chi-square: ``z^2`` inside ``|z| <= k``, ``2 k |z| - k^2`` outside."""
     a = np.abs(np.asarray(z, dtype=np.float64))
@@ -27,7 +32,7 @@ def huber_rho(z: np.ndarray, k: float) -> np.ndarray:
 
 
 def expected_huber(k: float) -> float:
-    """E[huber_rho(z, k)] for z ~ N(0, 1) (1 as k grows; 0.934 at k = 1.345)."""
+    """E[huber_rho(z, k)] for z ~ N(0, 1) (1 as k grows; 0.933 at k = 1.345)."""
     return float(2 * norm.cdf(k) - 1 + 2 * k * norm.pdf(k) - 2 * k**2 * norm.sf(k))
 
 
@@ -37,8 +42,7 @@ def variance_factor(z: np.ndarray, n_params: int, k: float, iterations: int = 60
     Gaussian residuals of any scale; rho is unbounded, so a gross outlier still inflates it in proportion); 1 when
     that sum is already below its expectation at ``s = 1``, or when the residuals are too few to say
     (``n <= n_params``)."""
-    z = np.asarray(z, dtype=np.float64)
-    z = z[np.isfinite(z)]
+    z = _finite(z)
     dof = len(z) - n_params
     if dof < 1:
         return 1.0
@@ -59,8 +63,7 @@ MAD_NORMAL = float(norm.ppf(0.75))
 def mad_scale(z: np.ndarray) -> float:
     """Scale (>= 1) of whitened innovations ``z`` from their median absolute value (consistent for Gaussian ``z``
     of any scale; up to half of them may be outliers); 1 without finite values."""
-    z = np.asarray(z, dtype=np.float64)
-    z = z[np.isfinite(z)]
+    z = _finite(z)
     if not len(z):
         return 1.0
     return max(1.0, float(np.median(np.abs(z))) / MAD_NORMAL)

@@ -34,11 +34,7 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class SmootherConfig(Config):
-    # the rig's body offset is estimated (L(0)) with a 1 m prior: a hand-held sensor is ~0.4 m in front of its
-    # carrier's body, a roof sensor a metre or more from a car's centre, and a 0.1 m constant treated as independent
-    # noise per sighting averaged into a small, wrong sigma (rooftop development seed 204: 22 ms off with a 7.9 ms
-    # sigma; estimated: 7 ms off, sigma 8 ms)
-    factors: FactorConfig = field(default_factory=lambda: FactorConfig(estimate_rig_offset=True, rig_offset_sigma=1.0))
+    factors: FactorConfig = field(default_factory=FactorConfig)
     clock: ClockConfig = field(default_factory=ClockConfig)
     max_iterations: int = 100
     relative_error_tol: float = 1e-7
