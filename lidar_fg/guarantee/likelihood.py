@@ -133,6 +133,8 @@ def summarise(
         out.multimodal = bool(cost[j] - cmin < (1 - cfg.multimodal_ratio) * max(out.contrast, 1e-9))
     fin = np.flatnonzero(ok)
     out.on_edge = bool(i in (fin[0], fin[-1]))
+    # evidence on both sides: a handful of reference moving points matches some clutter of the target's at some
+    # offset (rooftop dev seed 203: 6 reference points gave peaks 110 ms off with 19 ms sigmas)
     out.informative = bool(out.contrast >= cfg.flat_contrast and n_target >= cfg.min_dynamic_points
-                           and not out.on_edge)
+                           and out.n_reference >= cfg.min_dynamic_points and not out.on_edge)
     return out
