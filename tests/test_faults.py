@@ -52,6 +52,26 @@ def test_a_clock_step_the_stamps_account_for_is_followed_and_a_delay_is_not():
     assert not any(g.accepted for g in gates[30:])  # every delayed frame stays rejected
 
 
+def test_matches_too_uncertain_to_tell_a_step_from_a_delay_explain_nothing():
+    tr = ClockTracker(ClockConfig(max_step_s=0.05))
+    stamps = 100.0 + P * np.arange(12)
+    tr.seed(0.3, 0.003, 0.0)
+    for s in stamps[:10]:
+        tr.predict(float(s))
+        tr.gate(0.3, 0.003)
+    s = float(stamps[10])
+    tr.predict(s)
+    k = tr.n_frames
+    # a jump of exactly one period under regular stamps: the true times then lie a whole number of periods apart
+    assert tr.explains(s, k, 0.3 + P, 0.003)
+    assert not tr.explains(s, k, 0.3 + P / 2, 0.003)  # half a period: a delay, not a step
+    # with a sigma of 25 ms the tolerance (explained_step_sigmas x sigma) exceeds a quarter period: a random gap
+    # would be "explained" more often than not, so nothing is
+    sig = 0.025
+    assert tr.cfg.explained_step_sigmas * sig >= P / 4
+    assert not tr.explains(s, k, 0.3 + P, sig)
+
+
 def test_without_a_limit_every_consistent_step_is_followed():
     rng = np.random.default_rng(4)
     stamps = 100.0 + P * np.arange(40)

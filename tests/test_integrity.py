@@ -15,7 +15,7 @@ from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
 from lidar_fg.integrity.detect import TEST_COLUMNS
 from lidar_fg.integrity.spatial import _scan_gap
 from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, GapNull, NegBinomialNull, bh_adjusted
-from lidar_fg.integrity.temporal import cusum, duplicate_tests, frame_digest, glr_at
+from lidar_fg.integrity.temporal import cusum, duplicate_tests, frame_digest, glr_at, time_statistic
 from lidar_fg.io.outputs import read_integrity_csv
 from lidar_fg.io.tables import read_table
 
@@ -145,6 +145,27 @@ def test_glr_of_a_parabolic_curve_is_the_squared_z():
     assert glr_at(lk, 0.01 + 2 * sigma) == pytest.approx(4.0, rel=0.02)
     assert glr_at(lk, 0.01) == pytest.approx(0.0, abs=1e-6)
     assert glr_at(lk, 0.5) == pytest.approx(-2 * lk.log_likelihood().min())  # outside: the curve's worst
+
+
+def test_time_statistic_trusts_the_refined_peak_near_it_and_the_curve_far_from_it():
+    x = np.linspace(-0.1, 0.1, 201)
+    sigma = 0.005
+    # the grid curve's minimum at -5 ms, the refined peak at +4 ms (the curve's sampling, not the clock)
+    lk = OffsetLikelihood(0, 0.0, "continuous", x, 2.0 * (x + 0.005) ** 2 / sigma**2 / 2, offset=0.004, sigma=sigma,
+                          informative=True)
+    pred_sigma = 0.002
+    # at the refined peak: no evidence, although the curve puts its minimum 1.8 sigma away
+    assert time_statistic(lk, 0.004, pred_sigma) == pytest.approx(0.0, abs=1e-9)
+    assert glr_at(lk, 0.004) == pytest.approx((0.009 / sigma) ** 2, rel=0.02)
+    # 3 sigma (both variances) from the peak, away from the curve's minimum: the innovation's NIS, 9
+    d = 3 * np.hypot(sigma, pred_sigma)
+    assert time_statistic(lk, 0.004 + d, pred_sigma) == pytest.approx(9.0, rel=1e-6)
+    # towards the curve's minimum the curve is the milder judge and bounds it
+    assert time_statistic(lk, 0.004 - d, pred_sigma) == pytest.approx(glr_at(lk, 0.004 - d))
+    assert glr_at(lk, 0.004 - d) < 9.0
+    # far away the curve bounds it: a flat curve cannot accuse, however narrow its peak
+    flat = OffsetLikelihood(0, 0.0, "continuous", x, np.full_like(x, 1.0), offset=0.0, sigma=0.001, informative=True)
+    assert time_statistic(flat, 0.08, pred_sigma) == pytest.approx(0.0, abs=1e-9)
 
 
 def test_cusum_accumulates_a_sustained_small_shift():

@@ -21,7 +21,8 @@ variance kept, and :meth:`gate` reports ``step=True`` so the graph loosens its c
 a clock that steps changes the stamps, not the sweeps, so the true time between the last accepted frame and
 the run's first, ``(s_b + O_b) - (s_a + O_a)``, is still a whole number of sweep periods, at least one per
 frame between them. Content delayed or replayed under regular stamps breaks that (a 100 ms delay at 10 Hz puts
-two frames at the same true time). While matches
+two frames at the same true time). Matches too uncertain for that (the tolerance a quarter period or more)
+explain nothing. While matches
 are being rejected or missing, the search window widens (x ``window_growth`` per such frame) so that
 the similarity stage can find the new peak after a step.
 
@@ -123,6 +124,11 @@ class ClockTracker:
     def drift(self) -> float:
         return float(self.kf.x[1, 0])
 
+    @property
+    def sigma(self) -> float:
+        """Standard deviation of the current frame offset (the bias's and the jitter)."""
+        return float(np.sqrt(self.kf.P[0, 0] + self.cfg.jitter_sigma**2))
+
     def predict(self, stamp: float) -> ClockPrediction:
         """Propagate to ``stamp`` (no-op for the same stamp) and return the predicted frame offset."""
         c = self.cfg
@@ -135,7 +141,7 @@ class ClockTracker:
             self.kf.Q = clock_process_covariance(dt, c.clock_bias_rw**2, c.clock_drift_rw**2)
             self.kf.predict()
         self.stamp = stamp if self.stamp is None else max(self.stamp, stamp)
-        sigma = float(np.sqrt(self.kf.P[0, 0] + c.jitter_sigma**2))
+        sigma = self.sigma
         half = max(c.window_min_half_width, c.window_sigmas * sigma)
         if self._misses:
             half *= c.window_growth ** min(self._misses, 30)
@@ -210,6 +216,11 @@ class ClockTracker:
         gap = (stamp + offset) - (s_a + o_a)
         n = int(np.round(gap / P))
         tol = c.explained_step_sigmas * np.sqrt(var_a + sigma**2 + 2 * c.jitter_sigma**2)
+        # a gap drawn at random lies within tol of a whole number of periods with probability 2 tol / P: from a
+        # quarter period on the stamps cannot tell a step from a delay (rooftop dev seed 202: three matches of
+        # sigma 22-29 ms, tol 100 ms > P, "explained" a 75 ms step of a clock that had none)
+        if tol >= P / 4:
+            return False
         return n >= frame - f_a and abs(gap - n * P) <= tol
 
     def _accepted(self) -> None:

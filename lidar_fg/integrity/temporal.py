@@ -9,9 +9,10 @@ step of any size is followed, and the frames of its run are measured against the
 
 Two sources of evidence about a frame's time:
 
-* per frame with an informative match, the generalised likelihood ratio of "the content is at the
-  predicted time" against the best time, ``glr = -2 log L(predicted) / L(peak)``: chi-square(1)-like near
-  the peak, bounded by the curve's contrast far from it (a flat, ambiguous frame cannot accuse);
+* per frame with an informative match, the innovation's NIS, the refined match against the predicted
+  offset with both variances, bounded by the generalised likelihood ratio of the time-match curve
+  ``-2 log L(predicted) / L(peak)`` (:func:`time_statistic`): chi-square(1)-like near the peak, bounded by
+  the curve's contrast far from it (a flat, ambiguous frame cannot accuse);
 * for a moving rig with GNSS, the pose-time residual: where the frame's content (its G-ICP pose) puts the
   antenna against where the GNSS track has it at the frame's estimated time (2 dof, horizontal).
 
@@ -60,6 +61,16 @@ def glr_at(lik: OffsetLikelihood, offset: float) -> float:
     return float(-2.0 * np.interp(offset, x, y))
 
 
+def time_statistic(lik: OffsetLikelihood, offset: float, sigma: float) -> float:
+    """The frame's evidence against its clock being at ``offset`` (standard deviation ``sigma``): the innovation's
+    NIS, the refined peak against ``offset`` with both variances, bounded by the curve's likelihood ratio
+    (:func:`glr_at`). Near the peak the refined match speaks: the grid curve's own minimum can lie a sigma or more
+    from it (rooftop dev seed 202: 9.5 ms, with sigma 6.2 ms), and its GLR then accuses a clock the refined match
+    agrees with. Far from it the curve does: a flat or ambiguous curve cannot accuse, however narrow its peak."""
+    nis = (float(lik.offset) - offset) ** 2 / (float(lik.sigma) ** 2 + sigma**2)
+    return float(min(nis, glr_at(lik, offset)))
+
+
 def time_evidence(
     stamps: np.ndarray,
     liks: list[OffsetLikelihood],
@@ -86,13 +97,14 @@ def time_evidence(
             continue
         meas[k] = lk.offset
         if tracker.n_matches > 0:
-            glr[k] = glr_at(lk, p.offset)
+            glr[k] = time_statistic(lk, p.offset, p.sigma)
         g = tracker.gate(float(lk.offset), float(lk.sigma))
         acc[k] = g.accepted
         if g.explained:  # a clock step the stamps account for: its run is measured against the clock it is on
             run = run[-(clock.reinit_after - 1):] if clock.reinit_after > 1 else []  # the rest of the consistent run
             for j in run:
-                glr[j] = glr_at(liks[j], tracker.bias - tracker.drift * (float(s) - float(stamps[j])))
+                glr[j] = time_statistic(liks[j], tracker.bias - tracker.drift * (float(s) - float(stamps[j])),
+                                        tracker.sigma)
             acc[run] = True
         run = [] if g.accepted else [*run, k]
     return TimeEvidence(pred, psig, glr, meas, acc)
