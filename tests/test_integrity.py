@@ -281,3 +281,47 @@ def test_time_tests_are_calibrated_and_flag_a_sustained_shift_within_three_frame
     first = np.flatnonzero((p_cus[2000:2040] <= 0.01) | (p_nis[2000:2040] <= 0.01))
     assert len(first) and first[0] <= 2
     assert np.mean(p_cus[2000:2040][tested[2000:2040]] <= 0.01) > 0.9
+
+
+def _ar1(phi: float, n: int, rng: np.random.Generator) -> np.ndarray:
+    e = np.zeros(n)
+    e[0] = rng.normal()
+    w = rng.normal(size=n) * np.sqrt(1 - phi**2)
+    for i in range(1, n):
+        e[i] = phi * e[i - 1] + w[i]
+    return e
+
+
+def test_stationary_bootstrap_blocks_have_the_mean_length_and_block_length_follows_the_correlation():
+    from lidar_fg.integrity.stats import block_length, stationary_bootstrap
+
+    rng = np.random.default_rng(0)
+    idx = stationary_bootstrap(50, 200_000, 6.0, rng)
+    assert idx.min() >= 0 and idx.max() == 49
+    breaks = np.flatnonzero(np.diff(idx) % 50 != 1)  # a new block starts (or, rarely, continues by chance)
+    assert 200_000 / (len(breaks) + 1) == pytest.approx(6.0, rel=0.05)
+    iid = [block_length(rng.chisquare(1, 3000)) for _ in range(5)]
+    corr = [block_length(_ar1(0.8, 3000, rng) ** 2) for _ in range(5)]
+    assert max(iid) < 5 < 10 < min(corr)
+    x = _ar1(0.8, 3000, rng) ** 2
+    x[rng.random(3000) < 0.4] = np.nan  # frames without evidence
+    assert block_length(x) > 8
+
+
+def test_cusum_null_of_a_correlated_clean_sequence_is_calibrated():
+    """Clean clock errors persist over frames (AR(1), phi 0.8): resampled frame by frame their runs looked like a
+    sustained shift (3.9 % of the frames flagged at alpha 0.01); in blocks the rate is alpha's."""
+    from lidar_fg.integrity.config import IntegrityConfig
+    from lidar_fg.integrity.temporal import TimeEvidence, calibrate_time, time_tests
+
+    K, cfg = 3000, IntegrityConfig(cusum_sim_frames=100_000)
+    z = np.full(K, np.nan)
+    fars = []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        glr = 0.6 * _ar1(0.8, K, rng) ** 2
+        glr[rng.random(K) < 0.4] = np.nan
+        ev = TimeEvidence(z, z, glr, z, np.zeros(K, bool))
+        p = np.array([t.p_value for t in time_tests(ev, calibrate_time(ev, cfg), cfg)[1]])
+        fars.append(np.mean(p[np.isfinite(p)] <= 0.01))
+    assert 0.005 <= np.mean(fars) <= 0.02

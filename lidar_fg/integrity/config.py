@@ -44,7 +44,7 @@ class IntegrityConfig(Config):
     # (rooftop seed 1, 150 frames: 9 of 63 clean frames flagged with it, 0 without; a 100 ms delay still missed)
     pose_time: bool = False
     cusum_k: float = 2.0  # CUSUM allowance (chi2(1) units per frame)
-    cusum_sim_frames: int = 200_000  # Monte-Carlo frames with time evidence for the CUSUM threshold
+    cusum_sim_frames: int = 200_000  # bootstrap frames with time evidence for the CUSUM threshold
     trim_p: float = 1e-3  # calibration: frames/clusters below this p under the current fit are left out
     seed: int = 0
 

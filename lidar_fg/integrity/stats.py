@@ -15,6 +15,11 @@ robustly (iterative trimming of the ones the current fit rejects at ``trim_p``):
   (beta-binomial around the footprint's area share), lower tail: a hole in the target's scan.
 * :class:`ScaledChi2Null`: a per-frame statistic ``x ~ s * chi2(dof)``, ``s`` fitted on the median.
 
+Sequences of per-frame statistics are correlated over frames (a clean clock error persists for a few frames):
+:func:`stationary_bootstrap` resamples such a sequence in blocks (Politis & Romano 1994) whose mean length
+:func:`block_length` chooses from the data (Politis & White 2004), so that a null simulated from it keeps the
+correlation.
+
 :func:`bh_adjusted` gives Benjamini-Hochberg adjusted p-values (FDR control across the many local tests of a
 frame; under the global null of a clean frame it also controls the family-wise rate).
 """
@@ -24,7 +29,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.stats import betabinom, chi2, nbinom
+from scipy.stats import betabinom, chi2, nbinom, rankdata
 
 NAN = float("nan")
 
@@ -310,3 +315,61 @@ class ScaledChi2Null:
         if len(x) < 3:
             return cls(1.0, dof, 0)
         return cls(max(float(np.median(x) / chi2.median(dof)), min_scale), dof, len(x))
+
+
+def _rank_autocorrelation(x: np.ndarray, max_lag: int) -> np.ndarray:
+    """``rho_0..rho_max_lag`` of the ranks of ``x`` (NaN: missing) over the pairs ``k`` apart that are both present
+    (ranks: with heavy tails one outlier would set a moment correlation); NaN where fewer than 4 pairs."""
+    ok = np.isfinite(x)
+    r = np.zeros(len(x))
+    r[ok] = rankdata(x[ok]) - (ok.sum() + 1) / 2.0
+    var = float(np.mean(r[ok] ** 2)) if ok.any() else 0.0
+    rho = np.full(max_lag + 1, np.nan)
+    if var <= 0:
+        return rho
+    for k in range(max_lag + 1):
+        both = ok[k:] & ok[: len(x) - k]
+        if both.sum() >= 4:
+            rho[k] = float(np.sum(r[k:] * r[: len(x) - k]) / both.sum() / var)
+    return rho
+
+
+def block_length(x: np.ndarray) -> float:
+    """Mean block (in samples, >= 1) of a stationary bootstrap of the series ``x`` (NaN: missing) by the rule of
+    Politis & White (2004, corrected by Patton, Politis & White 2009): ``(G^2 / g0^2)^(1/3) n^(1/3)`` with ``G`` and
+    ``g0`` the flat-top-windowed sums of ``|k| rho_k`` and ``rho_k``, the window ``2 m`` lags long, ``m`` the
+    first lag after which ``K = max(5, sqrt(log10 n))`` correlations in a row are below ``2 sqrt(log10 n / n)``;
+    correlations of the ranks. At most ``3 sqrt(n)`` and a third of the series."""
+    x = np.asarray(x, float)
+    n = len(x)
+    if np.isfinite(x).sum() < 8:
+        return 1.0
+    cap = min(3.0 * np.sqrt(n), n / 3.0)
+    K = max(5, int(np.ceil(np.sqrt(np.log10(n)))))
+    max_lag = min(n - 1, int(np.ceil(cap)) + K)
+    rho = np.nan_to_num(_rank_autocorrelation(x, max_lag), nan=0.0)
+    small = np.abs(rho[1:]) < 2.0 * np.sqrt(np.log10(n) / n)  # small[k - 1]: lag k
+    m = next((k for k in range(len(small) - K + 1) if small[k : k + K].all()), len(small))
+    M = min(2 * max(m, 1), max_lag)
+    lag = np.arange(-M, M + 1)
+    t = np.abs(lag) / M
+    window = np.where(t <= 0.5, 1.0, np.where(t <= 1.0, 2.0 * (1.0 - t), 0.0))
+    R = rho[np.abs(lag)]
+    G = float(np.sum(window * np.abs(lag) * R))
+    g0 = float(np.sum(window * R))
+    if g0 <= 0:
+        return 1.0
+    return float(np.clip((G**2 / g0**2) ** (1.0 / 3.0) * n ** (1.0 / 3.0), 1.0, cap))
+
+
+def stationary_bootstrap(n_in: int, n_out: int, mean_block: float, rng: np.random.Generator) -> np.ndarray:
+    """Indices (``n_out``, into a series of ``n_in``) of Politis & Romano's stationary bootstrap: blocks of
+    geometric length with mean ``mean_block`` from uniform random starts, wrapping around the end."""
+    if n_in < 1 or n_out < 1:
+        return np.zeros(0, int)
+    start = rng.random(n_out) < 1.0 / max(float(mean_block), 1.0)
+    start[0] = True
+    first = np.flatnonzero(start)
+    block = np.cumsum(start) - 1
+    origin = rng.integers(0, n_in, len(first))
+    return (origin[block] + np.arange(n_out) - first[block]) % n_in

@@ -18,8 +18,9 @@ Two sources of evidence about a frame's time:
 
 Each is scaled to chi-square units by its median over the sequence (heavy tails: wrong matches on clean
 frames are common); ``time_nis`` tests their sum per frame (dof 1 + 2); ``time_cusum`` accumulates
-``z - k dof`` (Page's CUSUM), with its threshold and p-values from a Monte-Carlo of the calibrated clean
-distribution, so a sustained shift too small for one frame is flagged within a few frames.
+``z - k dof`` (Page's CUSUM), with its threshold and p-values from a block bootstrap of the clean frames
+(blocks chosen from their correlation), so a sustained shift too small for one frame is flagged within a few
+frames and a clean error that persists for a few frames is not.
 
 ``duplicate`` flags a frame whose points are byte-identical to an earlier frame's (a frozen or replayed
 buffer: a real sensor never measures the same cloud twice).
@@ -36,7 +37,7 @@ from scipy.stats import chi2
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
 from lidar_fg.guarantee.likelihood import OffsetLikelihood
 from lidar_fg.integrity.config import IntegrityConfig
-from lidar_fg.integrity.stats import ScaledChi2Null, TestResult
+from lidar_fg.integrity.stats import ScaledChi2Null, TestResult, block_length, stationary_bootstrap
 
 
 @dataclass
@@ -135,6 +136,7 @@ class TimeCalibration:
     pose_time: ScaledChi2Null | None
     cusum_sim: np.ndarray  # sorted simulated clean CUSUM values (per frame)
     cusum_cap: float = np.inf  # the CUSUM is held below this (k above the clean 1e-3 quantile)
+    block_frames: float = 1.0  # the bootstrap's mean block (frames), from the clean evidence's correlation
 
     def cusum_p(self, s: float) -> float:
         n = len(self.cusum_sim)
@@ -181,7 +183,12 @@ def combined(ev: TimeEvidence, cal: TimeCalibration) -> tuple[np.ndarray, np.nda
 
 def calibrate_time(ev: TimeEvidence, cfg: IntegrityConfig) -> TimeCalibration | None:
     """Scales of both sources (medians: robust to a minority of attacked frames) and the CUSUM's null by a
-    Monte-Carlo of the clean frames (those the fitted chi-square does not reject at ``trim_p``)."""
+    stationary block bootstrap of the sequence's clean frames (those the fitted chi-square does not reject at
+    ``trim_p``; the others count as frames without evidence), with the mean block chosen from the correlation of
+    the clean evidence (:func:`~lidar_fg.integrity.stats.block_length`): clean clock errors persist over frames
+    (rooftop dev seed 202: frames 16-19 all 20-33 ms off), and resampled frame by frame their runs looked like a
+    sustained shift (AR(1) errors, phi 0.8, 40-frame sequences: 3.6 % of the frames flagged at alpha 0.01; in
+    blocks 1.1 %)."""
     has_glr = np.isfinite(ev.glr).sum() >= 3
     has_pt = ev.pose_time is not None and np.isfinite(ev.pose_time).sum() >= 3
     if not (has_glr or has_pt):
@@ -194,12 +201,13 @@ def calibrate_time(ev: TimeEvidence, cfg: IntegrityConfig) -> TimeCalibration | 
     clean = ok & (chi2.sf(np.nan_to_num(z, nan=np.inf), np.maximum(dof, 1)) > cfg.trim_p)
     rng = np.random.default_rng(cfg.seed)
     if clean.sum() >= 3:
-        n = int(cfg.cusum_sim_frames / max(ok.mean(), 0.05))  # about cusum_sim_frames with evidence
-        pick = rng.choice(np.flatnonzero(clean), n)
-        evid = rng.random(n) < ok.mean()  # frames without time evidence decay the CUSUM
-        zs = np.where(evid, z[pick], 0.0)
+        x = np.where(clean, z, np.nan)  # frames without time evidence (NaN) decay the CUSUM
+        cal.block_frames = block_length(x)
+        n = int(cfg.cusum_sim_frames / max(clean.mean(), 0.05))  # about cusum_sim_frames with evidence
+        pick = stationary_bootstrap(len(x), n, cal.block_frames, rng)
+        evid = np.isfinite(x[pick])
         ks = cfg.cusum_k * np.where(evid, np.maximum(dof[pick], 1.0), 1.0)
-        cal.cusum_sim = np.sort(cusum(zs, ks)[evid])  # the CUSUM is tested at frames with evidence only
+        cal.cusum_sim = np.sort(cusum(x[pick], ks)[evid])  # the CUSUM is tested at frames with evidence only
         cal.cusum_cap = float(np.quantile(cal.cusum_sim, 1 - 1e-3) + cfg.cusum_k)
     return cal
 
