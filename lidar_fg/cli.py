@@ -157,11 +157,23 @@ def cmd_detect(args: argparse.Namespace) -> int:
     if args.mode:
         cfg = cfg.replace(mode=args.mode)
     check_output(args.out, "detect", sources=(args.dataset,), must_be_empty=False)  # before the run
+    ds = load_dataset(args.dataset)
+    calibration = None
+    if args.calibration:
+        from lidar_fg.integrity.calibration import load_calibration, rig_mismatch, rig_of
+
+        calibration, fitted_on = load_calibration(args.calibration)  # before the run: a bad file fails fast
+        for m in rig_mismatch(fitted_on, rig_of(ds)):
+            log.warning("calibration %s was fitted on another rig (%s): its nulls may not hold here",
+                        calibration.source, m)
     with output_lock(args.out, "detect"):
-        run = detect(load_dataset(args.dataset), cfg, progress=not args.quiet)
+        run = detect(ds, cfg, progress=not args.quiet, calibration=calibration)
         paths = write_detect_outputs(args.out, run)
     s = run.summary()
     print(f"{len(run.rows)} target frames at family-wise alpha {cfg.integrity.alpha}: {s['counts']}")
+    cal = run.calibration
+    print("  nulls: " + ("fitted on this sequence (self-calibration)" if cal.source == "self" else cal.source)
+          + (f"; fitted here: {', '.join(cal.self_fitted)}" if cal.self_fitted else ""))
     print(f"  frames flagged by test: {s['frames_flagged_by_test']}")
     for k, v in paths.items():
         print(f"  {k:14s} {v}")
@@ -169,6 +181,27 @@ def cmd_detect(args: argparse.Namespace) -> int:
         from lidar_fg.report import write_report
 
         print(f"  {'report':14s} {write_report(args.out, args.dataset)}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from lidar_fg.integrity import DetectConfig
+    from lidar_fg.integrity.calibration import fit_calibration, save_calibration
+    from lidar_fg.io.dataset import load_dataset
+    from lidar_fg.io.paths import mark_output
+
+    cfg = DetectConfig.load(args.config) if args.config else DetectConfig()
+    if args.mode:
+        cfg = cfg.replace(mode=args.mode)
+    check_output(args.out, "calibrate", sources=(args.dataset,), must_be_empty=False)  # before the run
+    with output_lock(args.out, "calibrate"):
+        cal, fitted_on, _ = fit_calibration(load_dataset(args.dataset), cfg, progress=not args.quiet)
+        path = save_calibration(args.out, cal, fitted_on)
+        mark_output(args.out, "calibrate", files=[path])
+    print(f"calibration from {fitted_on['frames']} frames of {args.dataset} "
+          f"({fitted_on['flagged_by_own_nulls']} of {fitted_on['frames_with_verdict']} flagged by their own nulls "
+          f"at alpha {fitted_on['alpha']})")
+    print(f"  {'calibration':14s} {path}")
     return 0
 
 
@@ -292,9 +325,20 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--alpha", type=float, help="family-wise false-alarm level per frame (default 0.01)")
     s.add_argument("--mode", choices=["offline", "online"], help="sync mode (default offline)")
     s.add_argument("--config", help="DetectConfig JSON (as saved in OUT/detect_config.json)")
+    s.add_argument("--calibration", metavar="CALIB",
+                   help="nulls fitted by `lidar-fg calibrate` on a clean recording of the same rig (a folder or its "
+                        "calibration.json); default: fitted on this dataset (self-calibration)")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_detect)
+
+    s = sub.add_parser("calibrate", help="fit the integrity nulls on a clean recording: CALIB/calibration.json")
+    s.add_argument("dataset", help="a clean recording (no attacks) of the rig and layout to be judged later")
+    s.add_argument("--out", required=True)
+    s.add_argument("--mode", choices=["offline", "online"], help="sync mode (default offline)")
+    s.add_argument("--config", help="DetectConfig JSON (as saved in OUT/detect_config.json)")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("report", help="OUT/report.html (figures, calibration, ROC) from a detect output folder")
     s.add_argument("out")

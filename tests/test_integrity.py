@@ -325,3 +325,42 @@ def test_cusum_null_of_a_correlated_clean_sequence_is_calibrated():
         p = np.array([t.p_value for t in time_tests(ev, calibrate_time(ev, cfg), cfg)[1]])
         fars.append(np.mean(p[np.isfinite(p)] <= 0.01))
     assert 0.005 <= np.mean(fars) <= 0.02
+
+
+def test_a_saved_calibration_reproduces_the_fitted_nulls(detected, tmp_path):
+    """calibrate -> calibration.json -> detect with it: the same nulls (the CUSUM sample thinned to
+    CUSUM_KEPT values), so on the recording it was fitted on the p-values are the self-calibrated ones."""
+    from lidar_fg.integrity import detect
+    from lidar_fg.integrity.calibration import fit_calibration, load_calibration, rig_mismatch, rig_of, save_calibration
+    from lidar_fg.io.dataset import load_dataset
+
+    ds = load_dataset(detected[0])
+    cal, fitted_on, run = fit_calibration(ds)
+    assert cal.source == "self" and fitted_on["frames"] == len(ds.target) and rig_mismatch(fitted_on, rig_of(ds)) == []
+    path = save_calibration(tmp_path / "calib", cal, fitted_on)
+    loaded, meta = load_calibration(tmp_path / "calib")
+    assert loaded.source == str(path) and meta["rig"] == rig_of(ds)
+    assert loaded.residual_scale == cal.residual_scale and loaded.global_null == cal.global_null
+    assert loaded.free_null == cal.free_null and loaded.missing_null == cal.missing_null
+    assert loaded.time.glr == cal.time.glr and loaded.time.block_frames == cal.time.block_frames
+    again = detect(ds, sync_run=run.sync, calibration=loaded)
+    p0 = np.array([r.p_value for r in run.rows])
+    p1 = np.array([r.p_value for r in again.rows])
+    assert np.allclose(p0, p1, atol=2e-3, equal_nan=True)
+    assert [r.verdict for r in again.rows] == [r.verdict for r in run.rows]
+    assert again.summary()["calibration"]["source"] == str(path)
+    # a calibration without time nulls gets them from the sequence, and says so
+    partial = load_calibration(path)[0]
+    partial.time = None
+    third = detect(ds, sync_run=run.sync, calibration=partial)
+    assert third.calibration.self_fitted == ("time",) and third.summary()["calibration"]["self_fitted"] == ["time"]
+
+
+def test_detect_refuses_a_bad_calibration_before_the_run(detected, tmp_path, capsys):
+    ds, _ = detected
+    bad = tmp_path / "calibration.json"
+    bad.write_text(json.dumps({"format": "lidar_fg.calibration/1", "nulls": {"residual_scale": -1}}))
+    assert main(["detect", str(ds), "--out", str(tmp_path / "o"), "--calibration", str(bad), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "calibration.json" in err and "free_space" in err
+    assert not (tmp_path / "o").exists()

@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from lidar_fg.bench import (  # noqa: F401  (each registers its benchmarks on import)
+    calibration_bench,
     estimation_bench,
     fault_bench,
     generality_bench,

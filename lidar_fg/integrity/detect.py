@@ -17,7 +17,7 @@ ran; ``unverifiable`` otherwise (no pose or time, nothing the reference can chec
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +60,9 @@ CONTENT_TESTS = ("global_chi2", "free_space", "missing_return", "time_nis", "tim
 
 @dataclass
 class Calibration:
-    """The nulls fitted on the data (clean frames / clusters, robustly)."""
+    """The nulls fitted on the data (clean frames / clusters, robustly). ``source``: ``"self"`` when fitted on
+    the sequence being judged, else the calibration file (:mod:`lidar_fg.integrity.calibration`); ``self_fitted``:
+    the components a loaded calibration lacked and that were fitted on the sequence instead."""
 
     residual_scale: float  # unscaled whitened residual -> chi2(3) units
     global_null: ChiSquareNull | None
@@ -68,9 +70,25 @@ class Calibration:
     missing_null: BetaBinomialNull
     time: TimeCalibration | None
     gap_null: GapNull = field(default_factory=GapNull)
+    source: str = "self"
+    self_fitted: tuple[str, ...] = ()
+
+    def completed(self, fitted: Calibration) -> Calibration:
+        """This calibration with the components it lacks (``global_chi2``, ``time``) taken from ``fitted`` (the
+        sequence's own fit) and named in ``self_fitted``."""
+        missing = []
+        g, t = self.global_null, self.time
+        if g is None and fitted.global_null is not None:
+            g, missing = fitted.global_null, [*missing, "global_chi2"]
+        if t is None and fitted.time is not None:
+            t, missing = fitted.time, [*missing, "time"]
+        return replace(self, global_null=g, time=t, self_fitted=tuple(missing))
 
     def to_dict(self) -> dict:
-        d = {"residual_scale": self.residual_scale}
+        d: dict = {"source": self.source}
+        if self.self_fitted:
+            d["self_fitted"] = list(self.self_fitted)
+        d["residual_scale"] = self.residual_scale
         if self.global_null is not None:
             d["global_chi2"] = {
                 "a": self.global_null.a,
@@ -87,7 +105,7 @@ class Calibration:
             if self.time.pose_time is not None:
                 pt = self.time.pose_time
                 d["time_nis"] |= {"pose_time_scale_m2": pt.scale, "pose_time_frames": pt.n_fit}
-            d["time_cusum"] = {"n_simulated": len(self.time.cusum_sim)}
+            d["time_cusum"] = {"n_simulated": len(self.time.cusum_sim), "block_frames": self.time.block_frames}
         return d
 
 
@@ -348,7 +366,14 @@ def detect(
         digests = ([frame_digest(f.points, icfg.duplicate_min_points) for f in ds.target]
                    if "duplicate" in icfg.tests else None)
     with timings.timer("calibrate"):
-        cal = calibration or calibrate(evidence, time, icfg)
+        if calibration is None:
+            cal = calibrate(evidence, time, icfg)
+        elif calibration.global_null is None or (calibration.time is None and time is not None):
+            cal = calibration.completed(calibrate(evidence, time, icfg))
+            log.warning("calibration %s lacks %s: fitted on this sequence instead", cal.source,
+                        ", ".join(cal.self_fitted) or "nothing this sequence can supply")
+        else:
+            cal = calibration
     with timings.timer("decide"):
         rows, tests, suspects = decide(evidence, time, digests, cal, icfg, sync_run.origin_world)
     if len(rows) != len(ds.target):

@@ -153,6 +153,16 @@ def _summary_html(inp: ReportInputs, m: dict) -> str:
         parts.append(_table(["test", "α"], [f'<td class="l">{_e(k)}</td>{_td(v, fmt="g")}' for k, v in fam.items()]))
     if isinstance(cal, Mapping) and cal:
         parts.append("<h3>Calibration (summary.json)</h3>")
+        src = cal.get("source", "self")
+        if src == "self":
+            parts.append('<p class="meta">The nulls were fitted on this very sequence (self-calibration): an attack '
+                         "that covers much of it can calibrate itself away. Fit them on a clean recording of the same "
+                         "rig with <code>lidar-fg calibrate</code> and pass it with <code>--calibration</code>.</p>")
+        else:
+            fitted = cal.get("self_fitted") or []
+            parts.append(f'<p class="meta">Nulls from the calibration {_e(src)}'
+                         + (f"; fitted on this sequence because the calibration lacks them: {_e(', '.join(fitted))}"
+                            if fitted else "") + ".</p>")
         parts.append(
             _table(["key", "value"], [f'<td class="l">{_e(k)}</td>{_td(v, fmt=".4g")}' for k, v in _flatten(cal)])
         )
