@@ -8,7 +8,7 @@ demo:
 # The test suite (installs the dev extra first).
 test:
 	bash scripts/bootstrap.sh --dev
-	.venv/bin/python -m pytest -q
+	.venv/bin/python -m pytest -q -n 2 --dist loadgroup
 
 bench:
 	bash scripts/bootstrap.sh

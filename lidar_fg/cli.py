@@ -185,8 +185,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from lidar_fg.integrity import DetectConfig
-    from lidar_fg.integrity.calibration import fit_calibration, save_calibration
+    from lidar_fg.integrity import DetectConfig, fit_calibration
+    from lidar_fg.integrity.calibration import save_calibration
     from lidar_fg.io.dataset import load_dataset
     from lidar_fg.io.paths import mark_output
 
@@ -199,7 +199,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         path = save_calibration(args.out, cal, fitted_on)
         mark_output(args.out, "calibrate", files=[path])
     print(f"calibration from {fitted_on['frames']} frames of {args.dataset} "
-          f"({fitted_on['flagged_by_own_nulls']} of {fitted_on['frames_with_verdict']} flagged by their own nulls "
+          f"({fitted_on['flagged']} of {fitted_on['frames_with_verdict']} flagged by their own nulls "
           f"at alpha {fitted_on['alpha']})")
     print(f"  {'calibration':14s} {path}")
     return 0
@@ -326,8 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mode", choices=["offline", "online"], help="sync mode (default offline)")
     s.add_argument("--config", help="DetectConfig JSON (as saved in OUT/detect_config.json)")
     s.add_argument("--calibration", metavar="CALIB",
-                   help="nulls fitted by `lidar-fg calibrate` on a clean recording of the same rig (a folder or its "
-                        "calibration.json); default: fitted on this dataset (self-calibration)")
+                   help="nulls fitted on a clean recording of the same rig: a `lidar-fg calibrate` or `detect` output "
+                        "folder, or its calibration.json; default: fitted on this dataset (self-calibration)")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_detect)

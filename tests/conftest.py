@@ -33,3 +33,16 @@ def make_frame(n: int = 500, stamp_ns: int = 1_000_000_000, seed: int = 0, extra
 @pytest.fixture
 def frame() -> Frame:
     return make_frame()
+
+
+#: modules whose tests are spread one by one over the workers (``make test`` runs ``pytest -n 2 --dist loadgroup``);
+#: every other module runs on one worker, so its module-scoped fixtures (a simulated dataset, a detect run) are built
+#: once, not once per worker
+SPREAD_MODULES = ("test_doc_snippets",)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        module = item.module.__name__ if item.module is not None else ""
+        if module.rsplit(".", 1)[-1] not in SPREAD_MODULES:
+            item.add_marker(pytest.mark.xdist_group(module))

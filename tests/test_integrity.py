@@ -328,32 +328,30 @@ def test_cusum_null_of_a_correlated_clean_sequence_is_calibrated():
 
 
 def test_a_saved_calibration_reproduces_the_fitted_nulls(detected, tmp_path):
-    """calibrate -> calibration.json -> detect with it: the same nulls (the CUSUM sample thinned to
-    CUSUM_KEPT values), so on the recording it was fitted on the p-values are the self-calibrated ones."""
+    """detect writes the nulls it fitted (calibration.json); detect with a saved calibration uses the same nulls (the
+    CUSUM sample thinned to CUSUM_KEPT values), so on the evidence they were fitted on the p-values repeat."""
     from lidar_fg.integrity import detect
-    from lidar_fg.integrity.calibration import fit_calibration, load_calibration, rig_mismatch, rig_of, save_calibration
+    from lidar_fg.integrity.calibration import fitted_on, load_calibration, rig_mismatch, rig_of, save_calibration
     from lidar_fg.io.dataset import load_dataset
 
-    ds = load_dataset(detected[0])
-    cal, fitted_on, run = fit_calibration(ds)
-    assert cal.source == "self" and fitted_on["frames"] == len(ds.target) and rig_mismatch(fitted_on, rig_of(ds)) == []
-    path = save_calibration(tmp_path / "calib", cal, fitted_on)
-    loaded, meta = load_calibration(tmp_path / "calib")
-    assert loaded.source == str(path) and meta["rig"] == rig_of(ds)
-    assert loaded.residual_scale == cal.residual_scale and loaded.global_null == cal.global_null
-    assert loaded.free_null == cal.free_null and loaded.missing_null == cal.missing_null
-    assert loaded.time.glr == cal.time.glr and loaded.time.block_frames == cal.time.block_frames
+    ds_path, out = detected
+    ds = load_dataset(ds_path)
+    cli_cal, cli_fitted = load_calibration(out)  # what the CLI's detect run wrote
+    assert cli_cal.source == str(out / "calibration.json") and cli_fitted["nulls_from"] == "self"
+    assert cli_fitted["frames"] == len(ds.target) and rig_mismatch(cli_fitted, rig_of(ds)) == []
+    run = detect(ds)
+    assert cli_cal.residual_scale == pytest.approx(run.calibration.residual_scale, rel=1e-2)
+    loaded, _ = load_calibration(save_calibration(tmp_path, run.calibration, fitted_on(run)))
     again = detect(ds, sync_run=run.sync, calibration=loaded)
-    p0 = np.array([r.p_value for r in run.rows])
-    p1 = np.array([r.p_value for r in again.rows])
-    assert np.allclose(p0, p1, atol=2e-3, equal_nan=True)
+    assert np.allclose([r.p_value for r in again.rows], [r.p_value for r in run.rows], atol=1e-3, equal_nan=True)
     assert [r.verdict for r in again.rows] == [r.verdict for r in run.rows]
-    assert again.summary()["calibration"]["source"] == str(path)
+    assert again.summary()["calibration"]["source"] == str(tmp_path / "calibration.json")
     # a calibration without time nulls gets them from the sequence, and says so
-    partial = load_calibration(path)[0]
-    partial.time = None
-    third = detect(ds, sync_run=run.sync, calibration=partial)
+    loaded.time = None
+    third = detect(ds, sync_run=run.sync, calibration=loaded)
     assert third.calibration.self_fitted == ("time",) and third.summary()["calibration"]["self_fitted"] == ["time"]
+    other = dict(cli_fitted, rig={**cli_fitted["rig"], "target.model": "another"})
+    assert rig_mismatch(other, rig_of(ds)) and "another" in rig_mismatch(other, rig_of(ds))[0]
 
 
 def test_detect_refuses_a_bad_calibration_before_the_run(detected, tmp_path, capsys):

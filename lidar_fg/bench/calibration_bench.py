@@ -46,8 +46,8 @@ def false_alarm_rates(rows) -> dict:
 
 
 def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
-    from lidar_fg.integrity import detect
-    from lidar_fg.integrity.calibration import fit_calibration, load_calibration, save_calibration
+    from lidar_fg.integrity import detect, fit_calibration
+    from lidar_fg.integrity.calibration import load_calibration, save_calibration
     from lidar_fg.sim import simulate
 
     check_evaluation_seed(scenario, seed)
@@ -68,6 +68,9 @@ def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:
         rec["self"] = false_alarm_rates(self_run.rows)
         calibrated = detect(judged_ds, sync_run=self_run.sync, calibration=cal)
         rec["calibrated"] = false_alarm_rates(calibrated.rows)
+        for key, run in (("in_sample", calib_run), ("self", self_run), ("calibrated", calibrated)):
+            s = run.summary()  # which tests flag, and the nulls each used
+            rec[key] |= {"flagged_by_test": s["frames_flagged_by_test"], "nulls": s["calibration"]}
         rec["self_fitted"] = list(calibrated.calibration.self_fitted)
         rec["wall_s"]["detect"] = time.perf_counter() - t0
     except Exception as e:  # a crash is a result of this benchmark

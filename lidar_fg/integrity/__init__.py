@@ -9,8 +9,9 @@ residuals), :mod:`.temporal` (offset track: likelihood ratio, CUSUM; duplicates)
 The page of a run is :mod:`lidar_fg.report`; metrics against truth are :mod:`lidar_fg.metrics.integrity`.
 """
 
+from lidar_fg.integrity.calibration import Calibration, load_calibration
 from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
-from lidar_fg.integrity.detect import Calibration, IntegrityRun, calibrate, detect, write_detect_outputs
+from lidar_fg.integrity.detect import IntegrityRun, calibrate, detect, fit_calibration, write_detect_outputs
 
 __all__ = [
     "TESTS",
@@ -20,5 +21,7 @@ __all__ = [
     "IntegrityRun",
     "calibrate",
     "detect",
+    "fit_calibration",
+    "load_calibration",
     "write_detect_outputs",
 ]

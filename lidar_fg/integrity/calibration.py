@@ -3,6 +3,8 @@
     lidar-fg calibrate CLEAN_DATASET --out CALIB                       # CALIB/calibration.json
     lidar-fg detect DATASET --calibration CALIB --out OUT               # nulls from CALIB, not from DATASET
 
+Every ``detect`` output folder holds the ``calibration.json`` of the nulls it used too, so a detect run on a
+clean recording serves as a calibration just as well (``calibrate`` is that run without the other outputs).
 Without a calibration ``detect`` fits its nulls on the very sequence it judges (self-calibration, the fallback):
 an attack that covers much of the sequence then calibrates itself away, and a short sequence fixes a scale only
 to tens of percent (a median of 28 chi-square values). A calibration recorded on clean data of the same rig and
@@ -21,17 +23,16 @@ import json
 import logging
 import math
 import time
-from dataclasses import MISSING, asdict, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from lidar_fg.errors import InputError
 from lidar_fg.files import write_text_atomic
-from lidar_fg.integrity.detect import Calibration
 from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, GapNull, NegBinomialNull, ScaledChi2Null
 from lidar_fg.integrity.temporal import TimeCalibration
-from lidar_fg.io.outputs import _clean_json
+from lidar_fg.io.outputs import clean_json
 from lidar_fg.io.truth import read_json
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,57 @@ log = logging.getLogger(__name__)
 FORMAT = "lidar_fg.calibration/1"
 FILE = "calibration.json"
 CUSUM_KEPT = 20_000
+
+
+@dataclass
+class Calibration:
+    """The nulls fitted on the data (clean frames / clusters, robustly). ``source``: ``"self"`` when fitted on
+    the sequence being judged, else the calibration file (:mod:`lidar_fg.integrity.calibration`); ``self_fitted``:
+    the components a loaded calibration lacked and that were fitted on the sequence instead."""
+
+    residual_scale: float  # unscaled whitened residual -> chi2(3) units
+    global_null: ChiSquareNull | None
+    free_null: NegBinomialNull
+    missing_null: BetaBinomialNull
+    time: TimeCalibration | None
+    gap_null: GapNull = field(default_factory=GapNull)
+    source: str = "self"
+    self_fitted: tuple[str, ...] = ()
+
+    def completed(self, fitted: Calibration) -> Calibration:
+        """This calibration with the components it lacks (``global_chi2``, ``time``) taken from ``fitted`` (the
+        sequence's own fit) and named in ``self_fitted``."""
+        missing = []
+        g, t = self.global_null, self.time
+        if g is None and fitted.global_null is not None:
+            g, missing = fitted.global_null, [*missing, "global_chi2"]
+        if t is None and fitted.time is not None:
+            t, missing = fitted.time, [*missing, "time"]
+        return replace(self, global_null=g, time=t, self_fitted=tuple(missing))
+
+    def to_dict(self) -> dict:
+        d: dict = {"source": self.source}
+        if self.self_fitted:
+            d["self_fitted"] = list(self.self_fitted)
+        d["residual_scale"] = self.residual_scale
+        if self.global_null is not None:
+            d["global_chi2"] = {
+                "a": self.global_null.a,
+                "ell": self.global_null.ell,
+                "n_frames": self.global_null.n_fit,
+            }
+        d["free_space"] = {"mean": self.free_null.mean, "var": self.free_null.var, "n_frames": self.free_null.n_fit}
+        m = self.missing_null
+        d["missing_return"] = {"p0": m.p0, "rho": m.rho, "n_objects": m.n_fit}
+        g = self.gap_null
+        d["missing_return"] |= {"gap_odds": g.c, "gap_rho": g.rho, "gap_objects": g.n_fit}
+        if self.time is not None:
+            d["time_nis"] = {"glr_scale": self.time.glr.scale, "n_frames": self.time.glr.n_fit}
+            if self.time.pose_time is not None:
+                pt = self.time.pose_time
+                d["time_nis"] |= {"pose_time_scale_m2": pt.scale, "pose_time_frames": pt.n_fit}
+            d["time_cusum"] = {"n_simulated": len(self.time.cusum_sim), "block_frames": self.time.block_frames}
+        return d
 
 
 def calibration_state(cal: Calibration) -> dict:
@@ -123,7 +175,7 @@ def save_calibration(out: str | Path, cal: Calibration, fitted_on: dict) -> Path
     path = Path(out) / FILE
     doc = {"format": FORMAT, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fitted_on": fitted_on,
            "nulls": calibration_state(cal)}
-    write_text_atomic(path, json.dumps(_clean_json(doc), allow_nan=False) + "\n")
+    write_text_atomic(path, json.dumps(clean_json(doc), allow_nan=False) + "\n")
     return path
 
 
@@ -159,23 +211,17 @@ def rig_of(ds) -> dict:
             for attr in ("model", "pattern", "rate_hz")}
 
 
-def fit_calibration(ds, cfg=None, progress: bool = False):
-    """Run ``detect`` on the clean recording ``ds`` and return ``(calibration, fitted_on, run)``: the nulls it
-    fitted on itself and the record of where and how (dataset, rig, frames, config, and the share of its own frames
-    its own nulls flagged, which should be near alpha on clean data)."""
+def fitted_on(run) -> dict:
+    """Where and how a detect run's nulls were fitted (or where they came from): dataset, rig, frames, config,
+    and how many of the run's frames they flagged (near alpha on a clean recording judged by its own nulls)."""
     from lidar_fg import __version__
-    from lidar_fg.integrity.detect import detect
 
-    run = detect(ds, cfg, progress=progress)
+    ds = run.sync.dataset
     verdicts = [r.verdict for r in run.rows]
     judged = [v for v in verdicts if v != "unverifiable"]
-    fitted_on = {
+    return {
         "dataset": str(ds.root), "name": ds.name, "rig": rig_of(ds), "frames": len(verdicts),
-        "frames_with_verdict": len(judged), "flagged_by_own_nulls": judged.count("spoofed"),
-        "alpha": run.cfg.integrity.alpha, "mode": run.cfg.mode, "lidar_fg": __version__,
-        "detect_config": run.cfg.to_dict(),
+        "frames_with_verdict": len(judged), "flagged": judged.count("spoofed"), "alpha": run.cfg.integrity.alpha,
+        "mode": run.cfg.mode, "nulls_from": run.calibration.source,
+        "self_fitted": list(run.calibration.self_fitted), "lidar_fg": __version__, "detect_config": run.cfg.to_dict(),
     }
-    if judged and judged.count("spoofed") > 3 * run.cfg.integrity.alpha * len(judged) + 2:
-        log.warning("calibration recording %s: its own nulls flag %d of %d frames at alpha %g; is it clean?",
-                    ds.root, judged.count("spoofed"), len(judged), run.cfg.integrity.alpha)
-    return run.calibration, fitted_on, run

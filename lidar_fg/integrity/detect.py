@@ -17,7 +17,7 @@ ran; ``unverifiable`` otherwise (no pose or time, nothing the reference can chec
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,7 @@ from scipy.stats import chi2
 
 from lidar_fg.errors import ConfigError
 from lidar_fg.geometry import transform_points
+from lidar_fg.integrity.calibration import Calibration, fitted_on, save_calibration
 from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
 from lidar_fg.integrity.spatial import FrameEvidence, ReferenceViews, frame_evidence, registration_residuals
 from lidar_fg.integrity.stats import (
@@ -36,7 +37,6 @@ from lidar_fg.integrity.stats import (
     bh_adjusted,
 )
 from lidar_fg.integrity.temporal import (
-    TimeCalibration,
     TimeEvidence,
     calibrate_time,
     duplicate_tests,
@@ -56,57 +56,6 @@ from lidar_fg.timing import Timings
 log = logging.getLogger(__name__)
 
 CONTENT_TESTS = ("global_chi2", "free_space", "missing_return", "time_nis", "time_cusum")
-
-
-@dataclass
-class Calibration:
-    """The nulls fitted on the data (clean frames / clusters, robustly). ``source``: ``"self"`` when fitted on
-    the sequence being judged, else the calibration file (:mod:`lidar_fg.integrity.calibration`); ``self_fitted``:
-    the components a loaded calibration lacked and that were fitted on the sequence instead."""
-
-    residual_scale: float  # unscaled whitened residual -> chi2(3) units
-    global_null: ChiSquareNull | None
-    free_null: NegBinomialNull
-    missing_null: BetaBinomialNull
-    time: TimeCalibration | None
-    gap_null: GapNull = field(default_factory=GapNull)
-    source: str = "self"
-    self_fitted: tuple[str, ...] = ()
-
-    def completed(self, fitted: Calibration) -> Calibration:
-        """This calibration with the components it lacks (``global_chi2``, ``time``) taken from ``fitted`` (the
-        sequence's own fit) and named in ``self_fitted``."""
-        missing = []
-        g, t = self.global_null, self.time
-        if g is None and fitted.global_null is not None:
-            g, missing = fitted.global_null, [*missing, "global_chi2"]
-        if t is None and fitted.time is not None:
-            t, missing = fitted.time, [*missing, "time"]
-        return replace(self, global_null=g, time=t, self_fitted=tuple(missing))
-
-    def to_dict(self) -> dict:
-        d: dict = {"source": self.source}
-        if self.self_fitted:
-            d["self_fitted"] = list(self.self_fitted)
-        d["residual_scale"] = self.residual_scale
-        if self.global_null is not None:
-            d["global_chi2"] = {
-                "a": self.global_null.a,
-                "ell": self.global_null.ell,
-                "n_frames": self.global_null.n_fit,
-            }
-        d["free_space"] = {"mean": self.free_null.mean, "var": self.free_null.var, "n_frames": self.free_null.n_fit}
-        m = self.missing_null
-        d["missing_return"] = {"p0": m.p0, "rho": m.rho, "n_objects": m.n_fit}
-        g = self.gap_null
-        d["missing_return"] |= {"gap_odds": g.c, "gap_rho": g.rho, "gap_objects": g.n_fit}
-        if self.time is not None:
-            d["time_nis"] = {"glr_scale": self.time.glr.scale, "n_frames": self.time.glr.n_fit}
-            if self.time.pose_time is not None:
-                pt = self.time.pose_time
-                d["time_nis"] |= {"pose_time_scale_m2": pt.scale, "pose_time_frames": pt.n_fit}
-            d["time_cusum"] = {"n_simulated": len(self.time.cusum_sim), "block_frames": self.time.block_frames}
-        return d
 
 
 @dataclass
@@ -370,8 +319,9 @@ def detect(
             cal = calibrate(evidence, time, icfg)
         elif calibration.global_null is None or (calibration.time is None and time is not None):
             cal = calibration.completed(calibrate(evidence, time, icfg))
-            log.warning("calibration %s lacks %s: fitted on this sequence instead", cal.source,
-                        ", ".join(cal.self_fitted) or "nothing this sequence can supply")
+            if cal.self_fitted:
+                log.warning("calibration %s lacks %s: fitted on this sequence instead", cal.source,
+                            ", ".join(cal.self_fitted))
         else:
             cal = calibration
     with timings.timer("decide"):
@@ -383,7 +333,8 @@ def detect(
 
 def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
     """The sync outputs plus ``integrity.csv``, ``tests.csv``, ``suspects.json``, ``reference_map.npz``,
-    ``detect_config.json`` and an ``integrity`` section in ``summary.json``."""
+    ``detect_config.json``, ``calibration.json`` (the nulls the run used: ``--calibration OUT`` judges another
+    recording with them) and an ``integrity`` section in ``summary.json``."""
     out = check_output(out, "detect", sources=(run.sync.dataset.root,), must_be_empty=False)
     out.mkdir(parents=True, exist_ok=True)
     run_id = mark_output(out, "detect", files=(), complete=False)
@@ -401,7 +352,20 @@ def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
         save_npz(out / "reference_map.npz", points=pts + run.sync.origin_world)
         paths["reference_map"] = out / "reference_map.npz"
     paths["detect_config"] = run.cfg.save(out / "detect_config.json")
+    paths["calibration"] = save_calibration(out, run.calibration, fitted_on(run))
     summary = {**run.sync.summary(), "integrity": run.summary()}
     paths["summary"] = write_summary(out / "summary.json", summary)
     mark_output(out, "detect", files=paths.values(), run_id=run_id)
     return paths
+
+
+def fit_calibration(ds, cfg=None, progress: bool = False):
+    """Run ``detect`` on the clean recording ``ds`` and return ``(calibration, fitted_on, run)``: the nulls it
+    fitted on itself and the record of where and how (:func:`fitted_on`)."""
+    run = detect(ds, cfg, progress=progress)
+    record = fitted_on(run)
+    judged, flagged = record["frames_with_verdict"], record["flagged"]
+    if run.calibration.source == "self" and judged and flagged > 3 * run.cfg.integrity.alpha * judged + 2:
+        log.warning("calibration recording %s: its own nulls flag %d of %d frames at alpha %g; is it clean?",
+                    ds.root, flagged, judged, run.cfg.integrity.alpha)
+    return run.calibration, record, run

@@ -151,10 +151,15 @@ def _check_ply(path: Path, data: bytes) -> int:
         p = line.split()
         if not p:
             continue
+        if p[0] in ("format", "element", "property") and len(p) < (2 if p[0] == "format" else 3):
+            raise InputError(f"corrupt PLY header line {line!r}", path)
         if p[0] == "format":
             fmt = p[1]
         elif p[0] == "element":
-            elements.append([p[1], int(p[2]), 0])
+            count = int(p[2]) if p[2].isdigit() else -1
+            if count < 0:
+                raise InputError(f"corrupt PLY header line {line!r}: the element count is not a count", path)
+            elements.append([p[1], count, 0])
         elif p[0] == "property" and elements:
             if p[1] == "list":
                 elements[-1][2] = None

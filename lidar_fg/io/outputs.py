@@ -122,14 +122,14 @@ def write_trajectory_tum(path: str | Path, rows: Sequence[SyncRow]) -> Path:
     return write_tum(path, t, T)
 
 
-def _clean_json(o: object) -> object:
+def clean_json(o: object) -> object:
     """NaN/inf -> null and numpy -> Python, so summary.json is strict JSON."""
     if isinstance(o, Mapping):
-        return {str(k): _clean_json(v) for k, v in o.items()}
+        return {str(k): clean_json(v) for k, v in o.items()}
     if isinstance(o, list | tuple):
-        return [_clean_json(v) for v in o]
+        return [clean_json(v) for v in o]
     if isinstance(o, np.ndarray):
-        return _clean_json(o.tolist())
+        return clean_json(o.tolist())
     if isinstance(o, np.generic):
         o = o.item()
     if isinstance(o, float) and not math.isfinite(o):
@@ -143,7 +143,7 @@ def write_summary(path: str | Path, summary: Mapping) -> Path:
     """``summary.json``: strict JSON (NaN written as null)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, json.dumps(_clean_json(summary), indent=2, allow_nan=False) + "\n")
+    write_text_atomic(path, json.dumps(clean_json(summary), indent=2, allow_nan=False) + "\n")
     return path
 
 
