@@ -327,14 +327,25 @@ def test_cusum_null_of_a_correlated_clean_sequence_is_calibrated():
     assert 0.005 <= np.mean(fars) <= 0.02
 
 
-def test_a_saved_calibration_reproduces_the_fitted_nulls(detected, tmp_path):
+@pytest.fixture(scope="module")
+def clean_detected(tmp_path_factory):
+    """A short clean recording and its CLI detect output (which holds the calibration.json of its nulls)."""
+    from lidar_fg.sim import simulate
+
+    tmp = tmp_path_factory.mktemp("clean")
+    ds = simulate("rooftop", tmp / "ds", frames=12, seed=1, progress=False)
+    assert main(["detect", str(ds), "--out", str(tmp / "out"), "--quiet"]) == 0
+    return ds, tmp / "out"
+
+
+def test_a_saved_calibration_reproduces_the_fitted_nulls(clean_detected, tmp_path):
     """detect writes the nulls it fitted (calibration.json); detect with a saved calibration uses the same nulls (the
     CUSUM sample thinned to CUSUM_KEPT values), so on the evidence they were fitted on the p-values repeat."""
     from lidar_fg.integrity import detect
     from lidar_fg.integrity.calibration import fitted_on, load_calibration, rig_mismatch, rig_of, save_calibration
     from lidar_fg.io.dataset import load_dataset
 
-    ds_path, out = detected
+    ds_path, out = clean_detected
     ds = load_dataset(ds_path)
     cli_cal, cli_fitted = load_calibration(out)  # what the CLI's detect run wrote
     assert cli_cal.source == str(out / "calibration.json") and cli_fitted["nulls_from"] == "self"
