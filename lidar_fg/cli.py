@@ -163,6 +163,9 @@ def cmd_detect(args: argparse.Namespace) -> int:
         from lidar_fg.integrity.calibration import load_calibration, rig_mismatch, rig_of
 
         calibration, fitted_on = load_calibration(args.calibration)  # before the run: a bad file fails fast
+        if Path(calibration.source).resolve().parent == Path(args.out).resolve():
+            raise InputError("the calibration lies in --out, which this run would overwrite; copy it elsewhere",
+                             calibration.source)
         for m in rig_mismatch(fitted_on, rig_of(ds)):
             log.warning("calibration %s was fitted on another rig (%s): its nulls may not hold here",
                         calibration.source, m)

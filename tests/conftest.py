@@ -43,6 +43,6 @@ SPREAD_MODULES = ("test_doc_snippets",)
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        module = item.module.__name__ if item.module is not None else ""
+        module = getattr(getattr(item, "module", None), "__name__", "")
         if module.rsplit(".", 1)[-1] not in SPREAD_MODULES:
             item.add_marker(pytest.mark.xdist_group(module))

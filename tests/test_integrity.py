@@ -363,13 +363,43 @@ def test_a_saved_calibration_reproduces_the_fitted_nulls(clean_detected, tmp_pat
     assert third.calibration.self_fitted == ("time",) and third.summary()["calibration"]["self_fitted"] == ["time"]
     other = dict(cli_fitted, rig={**cli_fitted["rig"], "target.model": "another"})
     assert rig_mismatch(other, rig_of(ds)) and "another" in rig_mismatch(other, rig_of(ds))[0]
+    rate = rig_of(ds)["target.rate_hz"]  # an imported recording's rate is 1 / median(dt): equal within 1 %
+    assert rig_mismatch(dict(cli_fitted, rig={**cli_fitted["rig"], "target.rate_hz": rate * 1.00002}), rig_of(ds)) == []
+    assert rig_mismatch(dict(cli_fitted, rig={**cli_fitted["rig"], "target.rate_hz": rate * 2}), rig_of(ds))
+    assert rig_mismatch({}, rig_of(ds)) == ["the calibration does not record its rig"]
 
 
-def test_detect_refuses_a_bad_calibration_before_the_run(detected, tmp_path, capsys):
-    ds, _ = detected
+BAD_CALIBRATIONS = {
+    "negative residual scale": (lambda d: d["nulls"].update(residual_scale=-1.0), "residual_scale"),
+    "a NaN literal": (lambda d: d["nulls"]["free_space"].update(var="NaN-literal"), "NaN"),
+    "rho 0": (lambda d: d["nulls"]["missing_return"].update(rho=0.0), "rho"),
+    "var = mean": (lambda d: d["nulls"]["free_space"].update(var=d["nulls"]["free_space"]["mean"]), "var"),
+    "a string in cusum_sim": (lambda d: d["nulls"]["time"]["cusum_sim"].insert(0, "a"), "cusum_sim"),
+    "block_frames null": (lambda d: d["nulls"]["time"].update(block_frames=None), "block_frames"),
+    "cusum_cap a string": (lambda d: d["nulls"]["time"].update(cusum_cap="x"), "cusum_cap"),
+    "no free_space": (lambda d: d["nulls"].pop("free_space"), "free_space"),
+    "not a calibration": (lambda d: d.update(format="other"), "format"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CALIBRATIONS))
+def test_detect_refuses_a_bad_calibration_before_the_run(clean_detected, tmp_path, capsys, case):
+    ds, out = clean_detected
+    doc = json.loads((out / "calibration.json").read_text())
+    mutate, expected = BAD_CALIBRATIONS[case]
+    mutate(doc)
     bad = tmp_path / "calibration.json"
-    bad.write_text(json.dumps({"format": "lidar_fg.calibration/1", "nulls": {"residual_scale": -1}}))
+    bad.write_text(json.dumps(doc).replace('"NaN-literal"', "NaN"))
     assert main(["detect", str(ds), "--out", str(tmp_path / "o"), "--calibration", str(bad), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert "calibration.json" in err and "free_space" in err
+    assert "calibration.json" in err and expected in err
     assert not (tmp_path / "o").exists()
+
+
+def test_detect_refuses_a_binary_calibration_and_one_inside_its_output(clean_detected, tmp_path, capsys):
+    ds, out = clean_detected
+    (tmp_path / "calibration.json").write_bytes(bytes(range(256)))
+    assert main(["detect", str(ds), "--out", str(tmp_path / "o"), "--calibration", str(tmp_path), "--quiet"]) == 2
+    assert "cannot read the calibration" in capsys.readouterr().err
+    assert main(["detect", str(ds), "--out", str(out), "--calibration", str(out), "--quiet"]) == 2
+    assert "overwrite" in capsys.readouterr().err

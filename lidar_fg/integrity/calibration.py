@@ -9,7 +9,7 @@ Without a calibration ``detect`` fits its nulls on the very sequence it judges (
 an attack that covers much of the sequence then calibrates itself away, and a short sequence fixes a scale only
 to tens of percent (a median of 28 chi-square values). A calibration recorded on clean data of the same rig and
 layout has neither problem. Components a calibration lacks (a clean recording without time evidence, say) are
-fitted on the sequence and named in :attr:`~lidar_fg.integrity.detect.Calibration.self_fitted`, which the
+fitted on the sequence and named in :attr:`Calibration.self_fitted`, which the
 summary and the report show.
 
 ``calibration.json`` is strict JSON: the format tag, where and how it was fitted (``fitted_on``), and per null
@@ -33,7 +33,6 @@ from lidar_fg.files import write_text_atomic
 from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, GapNull, NegBinomialNull, ScaledChi2Null
 from lidar_fg.integrity.temporal import TimeCalibration
 from lidar_fg.io.outputs import clean_json
-from lidar_fg.io.truth import read_json
 
 log = logging.getLogger(__name__)
 
@@ -61,12 +60,17 @@ class Calibration:
         """This calibration with the components it lacks (``global_chi2``, ``time``) taken from ``fitted`` (the
         sequence's own fit) and named in ``self_fitted``."""
         missing = []
-        g, t = self.global_null, self.time
-        if g is None and fitted.global_null is not None:
-            g, missing = fitted.global_null, [*missing, "global_chi2"]
-        if t is None and fitted.time is not None:
+        g, scale, t = self.global_null, self.residual_scale, self.time
+        if g is None and fitted.global_null is not None:  # the null is in units of its own residual scale
+            g, scale, missing = fitted.global_null, fitted.residual_scale, [*missing, "global_chi2"]
+        if (t is None or len(t.cusum_sim) == 0) and fitted.time is not None:
             t, missing = fitted.time, [*missing, "time"]
-        return replace(self, global_null=g, time=t, self_fitted=tuple(missing))
+        return replace(self, global_null=g, residual_scale=scale, time=t, self_fitted=tuple(missing))
+
+    @property
+    def incomplete(self) -> bool:
+        """A component is missing (no global null, or no time null with a CUSUM sample)."""
+        return self.global_null is None or self.time is None or len(self.time.cusum_sim) == 0
 
     def to_dict(self) -> dict:
         d: dict = {"source": self.source}
@@ -118,6 +122,20 @@ def calibration_state(cal: Calibration) -> dict:
     return d
 
 
+#: per null, the open ranges its parameters must lie in (lower, upper); every value must be finite
+_RANGES: dict[type, dict[str, tuple[float, float]]] = {
+    ChiSquareNull: {"a": (0, math.inf), "ell": (0, math.inf)},
+    NegBinomialNull: {"mean": (0, math.inf), "var": (0, math.inf)},
+    BetaBinomialNull: {"p0": (0, 1), "rho": (0, 1)},
+    GapNull: {"c": (0, math.inf), "rho": (0, 1)},
+    ScaledChi2Null: {"scale": (0, math.inf), "dof": (0, math.inf)},
+}
+
+
+def _number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _null(cls, d: object, where: str, path: Path):
     names = {f.name for f in fields(cls)}
     required = {f.name for f in fields(cls) if f.default is MISSING and f.default_factory is MISSING}
@@ -126,9 +144,15 @@ def _null(cls, d: object, where: str, path: Path):
     unknown = set(d) - names
     if unknown:
         raise InputError(f"calibration entry '{where}': unknown fields {sorted(unknown)}", path)
-    bad = [k for k, v in d.items() if not isinstance(v, int | float) or isinstance(v, bool)]
+    bad = [k for k, v in d.items() if not _number(v)]
     if bad:
-        raise InputError(f"calibration entry '{where}': fields {bad} must be numbers", path)
+        raise InputError(f"calibration entry '{where}': fields {bad} must be finite numbers", path)
+    out = [f"{k}={d[k]!r} (must lie in ({lo:g}, {hi:g}))" for k, (lo, hi) in _RANGES[cls].items()
+           if k in d and not lo < d[k] < hi]
+    if cls is NegBinomialNull and d.get("var", 2) <= d.get("mean", 1):
+        out.append(f"var={d['var']!r} <= mean={d['mean']!r} (overdispersed counts: var > mean)")
+    if out:
+        raise InputError(f"calibration entry '{where}': {'; '.join(out)}", path)
     return cls(**d)
 
 
@@ -140,23 +164,29 @@ def calibration_from_state(d: dict, path: Path | str = "calibration") -> Calibra
         if key not in d:
             raise InputError(f"calibration has no '{key}' entry", path)
     scale = d["residual_scale"]
-    if not isinstance(scale, int | float) or not math.isfinite(scale) or scale <= 0:
+    if not _number(scale) or scale <= 0:
         raise InputError(f"calibration 'residual_scale' must be a positive number, got {scale!r}", path)
     time_cal = None
     t = d.get("time")
     if t is not None:
         if not isinstance(t, dict) or "glr" not in t or not isinstance(t.get("cusum_sim"), list):
             raise InputError("calibration entry 'time' must hold 'glr' and a 'cusum_sim' list", path)
+        if not all(_number(v) for v in t["cusum_sim"]):
+            raise InputError("calibration 'time.cusum_sim' must be a list of finite numbers", path)
         sim = np.asarray(t["cusum_sim"], float)
-        if sim.ndim != 1 or not np.isfinite(sim).all() or np.any(np.diff(sim) < 0):
-            raise InputError("calibration 'time.cusum_sim' must be a sorted list of finite numbers", path)
-        cap = t.get("cusum_cap")
+        if np.any(np.diff(sim) < 0):
+            raise InputError("calibration 'time.cusum_sim' must be sorted", path)
+        cap, block = t.get("cusum_cap"), t.get("block_frames", 1.0)
+        if cap is not None and not (_number(cap) and cap > 0):
+            raise InputError(f"calibration 'time.cusum_cap' must be a positive number or null, got {cap!r}", path)
+        if not (_number(block) and block >= 1):
+            raise InputError(f"calibration 'time.block_frames' must be a number >= 1, got {block!r}", path)
         time_cal = TimeCalibration(
             _null(ScaledChi2Null, t["glr"], "time.glr", path),
             None if t.get("pose_time") is None else _null(ScaledChi2Null, t["pose_time"], "time.pose_time", path),
             sim,
             float("inf") if cap is None else float(cap),
-            float(t.get("block_frames", 1.0)),
+            float(block),
         )
     g = d.get("global_chi2")
     return Calibration(
@@ -173,10 +203,15 @@ def save_calibration(out: str | Path, cal: Calibration, fitted_on: dict) -> Path
     """Write ``OUT/calibration.json`` (atomically); ``fitted_on`` says where and how (dataset, rig, frames,
     config) and is kept as given."""
     path = Path(out) / FILE
-    doc = {"format": FORMAT, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fitted_on": fitted_on,
-           "nulls": calibration_state(cal)}
-    write_text_atomic(path, json.dumps(clean_json(doc), allow_nan=False) + "\n")
+    doc = clean_json({"format": FORMAT, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fitted_on": fitted_on,
+                      "nulls": calibration_state(cal)})
+    calibration_from_state(doc["nulls"], path)  # never write a calibration that cannot be read back
+    write_text_atomic(path, json.dumps(doc, allow_nan=False) + "\n")
     return path
+
+
+def _no_constant(name: str) -> float:
+    raise ValueError(f"{name} is not JSON")
 
 
 def load_calibration(path: str | Path) -> tuple[Calibration, dict]:
@@ -185,7 +220,14 @@ def load_calibration(path: str | Path) -> tuple[Calibration, dict]:
     path = Path(path)
     if path.is_dir():
         path = path / FILE
-    doc = read_json(path)
+    if not path.is_file():
+        raise InputError("calibration file not found", path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"), parse_constant=_no_constant)
+    except (OSError, ValueError) as e:
+        raise InputError(f"cannot read the calibration ({e})", path) from None
+    if not isinstance(doc, dict):
+        raise InputError("a calibration must be a JSON object", path)
     if doc.get("format") != FORMAT:
         raise InputError(f"not a lidar_fg calibration (format {doc.get('format')!r}, expected {FORMAT!r})", path)
     nulls = doc.get("nulls")
@@ -199,9 +241,15 @@ def load_calibration(path: str | Path) -> tuple[Calibration, dict]:
 
 def rig_mismatch(fitted_on: dict, rig: dict) -> list[str]:
     """What differs between the rig a calibration was fitted on and ``rig`` (both as :func:`rig_of` gives them)."""
-    theirs = fitted_on.get("rig", {})
+    theirs = fitted_on.get("rig")
+    if not isinstance(theirs, dict):
+        return ["the calibration does not record its rig"]
+
+    def same(a: object, b: object) -> bool:  # rates of imported recordings are 1 / median(dt): equal to 1 %
+        return math.isclose(a, b, rel_tol=1e-2) if _number(a) and _number(b) else a == b
+
     return [f"{k}: calibrated on {theirs.get(k)!r}, this dataset has {v!r}"
-            for k, v in rig.items() if k in theirs and theirs[k] != v]
+            for k, v in rig.items() if k in theirs and not same(theirs[k], v)]
 
 
 def rig_of(ds) -> dict:

@@ -17,13 +17,13 @@ ran; ``unverifiable`` otherwise (no pose or time, nothing the reference can chec
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import chi2
 
-from lidar_fg.errors import ConfigError
+from lidar_fg.errors import ConfigError, InputError
 from lidar_fg.geometry import transform_points
 from lidar_fg.integrity.calibration import Calibration, fitted_on, save_calibration
 from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
@@ -317,7 +317,7 @@ def detect(
     with timings.timer("calibrate"):
         if calibration is None:
             cal = calibrate(evidence, time, icfg)
-        elif calibration.global_null is None or (calibration.time is None and time is not None):
+        elif calibration.incomplete:
             cal = calibration.completed(calibrate(evidence, time, icfg))
             if cal.self_fitted:
                 log.warning("calibration %s lacks %s: fitted on this sequence instead", cal.source,
@@ -352,7 +352,10 @@ def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
         save_npz(out / "reference_map.npz", points=pts + run.sync.origin_world)
         paths["reference_map"] = out / "reference_map.npz"
     paths["detect_config"] = run.cfg.save(out / "detect_config.json")
-    paths["calibration"] = save_calibration(out, run.calibration, fitted_on(run))
+    try:
+        paths["calibration"] = save_calibration(out, run.calibration, fitted_on(run))
+    except InputError as e:  # a null this run could not fit (NaN): its outputs stand, its calibration is not one
+        log.warning("%s: no calibration.json written: %s", out, e)
     summary = {**run.sync.summary(), "integrity": run.summary()}
     paths["summary"] = write_summary(out / "summary.json", summary)
     mark_output(out, "detect", files=paths.values(), run_id=run_id)
@@ -365,7 +368,7 @@ def fit_calibration(ds, cfg=None, progress: bool = False):
     run = detect(ds, cfg, progress=progress)
     record = fitted_on(run)
     judged, flagged = record["frames_with_verdict"], record["flagged"]
-    if run.calibration.source == "self" and judged and flagged > 3 * run.cfg.integrity.alpha * judged + 2:
+    if judged and flagged > 3 * run.cfg.integrity.alpha * judged + 2:
         log.warning("calibration recording %s: its own nulls flag %d of %d frames at alpha %g; is it clean?",
                     ds.root, flagged, judged, run.cfg.integrity.alpha)
-    return run.calibration, record, run
+    return replace(run.calibration, source=f"fitted on {ds.root}"), record, run
