@@ -4,6 +4,7 @@ on a small simulated run with an injected tree (against the attack truth), throu
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -403,3 +404,17 @@ def test_detect_refuses_a_binary_calibration_and_one_inside_its_output(clean_det
     assert "cannot read the calibration" in capsys.readouterr().err
     assert main(["detect", str(ds), "--out", str(out), "--calibration", str(out), "--quiet"]) == 2
     assert "overwrite" in capsys.readouterr().err
+
+
+def test_eval_scores_attack_truth_alone(detected, tmp_path, capsys):
+    """An attacked real recording has attack truth only (no truth/frames.csv): eval scores the integrity and says
+    that the sync has no truth to be scored against (it died with KeyError 'offset_true')."""
+    ds, out = detected
+    copy = tmp_path / "attacked_real"
+    shutil.copytree(ds, copy)
+    (copy / "truth" / "frames.csv").unlink()
+    assert main(["eval", str(copy), str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "sync metrics skipped" in text and "tree[15:30]" in text
+    res = json.loads((out / "eval.json").read_text())
+    assert res["sync_truth"] is False and res["integrity"]["clean_frames"] > 0

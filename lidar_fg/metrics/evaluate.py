@@ -40,6 +40,14 @@ def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
     out = Path(out)
     rows = read_sync_csv(out / "sync.csv")
     tf = truth.frames
+    if "offset_true" not in tf:  # e.g. an attacked real recording: attack truth only
+        if not (out / "integrity.csv").is_file():
+            raise InputError("the truth holds no clock offsets or poses (truth/frames.csv with offset_true), only "
+                             "attack truth, and the output has no integrity.csv: nothing to score", ds.root / "truth")
+        res = {"dataset": str(ds.root), "out": str(out), "frames": len(rows["frame"]), "sync_truth": False,
+               "integrity": evaluate_integrity(ds.root, out)}
+        write_summary(out / "eval.json", res)
+        return res
     n = len(tf["frame"])
     if len(rows["frame"]) != n:
         raise InputError(f"{len(rows['frame'])} rows for {n} target frames in the truth", out / "sync.csv")
@@ -101,7 +109,8 @@ def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
 
 def format_eval(res: dict) -> str:
     """The text ``lidar-fg eval`` prints for the result of :func:`evaluate_run`."""
-    text = _format_sync(res)
+    text = (_format_sync(res) if res.get("sync_truth", True) else
+            f"frames {res['frames']}: no clock-offset or pose truth (attack truth only), sync metrics skipped")
     if "integrity" in res:
         text += "\n" + format_integrity(res["integrity"])
     return text
