@@ -94,10 +94,11 @@ def calibration_table(results: dict) -> str:
         for key, label in (("calibrated", "calibrated on the first half"), ("self", "self-calibrated"),
                            ("in_sample", "calibration half, own nulls")):
             p = m.get("pooled", {}).get(key)
-            if not p:
+            if not p or not p.get("judged"):
                 continue
-            far = " / ".join(f"{100 * p[str(a)]:.1f} %" for a in ALPHAS)
-            within = [f"{a:g}" for a in ALPHAS if a / 2 <= p[str(a)] <= 2 * a]
+            rate = {a: float("nan") if p.get(str(a)) is None else float(p[str(a)]) for a in ALPHAS}  # null: NaN
+            far = " / ".join(f"{100 * rate[a]:.1f} %" for a in ALPHAS)
+            within = [f"{a:g}" for a in ALPHAS if a / 2 <= rate[a] <= 2 * a]
             lines.append(f"| {name.split('.')[-1]} | {label} | {p['judged']} | {far} | {', '.join(within) or 'none'} |")
     return "\n".join(lines) + "\n"
 
@@ -108,7 +109,8 @@ def _run(ctx: BenchContext, scenario: str) -> dict:
     records = []
     for seed in seeds:
         rec, reused = kept_or_run(ctx.keep / "calibration" / scenario / f"seed_{seed}.json" if ctx.keep else None,
-                                  frames, lambda s=seed: run_seed(scenario, s, frames, ctx.tmp / f"{scenario}_{s}"))
+                                  frames, lambda s=seed: run_seed(scenario, s, frames, ctx.tmp / f"{scenario}_{s}"),
+                                  reusable=lambda r: "error" not in r)
         if not reused:
             ctx.add("seed", sum(rec["wall_s"].values()))
         records.append(rec)

@@ -67,6 +67,7 @@ class ClockConfig(Config):
     max_step_s: float = float("inf")  # a consistent run further than this from the track is not a clock step,
     # unless the stamps account for it (``explained_step_sigmas``; 0: never)
     explained_step_sigmas: float = 4.0  # tolerance of :meth:`ClockTracker.explains`, in sigmas of the time gap
+    explained_max_tolerance: float = 0.25  # ... and the largest tolerance that still explains, in sweep periods
     max_innovation_s: float = float("inf")  # a match further than this from the prediction is never accepted
     rescale_matches: bool = True  # gate (and online, hand the graph) each match with sigma x the innovations' scale
     scale_window: int = 50  # accepted matches whose innovations the scale is estimated from
@@ -219,7 +220,7 @@ class ClockTracker:
         # a gap drawn at random lies within tol of a whole number of periods with probability 2 tol / P: from a
         # quarter period on the stamps cannot tell a step from a delay (rooftop dev seed 202: three matches of
         # sigma 22-29 ms, tol 100 ms > P, "explained" a 75 ms step of a clock that had none)
-        if tol >= P / 4:
+        if tol >= c.explained_max_tolerance * P:
             return False
         return n >= frame - f_a and abs(gap - n * P) <= tol
 
