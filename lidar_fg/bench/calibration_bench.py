@@ -18,11 +18,10 @@ import time
 import traceback
 from pathlib import Path
 
-import numpy as np
-
 from lidar_fg.bench.registry import BenchContext, benchmark, code_state, kept_or_run
 from lidar_fg.bench.seeds import check_evaluation_seed, evaluation_seeds
 from lidar_fg.io.dataset import load_dataset
+from lidar_fg.metrics.rates import false_alarm_rate_at
 
 ALPHAS = (0.001, 0.01, 0.05, 0.1)
 SCENARIOS = ("rooftop", "street")
@@ -40,9 +39,12 @@ def cut_target(src: Path, dst: Path, first: int, stop: int) -> Path:
 
 
 def false_alarm_rates(rows) -> dict:
-    p = np.array([r.p_value for r in rows], float)
-    judged = np.array([r.verdict != "unverifiable" for r in rows])
-    return {"judged": int(judged.sum()), "flagged": {str(a): int(np.sum(judged & (p <= a))) for a in ALPHAS}}
+    """Judged frames (a verdict other than unverifiable) and, per alpha, how many of them have p <= alpha (every
+    frame is clean): the counts behind :func:`lidar_fg.metrics.rates.false_alarm_rate_at`, so that seeds pool."""
+    verdict = [r.verdict for r in rows]
+    judged = sum(v != "unverifiable" for v in verdict)
+    rate = false_alarm_rate_at([r.p_value for r in rows], verdict, [True] * len(rows), ALPHAS)
+    return {"judged": judged, "flagged": {str(a): round(rate[str(a)] * judged) if judged else 0 for a in ALPHAS}}
 
 
 def run_seed(scenario: str, seed: int, frames: int, work: Path) -> dict:

@@ -25,14 +25,18 @@ import math
 import time
 from dataclasses import MISSING, asdict, dataclass, field, fields, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lidar_fg import __version__
 from lidar_fg.errors import InputError
-from lidar_fg.files import write_text_atomic
 from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, GapNull, NegBinomialNull, ScaledChi2Null
 from lidar_fg.integrity.temporal import TimeCalibration
-from lidar_fg.io.outputs import clean_json
+from lidar_fg.io.outputs import clean_json, write_summary
+
+if TYPE_CHECKING:
+    from lidar_fg.io.dataset import Dataset
 
 log = logging.getLogger(__name__)
 
@@ -63,14 +67,18 @@ class Calibration:
         g, scale, t = self.global_null, self.residual_scale, self.time
         if g is None and fitted.global_null is not None:  # the null is in units of its own residual scale
             g, scale, missing = fitted.global_null, fitted.residual_scale, [*missing, "global_chi2"]
-        if (t is None or len(t.cusum_sim) == 0) and fitted.time is not None:
+        if self._lacks_time and fitted.time is not None:
             t, missing = fitted.time, [*missing, "time"]
         return replace(self, global_null=g, residual_scale=scale, time=t, self_fitted=tuple(missing))
 
     @property
+    def _lacks_time(self) -> bool:  # a time null without a CUSUM sample cannot run time_cusum
+        return self.time is None or len(self.time.cusum_sim) == 0
+
+    @property
     def incomplete(self) -> bool:
         """A component is missing (no global null, or no time null with a CUSUM sample)."""
-        return self.global_null is None or self.time is None or len(self.time.cusum_sim) == 0
+        return self.global_null is None or self._lacks_time
 
     def to_dict(self) -> dict:
         d: dict = {"source": self.source}
@@ -206,8 +214,7 @@ def save_calibration(out: str | Path, cal: Calibration, fitted_on: dict) -> Path
     doc = clean_json({"format": FORMAT, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "fitted_on": fitted_on,
                       "nulls": calibration_state(cal)})
     calibration_from_state(doc["nulls"], path)  # never write a calibration that cannot be read back
-    write_text_atomic(path, json.dumps(doc, allow_nan=False) + "\n")
-    return path
+    return write_summary(path, doc, indent=None)
 
 
 def _no_constant(name: str) -> float:
@@ -252,18 +259,16 @@ def rig_mismatch(fitted_on: dict, rig: dict) -> list[str]:
             for k, v in rig.items() if k in theirs and not same(theirs[k], v)]
 
 
-def rig_of(ds) -> dict:
+def rig_of(ds: Dataset) -> dict:
     """The parts of a dataset's rig that a calibration depends on: scanner models, patterns and rates."""
     return {f"{role}.{attr}": getattr(rec.info, attr) for role, rec in (("reference", ds.reference),
                                                                         ("target", ds.target))
             for attr in ("model", "pattern", "rate_hz")}
 
 
-def fitted_on(run) -> dict:
+def fitted_on(run) -> dict:  # run: an IntegrityRun (detect.py imports this module)
     """Where and how a detect run's nulls were fitted (or where they came from): dataset, rig, frames, config,
     and how many of the run's frames they flagged (near alpha on a clean recording judged by its own nulls)."""
-    from lidar_fg import __version__
-
     ds = run.sync.dataset
     verdicts = [r.verdict for r in run.rows]
     judged = [v for v in verdicts if v != "unverifiable"]

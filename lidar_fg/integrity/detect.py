@@ -362,7 +362,8 @@ def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
     return paths
 
 
-def fit_calibration(ds, cfg=None, progress: bool = False):
+def fit_calibration(ds: Dataset, cfg: DetectConfig | None = None,
+                    progress: bool = False) -> tuple[Calibration, dict, IntegrityRun]:
     """Run ``detect`` on the clean recording ``ds`` and return ``(calibration, fitted_on, run)``: the nulls it
     fitted on itself and the record of where and how (:func:`fitted_on`)."""
     run = detect(ds, cfg, progress=progress)

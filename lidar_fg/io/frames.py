@@ -156,10 +156,9 @@ def _check_ply(path: Path, data: bytes) -> int:
         if p[0] == "format":
             fmt = p[1]
         elif p[0] == "element":
-            count = int(p[2]) if p[2].isdigit() else -1
-            if count < 0:
+            if not p[2].isdigit():
                 raise InputError(f"corrupt PLY header line {line!r}: the element count is not a count", path)
-            elements.append([p[1], count, 0])
+            elements.append([p[1], int(p[2]), 0])
         elif p[0] == "property" and elements:
             if p[1] == "list":
                 elements[-1][2] = None

@@ -139,11 +139,12 @@ def clean_json(o: object) -> object:
     return o
 
 
-def write_summary(path: str | Path, summary: Mapping) -> Path:
-    """``summary.json``: strict JSON (NaN written as null)."""
+def write_summary(path: str | Path, summary: Mapping, indent: int | None = 2) -> Path:
+    """``summary.json`` (or any JSON output, e.g. ``calibration.json``): strict JSON (NaN written as null),
+    written atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(path, json.dumps(clean_json(summary), indent=2, allow_nan=False) + "\n")
+    write_text_atomic(path, json.dumps(clean_json(summary), indent=indent, allow_nan=False) + "\n")
     return path
 
 
