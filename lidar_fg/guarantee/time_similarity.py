@@ -82,6 +82,8 @@ class TimeSimilarity:
         self.rig = set(rig_track_ids or [])
         self.persistence: PersistenceFilter | None = None
         self._allowed = np.arange(len(ref.frames))
+        # _allowed and their sweep mid-times sorted by mid-time (built by _frames_near)
+        self._allowed_by_mid: tuple[np.ndarray, np.ndarray] | None = None
         self.ref_region = Region.from_points(ref.basemap.points, self.cfg.region_cell_m)
         self.origin = ref.T_map_sensor[:3, 3]
         vel = self._track_velocities()
@@ -178,12 +180,21 @@ class TimeSimilarity:
         """The (allowed) reference sweeps nearest to reference time ``tau``, at most ``reference_frames_per_candidate``
         and none farther than 1.5 sweep periods."""
         n = self.cfg.reference_frames_per_candidate
-        near = self._allowed[np.argsort(np.abs(self.mid[self._allowed] - tau))][:n]
-        return [int(f) for f in near if abs(self.mid[f] - tau) <= self._reach]
+        if self._allowed_by_mid is None:
+            order = np.argsort(self.mid[self._allowed], kind="stable")
+            self._allowed_by_mid = (self._allowed[order], self.mid[self._allowed][order])
+        frames, mids = self._allowed_by_mid
+        lo = np.searchsorted(mids, tau - self._reach, side="left")
+        hi = np.searchsorted(mids, tau + self._reach, side="right")
+        near = frames[lo:hi][np.argsort(np.abs(mids[lo:hi] - tau), kind="stable")][:n]
+        return [int(f) for f in near]
 
     def _reference_at(self, tau: float, exclude_xy: np.ndarray, view: Region, shift: bool, k: int | None = None):
         """Reference moving points predicted at reference time ``tau`` (or frame ``k`` as it is)."""
-        cfg = self.cfg
+        return self._visible(self._predicted(tau, shift, k), exclude_xy, view)
+
+    def _predicted(self, tau: float, shift: bool, k: int | None = None) -> np.ndarray:
+        """Reference moving points of the sweeps near ``tau`` (or of frame ``k``), moved to ``tau`` if ``shift``."""
         frames = [k] if k is not None else self._frames_near(tau)
         parts = []
         for f in frames:
@@ -192,10 +203,13 @@ class TimeSimilarity:
                 continue
             p = d.points + d.velocity * (tau - d.t_abs)[:, None] if shift else d.points
             parts.append(p)
-        if not parts:
-            return np.zeros((0, 3))
-        P = np.vstack(parts)
-        keep = view.contains(P) & (np.linalg.norm(P[:, :2] - exclude_xy, axis=1) > cfg.rig_radius_m)
+        return np.vstack(parts) if parts else np.zeros((0, 3))
+
+    def _visible(self, P: np.ndarray, exclude_xy: np.ndarray, view: Region) -> np.ndarray:
+        """The rows of ``P`` (xyz first) inside the target's view and outside the rig radius around ``exclude_xy``."""
+        if not len(P):
+            return P
+        keep = view.contains(P[:, :3]) & (np.linalg.norm(P[:, :2] - exclude_xy, axis=1) > self.cfg.rig_radius_m)
         return P[keep]
 
     def _cost(self, Q: np.ndarray, Q_tree: cKDTree, P: np.ndarray) -> float:
@@ -217,18 +231,20 @@ class TimeSimilarity:
         c = cfg.truncation_m
         edges = np.linspace(0.0, 0.1, cfg.time_slices + 1)
         sl = np.clip(np.searchsorted(edges, tq, side="right") - 1, 0, cfg.time_slices - 1)
-        rq = np.empty(len(Q))
-        for j in range(cfg.time_slices):
-            m = sl == j
-            if not m.any():
-                continue
-            P = self._reference_at(tau0 + float(tq[m].mean()), excl, view, True)
-            if len(P) == 0:
-                rq[m] = 1.0
-                continue
-            d, _ = cKDTree(P).query(Q[m], distance_upper_bound=c)
-            rq[m] = np.minimum(d, c) ** 2 / c**2
-        P = self._reference_at(tau0 + float(tq.mean()), excl, view, True)
+        # one tree over every slice's reference, the slice index as a 4th coordinate spaced far beyond the
+        # truncation: a query finds its own slice's points only (the same distances as one tree per slice);
+        # label -1: the reference at the mean target instant, for P->Q
+        sep = 4.0 * c
+        instants = [(j, tau0 + float(tq[sl == j].mean())) for j in np.unique(sl)] + [(-1, tau0 + float(tq.mean()))]
+        parts = [self._predicted(tau, True) for _, tau in instants]
+        label = np.concatenate([np.full(len(p), j * sep) for (j, _), p in zip(instants, parts, strict=True)])
+        P4 = self._visible(np.column_stack([np.vstack(parts), label]), excl, view)
+        P, P4 = P4[P4[:, 3] < 0, :3], P4[P4[:, 3] >= 0]
+        if len(P4):
+            d, _ = cKDTree(P4).query(np.column_stack([Q, sl * sep]), distance_upper_bound=c)
+            rq = np.minimum(d, c) ** 2 / c**2
+        else:
+            rq = np.ones(len(Q))
         if len(P) == 0:
             return 0.5 * (float(rq.mean()) + 1.0), 0
         dp, _ = Q_tree.query(P, distance_upper_bound=c)
@@ -255,6 +271,7 @@ class TimeSimilarity:
         Q, tq, idx = self.target_dynamic(pose)
         view = self.target_view(pose)
         self._allowed = np.arange(len(self.ref.frames)) if frames is None else np.asarray(frames)
+        self._allowed_by_mid = None
         informative_input = len(Q) >= cfg.min_dynamic_points
 
         fixed = (Q, cKDTree(Q), pose.T_map_sensor[:2, 3]) if informative_input and placement is None else None
@@ -305,7 +322,7 @@ class TimeSimilarity:
                 cost, n_ref = np.full(len(offsets), np.nan), np.zeros(len(offsets), np.int64)
         else:
             raise ValueError(f"variant must be frame or continuous, got {variant!r}")
-        self._allowed = np.arange(len(self.ref.frames))
+        self._allowed, self._allowed_by_mid = np.arange(len(self.ref.frames)), None
         out = summarise(pose.frame, s, variant, offsets, cost, n_ref, len(Q), cfg, time.perf_counter() - t0)
         if variant == "continuous" and cfg.refine.enabled and out.informative:
             self._refine(pose, out, idx, tq, view, placement)

@@ -371,10 +371,11 @@ def _object_rays(P, origin, u, rng_end, points_map, cfg: IntegrityConfig):
     through = 0
     if len(rays):
         s = np.arange(dc - R, dc + R, cfg.object_core_m / 2)
-        S = origin + u[rays, None, :] * s[None, :, None]  # (rays, samples, 3)
-        before = s[None, :] <= (rng_end[rays, None] - cfg.through_margin_m)
-        near = np.isfinite(tree.query(S.reshape(-1, 3), distance_upper_bound=cfg.object_core_m)[0])
-        through = int(np.any(near.reshape(S.shape[:2]) & before, axis=1).sum())
+        before = s[None, :] <= (rng_end[rays, None] - cfg.through_margin_m)  # (rays, samples)
+        ray, step = np.nonzero(before)  # only samples short of the return can pass through
+        S = origin + u[rays[ray]] * s[step, None]
+        near = np.isfinite(tree.query(S, distance_upper_bound=cfg.object_core_m)[0])
+        through = len(np.unique(ray[near]))
     n = through + int(hit.sum())
     return (through, n) if n else None
 

@@ -142,36 +142,69 @@ class ElevationGrid:
         return inside & np.isfinite(g) & (h <= e + self.margin)
 
 
-def ray_march(
-    points: np.ndarray, origin: np.ndarray, step: float, max_range: float = np.inf, stop_short: float = 1.5
+def ray_sample_voxels(
+    points: np.ndarray, origin: np.ndarray, voxel: float, max_range: float = np.inf, stop_short: float = 1.5
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Samples every ``step`` along the rays from ``origin`` to ``points``, stopping ``stop_short`` steps
-    before each return (and at ``max_range``): (ray index per sample, (n, 3) sample positions)."""
+    """Voxels of samples taken every ``voxel`` along the rays from ``origin`` to ``points`` (sample ``i`` of a
+    ray at ``(i + 0.5) * voxel``), stopping ``stop_short`` voxels before each return and at ``max_range``.
+
+    Returns (the origin's voxel (3,) int64, (3, S) int64 sample voxels relative to it, one row per axis).
+    Computed in float32 relative to the origin's voxel (rays are at most a few hundred voxels long, so a sample
+    lands in another voxel than in float64 only within ~1e-5 voxel of a boundary): ~4x faster than float64.
+    """
     d = points - origin
     r = np.linalg.norm(d, axis=1)
-    n = np.floor((np.minimum(r - stop_short * step, max_range)) / step).astype(np.int64).clip(min=0)
-    if n.sum() == 0:
-        return np.zeros(0, np.int64), np.zeros((0, 3))
-    ray = np.repeat(np.arange(len(points)), n)
-    i = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-    s = (i + 0.5) * step / np.maximum(r[ray], 1e-9)
-    return ray, origin + d[ray] * s[:, None]
+    n = np.floor((np.minimum(r - stop_short * voxel, max_range)) / voxel).astype(np.int64).clip(min=0)
+    ov = np.asarray(origin, float) / voxel
+    base = np.floor(ov).astype(np.int64)
+    total = int(n.sum())
+    if total == 0:
+        return base, np.zeros((3, 0), np.int64)
+    ray = np.repeat(np.arange(len(points), dtype=np.int64), n)
+    step = np.arange(total, dtype=np.float32) - np.repeat((np.cumsum(n) - n).astype(np.float32), n)
+    step += np.float32(0.5)
+    step *= (np.float32(1.0) / np.maximum(r, 1e-9).astype(np.float32))[ray]  # voxels along the ray / r
+    frac = (ov - base).astype(np.float32)
+    d32 = d.astype(np.float32)
+    rel = np.empty((3, total), np.int64)
+    for a in range(3):
+        rel[a] = np.floor(frac[a] + d32[ray, a] * step)
+    return base, rel
 
 
 def free_space_keys(
     points: np.ndarray, origin: np.ndarray, voxel: float, max_rays: int, rng, max_range: float = np.inf
 ) -> np.ndarray:
-    """Keys of the voxels that rays from ``origin`` to ``points`` pass through.
+    """Sorted keys of the voxels that rays from ``origin`` to ``points`` pass through.
 
     A ray stops 1.5 voxels short of its return. A ray grazing the ground marks some ground voxels in front
     of its return free; measured on the simulator this costs nothing, because the motion test also
     accepts a static neighbour voxel (``neighbour_voxels``). Excluding the lowest voxels of each column
     from free marks was tried and hurt: where the ground is never hit, the lowest voxel is a person's feet.
+    Duplicates are removed on a dense mask over the rays' bounding box (a few MB; sorting the samples costs ~5x
+    more), or by sorting when the box is large.
     """
     if len(points) > max_rays:
         points = points[rng.choice(len(points), max_rays, replace=False)]
-    _, samples = ray_march(points, origin, voxel, max_range)
-    return unique_keys(voxel_keys(samples, voxel)) if len(samples) else np.zeros(0, np.int64)
+    base, rel = ray_sample_voxels(points, origin, voxel, max_range)
+    if not rel.shape[1]:
+        return np.zeros(0, np.int64)
+    lo = rel.min(axis=1)
+    extent = rel.max(axis=1) - lo + 1
+    if int(np.prod(extent)) > _DENSE_MASK_MAX:
+        return unique_keys(pack_keys((base[:, None] + rel).T))
+    rel -= lo[:, None]
+    flat = rel[0] * extent[1]
+    flat += rel[1]
+    flat *= extent[2]
+    flat += rel[2]
+    mask = np.zeros(int(np.prod(extent)), bool)
+    mask[flat] = True
+    ijk = np.stack(np.unravel_index(np.flatnonzero(mask), tuple(extent)), 1)
+    return pack_keys(base + lo + ijk)  # flat index order is x, then y, then z: the packed keys' order
+
+
+_DENSE_MASK_MAX = 1 << 27  # voxels (bytes) of the free-space mask; a larger box falls back to sorting
 
 
 class BaseMapBuilder:
