@@ -34,7 +34,10 @@ class RegistrationConfig(Config):
     num_neighbors: int = 20
     max_correspondence_distance: float = 1.0
     max_iterations: int = 30
-    num_threads: int = 2
+    # small_gicp's OpenMP threads. 1: with 2, idle threads spin-wait after each parallel region and take the CPU from
+    # everything else; measured on a 2-core machine, a 22-frame rooftop sync: alone 8.5 s (2) vs 9.4 s (1), two syncs
+    # at once 20.1 s each (2) vs 9.5-10.2 s (1): run one stream per core rather than threads per registration
+    num_threads: int = 1
     inflation: float = 1.0  # information divided by this (residual correlation), see module docstring
     min_inliers: int = 50
 
