@@ -8,7 +8,14 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from lidar_fg.geometry import T_from_rpy, invert, make_T, transform_points
-from lidar_fg.pipeline.basemap import BaseMapBuilder, BaseMapConfig
+from lidar_fg.pipeline.basemap import (
+    BaseMapBuilder,
+    BaseMapConfig,
+    free_space_keys,
+    free_window_counts,
+    pack_keys,
+    voxel_keys,
+)
 from lidar_fg.pipeline.clean import CleanConfig, common_region, fill_ground, fit_planes
 from lidar_fg.pipeline.locate import LocateConfig, global_registration, identify_rig, pose_from_gnss_ahrs
 from lidar_fg.pipeline.motion import MotionConfig, ObjectTracker, detect_objects, euclidean_clusters
@@ -111,6 +118,35 @@ def test_basemap_and_motion_detection(method):
         false_rate.append(moving[~is_person].mean())
     assert np.mean(recall) > 0.9
     assert np.mean(false_rate) < 0.01
+
+
+def test_free_space_voxels_and_window_counts():
+    # one ray along +x from the origin to a return at 2.05 m, voxels of 0.2 m: floor((2.05 - 1.5 * 0.2) / 0.2) = 8
+    # samples at 0.1, 0.3, ..., 1.5 m pass voxels x = 0..7 (not 8-10, the return's and the 1.5 voxels before it)
+    keys = free_space_keys(np.array([[2.05, 0.01, 0.01]]), np.zeros(3), 0.2, 10, np.random.default_rng(0))
+    np.testing.assert_array_equal(keys, pack_keys(np.column_stack([np.arange(8), np.zeros(8), np.zeros(8)])))
+    # many random rays: the same voxel set as float64 samples up to a voxel boundary (~1e-5 voxel), sorted, unique
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-30, 30, (3000, 3))
+    origin = np.array([1.03, -2.2, 0.7])
+    d = pts - origin
+    r = np.linalg.norm(d, axis=1)
+    n = np.floor((r - 1.5 * 0.2) / 0.2).astype(int).clip(min=0)
+    ray = np.repeat(np.arange(len(pts)), n)
+    i = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    samples = origin + d[ray] * ((i + 0.5) * 0.2 / r[ray])[:, None]
+    expected = np.unique(voxel_keys(samples, 0.2))
+    got = free_space_keys(pts, origin, 0.2, 10**6, rng)
+    assert np.all(np.diff(got) > 0) and len(np.setxor1d(got, expected)) <= 10 and len(got) > 50_000
+    # window counts: voxel a free in windows 0 and 1, occupied in window 1; b free in window 0 twice (two frames)
+    a, b, c = pack_keys(np.array([[0, 0, 0], [5, -3, 2], [40, 7, -1]]))
+    occupied = [np.array([c]), np.array([a, c])]
+    free = [[np.array([a, b]), np.array([b])], [np.array([a])]]
+    keys = np.array(sorted([a, b, c]))
+    want = {a: 1, b: 1, c: 0}
+    box = (np.array([0, -3, -1]), np.array([40, 7, 2]))
+    for bx in (None, box):  # by sorting and on the dense mask
+        np.testing.assert_array_equal(free_window_counts(keys, occupied, free, bx), [want[k] for k in keys])
 
 
 def test_clusters_and_tracks():

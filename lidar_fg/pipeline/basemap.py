@@ -207,6 +207,48 @@ def free_space_keys(
 _DENSE_MASK_MAX = 1 << 27  # voxels (bytes) of the free-space mask; a larger box falls back to sorting
 
 
+def unpack_keys(keys: np.ndarray) -> np.ndarray:
+    """(N,) packed keys -> (N, 3) int64 voxel coordinates (the inverse of :func:`pack_keys`)."""
+    mask = (1 << _B) - 1
+    return np.stack([keys >> (2 * _B), (keys >> _B) & mask, keys & mask], 1) - _OFF
+
+
+def free_window_counts(keys: np.ndarray, occupied: list[np.ndarray], free: list[list[np.ndarray]],
+                       box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Per voxel of the sorted ``keys``: in how many windows a ray passed through it while it was not occupied.
+
+    ``occupied[w]``: sorted keys occupied in window ``w`` (a subset of ``keys``); ``free[w]``: per frame of the window,
+    the sorted keys its rays passed through. ``box`` (lowest, highest voxel): a box holding every key; with it and at
+    most ``_DENSE_MASK_MAX`` voxels in it the windows are marked on a dense mask (no sorting: ~10x faster on 300
+    sweeps), else counted by sorting."""
+    n_free = np.zeros(len(keys), np.int64)
+    extent = None if box is None else box[1] - box[0] + 1
+    if extent is None or int(np.prod(extent)) > _DENSE_MASK_MAX:
+        for occ, fr in zip(occupied, free, strict=True):
+            f = unique_keys(np.concatenate(fr)) if fr else np.zeros(0, np.int64)
+            f = f[~np.isin(f, occ, assume_unique=True)]
+            if len(f):
+                n_free += f[np.minimum(np.searchsorted(f, keys), len(f) - 1)] == keys
+        return n_free
+
+    def dense(k: np.ndarray) -> np.ndarray:
+        ijk = unpack_keys(k) - box[0]
+        return (ijk[:, 0] * extent[1] + ijk[:, 1]) * extent[2] + ijk[:, 2]
+
+    at = dense(keys)
+    mask = np.zeros(int(np.prod(extent)), bool)
+    for occ, fr in zip(occupied, free, strict=True):
+        if not fr:
+            continue
+        mask[:] = False
+        for f in fr:
+            mask[dense(f)] = True
+        passed = mask[at]
+        passed[np.searchsorted(keys, occ)] = False  # occupied in this window: not free there
+        n_free += passed
+    return n_free
+
+
 class BaseMapBuilder:
     """Accumulates reference frames (map frame) and builds a :class:`BaseMap`.
 
@@ -223,6 +265,7 @@ class BaseMapBuilder:
         self._free: list[list[np.ndarray]] = []
         self._window_start: float | None = None
         self._rng = np.random.default_rng(0)
+        self._origins: list[np.ndarray] = []  # sensor origins of the frames with free-space evidence (voxels)
 
     def add(self, points_map: np.ndarray, t: float, origin: np.ndarray | None = None) -> None:
         """Add one reference frame taken at reference time ``t`` (s), seen from ``origin`` (map frame)."""
@@ -233,11 +276,23 @@ class BaseMapBuilder:
         pts = np.asarray(points_map, dtype=np.float64)
         self._windows[-1].append(pts)
         if origin is not None and self.cfg.free_space_rays > 0:
+            self._origins.append(np.floor(np.asarray(origin, float) / self.cfg.voxel_size).astype(np.int64))
             self._free[-1].append(
                 free_space_keys(
                     pts, np.asarray(origin, float), self.cfg.voxel_size, self.cfg.free_space_rays, self._rng
                 )
             )
+
+    def _ray_box(self, occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Lowest and highest voxel of the sensor origins and the ``occupied`` voxels (every return): a ray runs from
+        an origin towards a return, so every voxel it passes lies in that box."""
+        if not self._origins or not len(occupied):
+            return None
+        ijk = np.concatenate([np.stack(self._origins), unpack_keys(occupied[[0, -1]])])
+        lo, hi = ijk.min(axis=0), ijk.max(axis=0)
+        yz = unpack_keys(occupied)[:, 1:]  # sorted keys bound x by their ends; y and z need every key
+        lo[1:], hi[1:] = np.minimum(lo[1:], yz.min(axis=0)), np.maximum(hi[1:], yz.max(axis=0))
+        return lo, hi
 
     @property
     def n_windows(self) -> int:
@@ -247,25 +302,20 @@ class BaseMapBuilder:
         cfg = self.cfg
         if not self._windows:
             raise ValueError("BaseMapBuilder.build: no reference frames were added")
-        occ_keys, free_keys, sums, counts = [], [], [], []
-        for w, fr in zip(self._windows, self._free, strict=True):
+        occ_keys, sums, counts = [], [], []
+        for w in self._windows:
             pts = np.concatenate(w) if w else np.zeros((0, 3))
             k = voxel_keys(pts, cfg.voxel_size)
             uk, inv = unique_keys(k, return_inverse=True)
             occ_keys.append(uk)
             sums.append(np.stack([np.bincount(inv, pts[:, a], len(uk)) for a in range(3)], 1))
             counts.append(np.bincount(inv, minlength=len(uk)))
-            if fr:
-                f = unique_keys(np.concatenate(fr))
-                free_keys.append(f[~np.isin(f, uk, assume_unique=True)])
         uk, inv, n_occ = unique_keys(np.concatenate(occ_keys), return_inverse=True, return_counts=True)
         s = np.stack([np.bincount(inv, np.concatenate(sums)[:, a], len(uk)) for a in range(3)], 1)
         c = np.bincount(inv, np.concatenate(counts), len(uk))
         n_w = len(self._windows)
-        if free_keys:
-            fk, n_free_u = unique_keys(np.concatenate(free_keys), return_counts=True)
-            pos = np.minimum(np.searchsorted(fk, uk), len(fk) - 1)
-            n_free = np.where(fk[pos] == uk, n_free_u[pos], 0)
+        if any(self._free):
+            n_free = free_window_counts(uk, occ_keys, self._free, self._ray_box(uk))
             ratio = n_occ / (n_occ + n_free)
             static = ratio >= cfg.static_fraction
         else:
