@@ -19,6 +19,7 @@ from lidar_fg.bench import (  # noqa: F401  (each registers its benchmarks on im
     integrity_real_bench,
     io_bench,
     pipeline_bench,
+    profile_bench,
     sim_bench,
     similarity_bench,
     sync_bench,
