@@ -160,7 +160,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
     ds = load_dataset(args.dataset)
     calibration = None
     if args.calibration:
-        from lidar_fg.integrity.calibration import load_calibration, rig_mismatch, rig_of
+        from lidar_fg.integrity.calibration import config_mismatch, load_calibration, rig_mismatch, rig_of
 
         calibration, fitted_on = load_calibration(args.calibration)  # before the run: a bad file fails fast
         if Path(calibration.source).resolve().parent == Path(args.out).resolve():
@@ -169,6 +169,11 @@ def cmd_detect(args: argparse.Namespace) -> int:
         for m in rig_mismatch(fitted_on, rig_of(ds)):
             log.warning("calibration %s was fitted on another rig (%s): its nulls may not hold here",
                         calibration.source, m)
+        changed = config_mismatch(fitted_on, cfg.to_dict())
+        if changed:
+            log.warning("calibration %s was fitted with another configuration of the tested statistics (%s%s): its "
+                        "nulls may not hold for these", calibration.source, "; ".join(changed[:5]),
+                        f"; and {len(changed) - 5} more" if len(changed) > 5 else "")
     with output_lock(args.out, "detect"):
         run = detect(ds, cfg, progress=not args.quiet, calibration=calibration)
         paths = write_detect_outputs(args.out, run)

@@ -342,8 +342,15 @@ def clean_detected(tmp_path_factory):
 def test_a_saved_calibration_reproduces_the_fitted_nulls(clean_detected, tmp_path):
     """detect writes the nulls it fitted (calibration.json); detect with a saved calibration uses the same nulls (the
     CUSUM sample thinned to CUSUM_KEPT values), so on the evidence they were fitted on the p-values repeat."""
-    from lidar_fg.integrity import detect
-    from lidar_fg.integrity.calibration import fitted_on, load_calibration, rig_mismatch, rig_of, save_calibration
+    from lidar_fg.integrity import DetectConfig, detect
+    from lidar_fg.integrity.calibration import (
+        config_mismatch,
+        fitted_on,
+        load_calibration,
+        rig_mismatch,
+        rig_of,
+        save_calibration,
+    )
     from lidar_fg.io.dataset import load_dataset
 
     ds_path, out = clean_detected
@@ -353,11 +360,22 @@ def test_a_saved_calibration_reproduces_the_fitted_nulls(clean_detected, tmp_pat
     assert cli_fitted["frames"] == len(ds.target) and rig_mismatch(cli_fitted, rig_of(ds)) == []
     run = detect(ds)
     assert cli_cal.residual_scale == pytest.approx(run.calibration.residual_scale, rel=1e-2)
-    loaded, _ = load_calibration(save_calibration(tmp_path, run.calibration, fitted_on(run)))
+    loaded, saved = load_calibration(save_calibration(tmp_path, run.calibration, fitted_on(run)))
     again = detect(ds, sync_run=run.sync, calibration=loaded)
     assert np.allclose([r.p_value for r in again.rows], [r.p_value for r in run.rows], atol=1e-3, equal_nan=True)
     assert [r.verdict for r in again.rows] == [r.verdict for r in run.rows]
     assert again.summary()["calibration"]["source"] == str(tmp_path / "calibration.json")
+    # where the nulls were fitted travels on with them into the next output's calibration.json
+    assert fitted_on(again)["calibration_fitted_on"] == saved and saved["dataset"] == str(ds_path)
+    assert "calibration_fitted_on" not in fitted_on(run)
+    # the judging configuration against the calibration's: the level and the tests run may differ, a statistic may not
+    cfg = DetectConfig()
+    assert config_mismatch(cli_fitted, cfg.to_dict()) == []
+    assert config_mismatch(cli_fitted, cfg.replace(integrity=cfg.integrity.replace(alpha=0.05)).to_dict()) == []
+    changed = config_mismatch(cli_fitted, cfg.replace(integrity=cfg.integrity.replace(cusum_k=3.0)).to_dict())
+    assert changed == ["integrity.cusum_k: calibrated with 2.0, judged with 3.0"]
+    assert config_mismatch(cli_fitted, cfg.with_overrides(["sync.similarity.time.sigma_scale=1.0"]).to_dict())
+    assert config_mismatch({}, cfg.to_dict()) == ["the calibration does not record its detect configuration"]
     # a calibration without time nulls gets them from the sequence, and says so
     loaded.time = None
     third = detect(ds, sync_run=run.sync, calibration=loaded)

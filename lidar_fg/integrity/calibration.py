@@ -59,6 +59,7 @@ class Calibration:
     gap_null: GapNull = field(default_factory=GapNull)
     source: str = "self"
     self_fitted: tuple[str, ...] = ()
+    fitted_on: dict = field(default_factory=dict, repr=False)  # a loaded calibration's record of where it was fitted
 
     def completed(self, fitted: Calibration) -> Calibration:
         """This calibration with the components it lacks (``global_chi2``, ``time``) taken from ``fitted`` (the
@@ -242,8 +243,8 @@ def load_calibration(path: str | Path) -> tuple[Calibration, dict]:
         raise InputError("calibration has no 'nulls' object", path)
     cal = calibration_from_state(nulls, path)
     cal.source = str(path)
-    fitted_on = doc.get("fitted_on") if isinstance(doc.get("fitted_on"), dict) else {}
-    return cal, fitted_on
+    cal.fitted_on = doc.get("fitted_on") if isinstance(doc.get("fitted_on"), dict) else {}
+    return cal, cal.fitted_on
 
 
 def rig_mismatch(fitted_on: dict, rig: dict) -> list[str]:
@@ -259,6 +260,35 @@ def rig_mismatch(fitted_on: dict, rig: dict) -> list[str]:
             for k, v in rig.items() if k in theirs and not same(theirs[k], v)]
 
 
+#: IntegrityConfig fields that choose what runs or how the nulls are fitted, not what a statistic is: a calibration
+#: fitted with other values of these still describes the same statistics
+NOT_STATISTIC = ("alpha", "tests", "seed", "cusum_sim_frames", "trim_p")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out |= _flat(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_mismatch(fitted_on: dict, detect_config: dict) -> list[str]:
+    """The settings that define the tested statistics (the sync, its mode, and the integrity tests' parameters but
+    ``NOT_STATISTIC``) in which ``detect_config`` (a ``DetectConfig.to_dict()``) differs from the configuration the
+    calibration was fitted with (its ``fitted_on["detect_config"]``): a null fitted on one statistic does not hold
+    for another (a different ``cusum_k``, ``residual_cap`` or time-match ``sigma_scale``, say)."""
+    theirs = fitted_on.get("detect_config")
+    if not isinstance(theirs, dict):
+        return ["the calibration does not record its detect configuration"]
+    skip = {f"integrity.{k}" for k in NOT_STATISTIC}
+    a, b = _flat(theirs), _flat(json.loads(json.dumps(clean_json(detect_config))))  # as the file holds it
+    return [f"{k}: calibrated with {a.get(k)!r}, judged with {b.get(k)!r}" for k in sorted(set(a) | set(b))
+            if k not in skip and a.get(k) != b.get(k)]
+
+
 def rig_of(ds: Dataset) -> dict:
     """The parts of a dataset's rig that a calibration depends on: scanner models, patterns and rates."""
     return {f"{role}.{attr}": getattr(rec.info, attr) for role, rec in (("reference", ds.reference),
@@ -272,9 +302,14 @@ def fitted_on(run) -> dict:  # run: an IntegrityRun (detect.py imports this modu
     ds = run.sync.dataset
     verdicts = [r.verdict for r in run.rows]
     judged = [v for v in verdicts if v != "unverifiable"]
-    return {
+    record = {
         "dataset": str(ds.root), "name": ds.name, "rig": rig_of(ds), "frames": len(verdicts),
         "frames_with_verdict": len(judged), "flagged": judged.count("spoofed"), "alpha": run.cfg.integrity.alpha,
         "mode": run.cfg.mode, "nulls_from": run.calibration.source,
         "self_fitted": list(run.calibration.self_fitted), "lidar_fg": __version__, "detect_config": run.cfg.to_dict(),
     }
+    if run.calibration.source != "self" and run.calibration.fitted_on:
+        # nulls loaded from a calibration: where they were fitted travels on with them (the components fitted on
+        # this run's sequence are named in self_fitted)
+        record["calibration_fitted_on"] = run.calibration.fitted_on
+    return record
