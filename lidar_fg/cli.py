@@ -387,8 +387,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    from tqdm.contrib.logging import logging_redirect_tqdm  # log lines above the progress bars, not inside them
+
     try:
-        return args.func(args)
+        with logging_redirect_tqdm():
+            return args.func(args)
     except LidarFgError as e:
         print(f"lidar-fg {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code

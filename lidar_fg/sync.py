@@ -283,6 +283,7 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
                 rig_track_ids=init.rig.track_ids if init.rig else None,
                 placement=_placer(nav, cfg.smoother.factors, cfg),
                 probes=[_probe(nav, init, s + o, cfg) for s, o in zip(tgt.stamps, offsets, strict=True)],
+                progress=progress,
             )
         with timings.timer("offline.smoother"):
             res = smooth_sequence(seq, tgt.stamps, init, nav, cfg)
@@ -395,7 +396,8 @@ def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray,
 def _paper(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
     """The paper's method: each frame's pose from G-ICP against the map, its time from the reference frame
     with the smallest G-ICP RMSE (discrete; sigma = a frame period / sqrt(12), the quantisation)."""
-    seq = run_sequence(ref, ds.target, init.T_map_sensor, cfg.similarity, modes=("paper",), rig_track_ids=None)
+    seq = run_sequence(ref, ds.target, init.T_map_sensor, cfg.similarity, modes=("paper",), rig_track_ids=None,
+                       progress=progress)
     for k in ("registration", "similarity.paper"):
         for s in seq.timings.get(k, []):
             timings.add(f"frame.{k.split('.')[0] if k == 'registration' else 'similarity'}", s)
@@ -456,6 +458,12 @@ def synchronise(
         "inputs": inputs,
         **extra,
     }
+    status = [r.status for r in rows]
+    used = [e.used for e in estimates if e.used]
+    log.info("sync (%s, %s): %d frames %s; accepted time matches %d, rig sightings %d, clock steps %s, match scale %s",
+             mode, method, len(rows), {s: status.count(s) for s in dict.fromkeys(status)},
+             sum(bool(u.get("time_match")) for u in used), sum(int(u.get("rig", 0)) for u in used),
+             extra.get("ntp_steps_detected", "-"), f"{extra['match_scale']:.2f}" if "match_scale" in extra else "-")
     return SyncRun(ds, mode, method, cfg, rows, origin_world, timings, cov, info, estimates, ref, seq, init)
 
 

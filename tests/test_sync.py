@@ -7,6 +7,7 @@ gives the paper baseline, and a copy with a stretch of reference frames deleted 
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -141,3 +142,18 @@ def test_online_outage_is_unverifiable_with_growing_sigma(outage):
     # (measured: 18.6 ms at frame 3 -> 67.7 ms at frame 20, no reference evidence from frame 3 to 20)
     assert np.all(np.diff(sigma[inside]) > 0), sigma[inside]
     assert np.any(status[: OUTAGE[0]] == "ok")  # tied to the reference before the outage
+
+
+def test_info_log_says_what_each_stage_found(rooftop, tmp_path, caplog):
+    """-v (INFO) tells what each stage found: the reference model, the initial poses, stage d and the sync."""
+    import logging
+
+    with caplog.at_level(logging.INFO, logger="lidar_fg"):
+        run = synchronise(load_dataset(rooftop), "offline", "paper")
+    text = "\n".join(r.getMessage() for r in caplog.records)
+    assert f"reference 'reference': {len(run.reference.frames)} sweeps; base map {len(run.reference.basemap)}" in text
+    assert f"target 'target': {FRAMES} frames; initial poses from GNSS and AHRS" in text
+    m = re.search(rf"stage d: (\d+) of {FRAMES} frames registered against the base map", text)
+    assert m and int(m.group(1)) >= FRAMES - 2
+    counts = {s: [r.status for r in run.rows].count(s) for s in dict.fromkeys(r.status for r in run.rows)}
+    assert f"sync (offline, paper): {FRAMES} frames {counts}" in text

@@ -3,6 +3,7 @@ then each mode's offset likelihood (``frame``, ``continuous``, ``paper``); see `
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -16,7 +17,10 @@ from lidar_fg.guarantee.paper import PaperConfig, PaperTimeGuarantee
 from lidar_fg.guarantee.position import Placement, TargetPose, prepare_map, register_relative, register_target_frame
 from lidar_fg.guarantee.time_similarity import TimeSimilarity
 from lidar_fg.pipeline.run import ReferenceModel
+from lidar_fg.progress import progress as progress_bar
 from lidar_fg.registration import RegistrationResult
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -49,18 +53,20 @@ def run_sequence(
     paper_cfg: PaperConfig | None = None,
     placement: Callable[[TargetPose], Placement] | None = None,
     probes: list[np.ndarray | None] | None = None,
+    progress: bool = False,
 ) -> SequenceResult:
     """Stage d over a target recording: register every frame against the base map (deskewed with the
     twist of the initial poses), relative poses, the persistence filter, then each mode's likelihood
     (``placement(pose)``: where a frame lies for each candidate offset, see :meth:`TimeSimilarity.curve`;
-    ``probes``: per frame, map-frame basin probes or None, see :func:`register_target_frame`)."""
+    ``probes``: per frame, map-frame basin probes or None, see :func:`register_target_frame`; ``progress``: a bar per
+    loop)."""
     cfg = cfg or SimilarityConfig()
     frames = np.arange(len(target)) if frames is None else np.asarray(frames)
     map_cloud = prepare_map(ref, cfg.pose)
     twists = twists_from_poses(T_map_sensor_init, target.stamps)
     timings: dict[str, list[float]] = {"registration": [], "relative": []}
     poses, rel = [], []
-    for k in frames:
+    for k in progress_bar(frames, len(frames), "stage d: registration", progress, leave=False):
         p = register_target_frame(map_cloud, target[int(k)], T_map_sensor_init[int(k)], cfg.pose, twists[int(k)],
                                   None if probes is None else probes[int(k)])
         timings["registration"].append(p.seconds)
@@ -76,7 +82,7 @@ def run_sequence(
         sim.observe(p)
     paper = PaperTimeGuarantee(ref, paper_cfg) if "paper" in modes else None
     liks: dict[str, list[OffsetLikelihood]] = {m: [] for m in modes}
-    for p in poses:
+    for p in progress_bar(poses, len(poses), "stage d: time similarity", progress, leave=False):
         for m in modes:
             t0 = time.perf_counter()
             if m == "paper":
@@ -85,6 +91,12 @@ def run_sequence(
                 lk = sim.curve(p, m, placement=None if placement is None else placement(p))
             timings.setdefault(f"similarity.{m}", []).append(time.perf_counter() - t0)
             liks[m].append(lk)
+    ok = [p.result.ok for p in poses]
+    log.info("stage d: %d of %d frames registered against the base map (median fitness %.2f), %d relative poses; "
+             "informative time matches: %s", sum(ok), len(poses),
+             float(np.median([p.result.fitness for p in poses])) if poses else float("nan"),
+             sum(r is not None and r.ok for r in rel),
+             ", ".join(f"{m} {sum(bool(lk.informative) for lk in v)} of {len(v)}" for m, v in liks.items()))
     return SequenceResult(frames, poses, rel, liks, timings)
 
 

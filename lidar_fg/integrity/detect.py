@@ -328,7 +328,13 @@ def detect(
         rows, tests, suspects = decide(evidence, time, digests, cal, icfg, sync_run.origin_world)
     if len(rows) != len(ds.target):
         raise RuntimeError(f"internal error: {len(rows)} integrity rows for {len(ds.target)} target frames")
-    return IntegrityRun(sync_run, cfg, rows, tests, suspects, cal, evidence, time, timings)
+    run = IntegrityRun(sync_run, cfg, rows, tests, suspects, cal, evidence, time, timings)
+    s = run.summary()
+    log.info("integrity: %d frames at family-wise alpha %g, tests %s, nulls %s: %s; frames flagged by test %s; %d "
+             "suspect clusters", len(rows), icfg.alpha, ", ".join(icfg.tests),
+             "self-calibrated" if cal.source == "self" else f"from {cal.source}", s["counts"],
+             {k: v for k, v in s["frames_flagged_by_test"].items() if v} or "none", len(suspects))
+    return run
 
 
 def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:

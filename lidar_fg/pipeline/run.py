@@ -128,6 +128,11 @@ def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, pro
         planes = fit_planes(basemap.points, cfg.clean)
         ground_idx = np.concatenate([p.index for p in planes if p.kind == "ground"] or [np.zeros(0, np.int64)])
         fill = fill_ground(basemap.points[ground_idx], cfg.clean)
+    n_moving = sum(int(np.count_nonzero(m)) for m in moving)
+    log.info("reference '%s': %d sweeps; base map %d static voxels of %g m from %d windows; %d moving points in %d "
+             "clusters, %d tracks; %d planes, %d ground points filled; %.1f s", ref.name, len(frames), len(basemap),
+             cfg.basemap.voxel_size, basemap.n_windows, n_moving, sum(len(c) for c in clusters), len(tracker.tracks),
+             len(planes), len(fill), sum(v["total_ms"] for v in timings.summary().values()) / 1e3)
     return ReferenceModel(
         T_map_world, T_map_sensor, frames, times, basemap, moving, clusters, tracker.tracks, planes, fill, timings
     )
@@ -177,4 +182,8 @@ def initialise_target(
     with timings.timer("clean.region"):
         f0 = tgt[0]
         init.region = common_region(ref.basemap.points, transform_points(init.T_map_sensor[0], f0.points), cfg.clean)
+    how = {"gnss_ahrs": "GNSS and AHRS at the raw stamps", "given": "the fixed pose in scanner.json",
+           "global_registration": f"global registration against the base map (fitness {init.fitness:.2f})"}
+    log.info("target '%s': %d frames; initial poses from %s%s", tgt.name, K, how.get(init.method, init.method),
+             "" if init.rig is None else f"; its rig seen by the reference {len(init.rig.clusters)} times")
     return init
