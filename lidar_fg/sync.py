@@ -355,6 +355,8 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
         if prev_pose is not None and cfg.similarity.relative:
             with timings.timer("frame.relative"):
                 rel = register_relative(prev_pose, pose, cfg.similarity.pose)
+        if prev_pose is not None:
+            prev_pose.prepared = None  # used by this frame's relative registration: not kept per frame
         with timings.timer("frame.similarity"):
             sim.observe(pose)  # online the persistence filter sees only past frames
             lik = sim.curve(pose, cfg.variant, window=pred.window, placement=place(pose))

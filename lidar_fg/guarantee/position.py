@@ -39,6 +39,9 @@ class TargetPose:
     retained: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)  # per probe: the fraction of
     # an initial displacement the registration kept (probe_basin)
     probe: np.ndarray | None = field(default=None, repr=False)  # (n, 3) the probes (map frame, m), or None
+    # points_sensor downsampled with G-ICP covariances, as the map registration prepared them: the frame-to-frame
+    # registration reuses it (register_relative); sequence loops drop it once the next frame has used it
+    prepared: PreparedCloud | None = field(default=None, repr=False)
 
     @property
     def points_map(self) -> np.ndarray:
@@ -116,11 +119,12 @@ def register_target_frame(
     pts, t = prep.points, prep.t
     if cfg.deskew and twist is not None and t is not None and np.any(twist):
         pts = deskew(pts, t, twist)
-    res = register(map_cloud, pts, T_map_sensor_init, cfg.registration)
+    src = prepare(pts, cfg.registration)  # once for every registration of this frame
+    res = register(map_cloud, src, T_map_sensor_init, cfg.registration)
     if cfg.second_pass and res.ok:
         moved = np.linalg.norm(res.T_target_source[:3, 3] - T_map_sensor_init[:3, 3])
         if moved > cfg.registration.voxel_size / 2:
-            res2 = register(map_cloud, pts, res.T_target_source, cfg.registration)
+            res2 = register(map_cloud, src, res.T_target_source, cfg.registration)
             if res2.ok and res2.fitness >= res.fitness - 1e-3:
                 res = res2
     T = res.T_target_source
@@ -132,16 +136,16 @@ def register_target_frame(
         probe = probe[np.linalg.norm(probe, axis=1) > 0]
         retained = np.full(len(probe), np.nan)
         for i, p in enumerate(probe):
-            res, retained[i] = probe_basin(map_cloud, pts, T_map_sensor_init, T, res, p, cfg)
+            res, retained[i] = probe_basin(map_cloud, src, T_map_sensor_init, T, res, p, cfg)
     ok = np.isfinite(retained)
     return TargetPose(frame.index, frame.stamp, T, res, pts, t, prep.index, time.perf_counter() - t0,
                       "" if res.ok else frame_problem(frame, len(res.source_points), res, cfg), retained[ok],
-                      probe[ok] if ok.any() else None)
+                      probe[ok] if ok.any() else None, src)
 
 
 def probe_basin(
-    map_cloud: PreparedCloud, pts: np.ndarray, T_init: np.ndarray, T: np.ndarray, res: RegistrationResult,
-    probe: np.ndarray, cfg: PoseConfig,
+    map_cloud: PreparedCloud, pts: np.ndarray | PreparedCloud, T_init: np.ndarray, T: np.ndarray,
+    res: RegistrationResult, probe: np.ndarray, cfg: PoseConfig,
 ) -> tuple[RegistrationResult, float]:
     """How much of its start a registration keeps along ``probe`` (map frame, m), and its information corrected.
 
@@ -203,7 +207,10 @@ def remap_degenerate(T_init: np.ndarray, T_reg: np.ndarray, information: np.ndar
 
 def register_relative(prev: TargetPose, curr: TargetPose, cfg: PoseConfig | None = None) -> RegistrationResult:
     """Frame-to-frame G-ICP: ``T_target_source`` of the result is ``T_prev_curr`` (sensor at the stamps),
-    initialised from the two map registrations; the information is the factor's."""
+    initialised from the two map registrations; the information is the factor's. The frames' clouds as their map
+    registration prepared them are reused when they are still there (``TargetPose.prepared``)."""
     cfg = cfg or PoseConfig()
     T_prev_curr_init = invert(prev.T_map_sensor) @ curr.T_map_sensor
-    return register(prev.points_sensor, curr.points_sensor, T_prev_curr_init, cfg.registration)
+    target = prev.prepared if prev.prepared is not None else prev.points_sensor
+    source = curr.prepared if curr.prepared is not None else curr.points_sensor
+    return register(target, source, T_prev_curr_init, cfg.registration)

@@ -75,6 +75,8 @@ def run_sequence(
             t0 = time.perf_counter()
             r = register_relative(poses[-1], p, cfg.pose)
             timings["relative"].append(time.perf_counter() - t0)
+        if poses:
+            poses[-1].prepared = None  # its next frame has used it: keep one prepared cloud, not one per frame
         poses.append(p)
         rel.append(r)
     sim = TimeSimilarity(ref, cfg.time, rig_track_ids)
