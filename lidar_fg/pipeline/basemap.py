@@ -37,7 +37,10 @@ class BaseMapConfig(Config):
     static_fraction: float = 0.5  # occupied in at least this fraction of windows -> static
     min_windows: int = 3  # fewer windows than this: every occupied voxel counts as static
     free_space_rays: int = 6000  # rays per frame traced for free-space evidence (0: occupancy counts only)
-    free_space_max_range: float = 40.0  # m; rays are traced this far at most (cost grows with length)
+    # m; NOT APPLIED: rays are traced to their returns whatever this says. Passing it to free_space_keys leaves
+    # voxels beyond it without free-space evidence, so they count as static whenever occupied: rooftop seed 0, 314
+    # sweeps, 30861 -> 37680 static voxels (playground 39789 -> 40085); it needs a "never observed free" rule first
+    free_space_max_range: float = 40.0
     neighbour_voxels: int = 1  # motion test: a point is static when a static voxel is within this many voxels
     cell_size: float = 0.25  # elevation grid
     elevation_margin: float = 0.15
