@@ -10,6 +10,7 @@ against truth (a speed-up that costs accuracy is not one).
 
 from __future__ import annotations
 
+import resource
 import time
 
 import numpy as np
@@ -75,6 +76,8 @@ def profile_online(ctx: BenchContext, scenario: str, frames: int, seed: int = 1)
         ctx.add(f"{scenario}.bare_small_gicp", s)
     total = per_frame["frame.total"]
     ratio = total / bare if len(total) == len(bare) else np.full(len(bare), np.nan)
+    # flat over the run? the median per tenth of the frames, and the process's peak resident memory
+    tenths = [float(1e3 * np.median(c)) for c in np.array_split(total, 10) if len(c)]
     t, b = _stats(total), _stats(bare)
     return {
         "scenario": scenario,
@@ -89,6 +92,8 @@ def profile_online(ctx: BenchContext, scenario: str, frames: int, seed: int = 1)
         "ratio_p95": None if b["p95"] is None else t["p95"] / b["p95"],
         "per_frame_ratio": {q: v for q, v in _stats(ratio).items() if q != "n"},
         "goal_ratio": GOAL_RATIO,
+        "total_ms_median_per_tenth": tenths,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,  # Linux: KiB
         "accuracy": {
             "offset_rmse_ms": ev["offset_ms_after_convergence"]["rmse"],
             "frame_assignment": ev["frame_assignment_rate"],
