@@ -369,6 +369,8 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
         liks.append(lik)
         prev_pose = pose
         timings.add("frame.total", time.perf_counter() - t0)
+    if prev_pose is not None:
+        prev_pose.prepared = None
     seq = SequenceResult(np.arange(len(tgt)), poses, rels, {cfg.variant: liks})
     return estimates, {"similarity": contrast, "online_restarts": sync.n_restarts,
                        "ntp_steps_detected": sync.tracker.n_steps, "match_scale": sync.tracker.match_scale,

@@ -5,7 +5,8 @@
 Stage d only (no smoother): every target frame is registered from its true pose (truth/frames.csv), then the
 time similarity's continuous curve is evaluated twice, at the registered pose and at the true pose. Prints one line
 per frame and, for each, the median and mean error over the informative matches and how many are more than 3 sigma
-off (an honest sigma: about 0.3 %). ``--set`` overrides SyncConfig values (as ``SyncConfig.with_overrides``), to
+off (an honest sigma: about 0.3 %). The persistence filter (which target voxels are structure, not movers) is
+built from the registered poses for both. ``--set`` overrides SyncConfig values (as ``SyncConfig.with_overrides``), to
 switch one effect at a time; docs/similarity.md, bias budget.
 """
 

@@ -86,6 +86,13 @@ def test_corrupt_files(tmp_path, frame):
     npz = _truncate(write_frame(tmp_path / "3.npz", frame))
     with pytest.raises(InputError, match="corrupt or truncated .npz"):
         read_frame(npz)
+    # a zip whose central directory asks for version 10.9 (the fuzz test's find): NotImplementedError in zipfile
+    npz = write_frame(tmp_path / "5.npz", frame)
+    b = bytearray(npz.read_bytes())
+    b[b.find(b"PK\x01\x02") + 6] = 109
+    npz.write_bytes(bytes(b))
+    with pytest.raises(InputError, match=r"corrupt or truncated .npz \(NotImplementedError"):
+        read_frame(npz)
     kitti = write_frame(tmp_path / "4.bin", frame)
     kitti.write_bytes(kitti.read_bytes()[:-3])
     with pytest.raises(InputError, match="not a multiple of 16"):

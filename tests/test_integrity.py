@@ -376,6 +376,11 @@ def test_a_saved_calibration_reproduces_the_fitted_nulls(clean_detected, tmp_pat
     assert changed == ["integrity.cusum_k: calibrated with 2.0, judged with 3.0"]
     assert config_mismatch(cli_fitted, cfg.with_overrides(["sync.similarity.time.sigma_scale=1.0"]).to_dict())
     assert config_mismatch({}, cfg.to_dict()) == ["the calibration does not record its detect configuration"]
+    # threads change the speed, not the statistic; a passed-on calibration is compared with the run it was fitted in
+    assert config_mismatch(cli_fitted, cfg.with_overrides(["sync.similarity.pose.registration.num_threads=2"])
+                           .to_dict()) == []
+    passed_on = {"detect_config": {"mode": "online"}, "calibration_fitted_on": saved}
+    assert config_mismatch(passed_on, cfg.to_dict()) == []
     # a calibration without time nulls gets them from the sequence, and says so
     loaded.time = None
     third = detect(ds, sync_run=run.sync, calibration=loaded)

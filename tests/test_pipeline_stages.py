@@ -14,6 +14,7 @@ from lidar_fg.pipeline.basemap import (
     free_space_keys,
     free_window_counts,
     pack_keys,
+    unpack_keys,
     voxel_keys,
 )
 from lidar_fg.pipeline.clean import CleanConfig, common_region, fill_ground, fit_planes
@@ -147,6 +148,20 @@ def test_free_space_voxels_and_window_counts():
     box = (np.array([0, -3, -1]), np.array([40, 7, 2]))
     for bx in (None, box):  # by sorting and on the dense mask
         np.testing.assert_array_equal(free_window_counts(keys, occupied, free, bx), [want[k] for k in keys])
+    # a box that misses a key: counted by sorting, not written into a neighbouring voxel
+    small = (np.array([0, -3, -1]), np.array([39, 7, 2]))
+    np.testing.assert_array_equal(free_window_counts(keys, occupied, free, small), [want[k] for k in keys])
+    # an origin just below a voxel boundary (0.6 / 0.2 = 2.9999999999999996) and level rays: the origin's own voxel
+    # layer, as in float64, and the builder's box holds every free voxel
+    origin = np.array([0.3, -0.7, 0.6])
+    ang = np.linspace(0, 2 * np.pi, 200, endpoint=False)
+    level = origin + np.column_stack([10 * np.cos(ang), 10 * np.sin(ang), np.zeros(200)])
+    z = unpack_keys(free_space_keys(level, origin, 0.2, 1000, np.random.default_rng(0)))[:, 2]
+    assert set(z) == {2}
+    builder = BaseMapBuilder(BaseMapConfig(min_windows=1))
+    for t in range(3):
+        builder.add(level, 0.5 * t, origin=origin)
+    assert len(builder.build()) > 0
 
 
 def test_clusters_and_tracks():

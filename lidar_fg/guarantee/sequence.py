@@ -79,6 +79,8 @@ def run_sequence(
             poses[-1].prepared = None  # its next frame has used it: keep one prepared cloud, not one per frame
         poses.append(p)
         rel.append(r)
+    if poses:
+        poses[-1].prepared = None  # nothing after stage d's registrations needs it (and it does not pickle)
     sim = TimeSimilarity(ref, cfg.time, rig_track_ids)
     for p in poses:
         sim.observe(p)

@@ -263,6 +263,8 @@ def rig_mismatch(fitted_on: dict, rig: dict) -> list[str]:
 #: IntegrityConfig fields that choose what runs or how the nulls are fitted, not what a statistic is: a calibration
 #: fitted with other values of these still describes the same statistics
 NOT_STATISTIC = ("alpha", "tests", "seed", "cusum_sim_frames", "trim_p")
+#: settings anywhere in the configuration (by name) that change how fast, not what is computed
+SPEED_ONLY = ("num_threads", "workers")
 
 
 def _flat(d: dict, prefix: str = "") -> dict:
@@ -280,13 +282,14 @@ def config_mismatch(fitted_on: dict, detect_config: dict) -> list[str]:
     ``NOT_STATISTIC``) in which ``detect_config`` (a ``DetectConfig.to_dict()``) differs from the configuration the
     calibration was fitted with (its ``fitted_on["detect_config"]``): a null fitted on one statistic does not hold
     for another (a different ``cusum_k``, ``residual_cap`` or time-match ``sigma_scale``, say)."""
-    theirs = fitted_on.get("detect_config")
+    origin = fitted_on.get("calibration_fitted_on")  # a calibration passed on by a run judged with it
+    theirs = (origin if isinstance(origin, dict) else fitted_on).get("detect_config")
     if not isinstance(theirs, dict):
         return ["the calibration does not record its detect configuration"]
     skip = {f"integrity.{k}" for k in NOT_STATISTIC}
     a, b = _flat(theirs), _flat(json.loads(json.dumps(clean_json(detect_config))))  # as the file holds it
     return [f"{k}: calibrated with {a.get(k)!r}, judged with {b.get(k)!r}" for k in sorted(set(a) | set(b))
-            if k not in skip and a.get(k) != b.get(k)]
+            if k not in skip and k.rsplit(".", 1)[-1] not in SPEED_ONLY and a.get(k) != b.get(k)]
 
 
 def rig_of(ds: Dataset) -> dict:

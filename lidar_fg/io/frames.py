@@ -17,8 +17,6 @@ from __future__ import annotations
 import logging
 import re
 import struct
-import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -271,8 +269,9 @@ def _read_npz(path: Path, stamp_ns: int) -> Frame:
     try:
         with np.load(path, allow_pickle=False) as d:
             arrays = {k: d[k] for k in d.files}
-    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as e:  # zlib: a flipped byte (fuzz)
-        raise InputError(f"corrupt or truncated .npz ({e})", path) from None
+    except Exception as e:  # zipfile and numpy raise many unrelated types for bad bytes (fuzz: BadZipFile, zlib.error,
+        # EOFError, ValueError, NotImplementedError "zip file version 10.9", struct.error)
+        raise InputError(f"corrupt or truncated .npz ({type(e).__name__}: {e})", path) from None
     key = "points" if "points" in arrays else "xyz" if "xyz" in arrays else None
     if key is None:
         raise InputError(f".npz has no 'points' array (keys: {sorted(arrays)})", path)

@@ -164,10 +164,12 @@ def ray_sample_voxels(
     if total == 0:
         return base, np.zeros((3, 0), np.int64)
     ray = np.repeat(np.arange(len(points), dtype=np.int64), n)
-    step = np.arange(total, dtype=np.float32) - np.repeat((np.cumsum(n) - n).astype(np.float32), n)
+    step = (np.arange(total) - np.repeat(np.cumsum(n) - n, n)).astype(np.float32)  # exact in int64, then float32
     step += np.float32(0.5)
     step *= (np.float32(1.0) / np.maximum(r, 1e-9).astype(np.float32))[ray]  # voxels along the ray / r
-    frac = (ov - base).astype(np.float32)
+    # in [0, 1): float32 would round an origin just below a voxel boundary up to 1.0 and put samples next to it in
+    # the next voxel
+    frac = np.minimum((ov - base).astype(np.float32), np.nextafter(np.float32(1), np.float32(0)))
     d32 = d.astype(np.float32)
     rel = np.empty((3, total), np.int64)
     for a in range(3):
@@ -216,6 +218,10 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
     return np.stack([keys >> (2 * _B), (keys >> _B) & mask, keys & mask], 1) - _OFF
 
 
+class _OutsideBoxError(Exception):
+    """A free-space key outside the box meant to hold them all (free_window_counts then sorts)."""
+
+
 def free_window_counts(keys: np.ndarray, occupied: list[np.ndarray], free: list[list[np.ndarray]],
                        box: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Per voxel of the sorted ``keys``: in how many windows a ray passed through it while it was not occupied.
@@ -234,12 +240,25 @@ def free_window_counts(keys: np.ndarray, occupied: list[np.ndarray], free: list[
                 n_free += f[np.minimum(np.searchsorted(f, keys), len(f) - 1)] == keys
         return n_free
 
-    def dense(k: np.ndarray) -> np.ndarray:
-        ijk = unpack_keys(k) - box[0]
-        return (ijk[:, 0] * extent[1] + ijk[:, 1]) * extent[2] + ijk[:, 2]
+    mask_bits = (1 << _B) - 1
 
+    def dense(k: np.ndarray) -> np.ndarray:
+        axes = ((k >> (2 * _B)) - _OFF - box[0][0], ((k >> _B) & mask_bits) - _OFF - box[0][1],
+                (k & mask_bits) - _OFF - box[0][2])  # 1-D per axis: their min / max are cheap, an (N, 3) one's not
+        if len(k) and any(a.min() < 0 or a.max() >= e for a, e in zip(axes, extent, strict=True)):
+            raise _OutsideBoxError
+        return (axes[0] * extent[1] + axes[1]) * extent[2] + axes[2]
+
+    try:
+        return _dense_window_counts(keys, occupied, free, dense, int(np.prod(extent)))
+    except _OutsideBoxError:  # a key outside the box (it should hold them all): count by sorting instead
+        return free_window_counts(keys, occupied, free, None)
+
+
+def _dense_window_counts(keys, occupied, free, dense, size: int) -> np.ndarray:
+    n_free = np.zeros(len(keys), np.int64)
     at = dense(keys)
-    mask = np.zeros(int(np.prod(extent)), bool)
+    mask = np.zeros(size, bool)
     for occ, fr in zip(occupied, free, strict=True):
         if not fr:
             continue
