@@ -93,6 +93,16 @@ def test_corrupt_files(tmp_path, frame):
     npz.write_bytes(bytes(b))
     with pytest.raises(InputError, match=r"corrupt or truncated .npz \(NotImplementedError"):
         read_frame(npz)
+    # per-point fields of shape (N, 1) are read as (N,); 't' or intensity of another shape or not numeric: an error
+    # (the fuzz test's finds: t of shape (3, 1) raised a numpy ValueError)
+    np.savez(tmp_path / "6.npz", points=np.zeros((3, 3)), t=np.zeros((3, 1)))
+    assert read_frame(tmp_path / "6.npz").t.shape == (3,)
+    np.savez(tmp_path / "7.npz", points=np.zeros((3, 3)), t=np.zeros((3, 2)))
+    with pytest.raises(InputError, match="field 't' must hold one number per point"):
+        read_frame(tmp_path / "7.npz")
+    np.savez(tmp_path / "8.npz", points=np.zeros((3, 3)), intensity=np.array(["a", "b", "c"]))
+    with pytest.raises(InputError, match="field 'intensity' must hold one number per point"):
+        read_frame(tmp_path / "8.npz")
     kitti = write_frame(tmp_path / "4.bin", frame)
     kitti.write_bytes(kitti.read_bytes()[:-3])
     with pytest.raises(InputError, match="not a multiple of 16"):

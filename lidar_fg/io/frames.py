@@ -193,9 +193,16 @@ def frame_from_fields(path: Path, xyz: np.ndarray, fields: dict[str, np.ndarray]
     """Build a Frame from raw xyz + named per-point fields; drop and count non-finite points."""
     xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
     n = len(xyz)
+    fields = {k: _squeeze(np.asarray(v)) for k, v in fields.items()}  # (N, 1) -> (N,)
     for name, arr in fields.items():
-        if len(arr) != n:
-            raise InputError(f"field '{name}' has {len(arr)} values for {n} points", path)
+        if arr.ndim == 0 or len(arr) != n:
+            raise InputError(f"field '{name}' has {arr.size if arr.ndim == 0 else len(arr)} values for {n} points",
+                             path)
+    for name in ("t", *INTENSITY_NAMES):
+        a = fields.get(name)
+        if a is not None and (a.ndim != 1 or not np.issubdtype(a.dtype, np.number)):
+            raise InputError(f"field '{name}' must hold one number per point, got shape {a.shape} of {a.dtype}",
+                             path)
     t = fields.pop("t", None)
     if t is not None and len(t) and np.nanmax(np.abs(t)) > MAX_RELATIVE_TIME:
         log.warning("%s: per-point 't' is not seconds relative to the stamp; kept as extra field 't_raw'", path)
