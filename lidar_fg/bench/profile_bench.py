@@ -95,7 +95,10 @@ def profile_online(ctx: BenchContext, scenario: str, frames: int, seed: int = 1)
         "total_ms_median_per_tenth": tenths,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,  # Linux: KiB
         "accuracy": {
+            # after convergence = from the last frame off by 10 ms or more: one late outlier leaves nothing (None)
             "offset_rmse_ms": ev["offset_ms_after_convergence"]["rmse"],
+            "offset_rmse_ms_all_frames": ev["offset_ms_all_frames"]["rmse"],
+            "frames_to_converge": ev["frames_to_converge"],
             "frame_assignment": ev["frame_assignment_rate"],
             "position_rmse_m": ev["translation_m"]["rmse"],
         },
