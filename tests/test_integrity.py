@@ -11,6 +11,7 @@ import pytest
 from scipy.stats import nbinom
 
 from lidar_fg.cli import main
+from lidar_fg.errors import InputError
 from lidar_fg.guarantee import OffsetLikelihood
 from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
 from lidar_fg.integrity.detect import TEST_COLUMNS
@@ -418,6 +419,25 @@ def test_detect_refuses_a_bad_calibration_before_the_run(clean_detected, tmp_pat
     err = capsys.readouterr().err
     assert "calibration.json" in err and expected in err
     assert not (tmp_path / "o").exists()
+
+
+def test_a_calibration_from_an_unfinished_or_mixed_run_is_refused(clean_detected, tmp_path):
+    """load_calibration reads a folder's calibration.json only when the folder's last run finished and wrote it."""
+    from lidar_fg.integrity.calibration import load_calibration
+    from lidar_fg.io.paths import MARKER
+
+    _, out = clean_detected
+    folder = tmp_path / "calib"
+    shutil.copytree(out, folder)
+    load_calibration(folder)  # as written: fine
+    marker = json.loads((folder / MARKER).read_text())
+    (folder / MARKER).write_text(json.dumps({**marker, "complete": False}))
+    with pytest.raises(InputError, match="did not finish"):
+        load_calibration(folder)
+    others = [f for f in marker["files"] if f != "calibration.json"]
+    (folder / MARKER).write_text(json.dumps({**marker, "files": others}))
+    with pytest.raises(InputError, match="calibration.json was not written by the last run"):
+        load_calibration(folder / "calibration.json")
 
 
 def test_detect_refuses_a_binary_calibration_and_one_inside_its_output(clean_detected, tmp_path, capsys):

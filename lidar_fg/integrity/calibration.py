@@ -34,6 +34,7 @@ from lidar_fg.errors import InputError
 from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, GapNull, NegBinomialNull, ScaledChi2Null
 from lidar_fg.integrity.temporal import TimeCalibration
 from lidar_fg.io.outputs import clean_json, write_summary
+from lidar_fg.io.paths import check_same_run
 
 if TYPE_CHECKING:
     from lidar_fg.io.dataset import Dataset
@@ -230,6 +231,8 @@ def load_calibration(path: str | Path) -> tuple[Calibration, dict]:
         path = path / FILE
     if not path.is_file():
         raise InputError("calibration file not found", path)
+    # a calibrate / detect output folder: its calibration.json must be the last finished run's (the run manifest)
+    check_same_run(path.parent, [FILE])
     try:
         doc = json.loads(path.read_text(encoding="utf-8"), parse_constant=_no_constant)
     except (OSError, ValueError) as e:
