@@ -14,7 +14,7 @@ from lidar_fg.pipeline.basemap import (
     free_space_keys,
     free_window_counts,
     pack_keys,
-    unpack_keys,
+    unpack_axes,
     voxel_keys,
 )
 from lidar_fg.pipeline.clean import CleanConfig, common_region, fill_ground, fit_planes
@@ -138,6 +138,7 @@ def test_free_space_voxels_and_window_counts():
     samples = origin + d[ray] * ((i + 0.5) * 0.2 / r[ray])[:, None]
     expected = np.unique(voxel_keys(samples, 0.2))
     got = free_space_keys(pts, origin, 0.2, 10**6, rng)
+    # measured (this seed, deterministic): 9 of 349,875 voxels differ, all at float32 voxel boundaries
     assert np.all(np.diff(got) > 0) and len(np.setxor1d(got, expected)) <= 10 and len(got) > 50_000
     # window counts: voxel a free in windows 0 and 1, occupied in window 1; b free in window 0 twice (two frames)
     a, b, c = pack_keys(np.array([[0, 0, 0], [5, -3, 2], [40, 7, -1]]))
@@ -156,7 +157,7 @@ def test_free_space_voxels_and_window_counts():
     origin = np.array([0.3, -0.7, 0.6])
     ang = np.linspace(0, 2 * np.pi, 200, endpoint=False)
     level = origin + np.column_stack([10 * np.cos(ang), 10 * np.sin(ang), np.zeros(200)])
-    z = unpack_keys(free_space_keys(level, origin, 0.2, 1000, np.random.default_rng(0)))[:, 2]
+    z = unpack_axes(free_space_keys(level, origin, 0.2, 1000, np.random.default_rng(0)))[2]
     assert set(z) == {2}
     builder = BaseMapBuilder(BaseMapConfig(min_windows=1))
     for t in range(3):

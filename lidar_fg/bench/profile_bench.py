@@ -79,12 +79,13 @@ def profile_online(ctx: BenchContext, scenario: str, frames: int, seed: int = 1)
     # flat over the run? the median per tenth of the frames, and the process's peak resident memory
     tenths = [float(1e3 * np.median(c)) for c in np.array_split(total, 10) if len(c)]
     t, b = _stats(total), _stats(bare)
+    stage = run.timings.summary()
     return {
         "scenario": scenario,
         "seed": seed,
         "frames": len(ds.target),
-        "ms": {k.removeprefix("frame."): {q: None if v is None else 1e3 * v for q, v in _stats(per_frame[k]).items()
-                                          if q != "n"} for k in STAGES},
+        "ms": {k.removeprefix("frame."): {"median": stage[k]["median_ms"], "p95": stage[k]["p95_ms"]} if k in stage
+               else {"median": None, "p95": None} for k in STAGES},
         "bare_small_gicp_ms": {"median": None if b["median"] is None else 1e3 * b["median"],
                                "p95": None if b["p95"] is None else 1e3 * b["p95"]},
         # the goal: the online loop's median and p95 over the bare registration's median and p95

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lidar_fg.io.outputs import write_summary
+from lidar_fg.io.outputs import flatten, write_summary
 from lidar_fg.timing import Timings
 
 _REGISTRY: dict[str, Benchmark] = {}
@@ -151,17 +151,8 @@ def to_markdown(results: dict) -> str:
     lines += ["", "| benchmark | metric | value |", "|---|---|---|"]
     for name, e in results["benchmarks"].items():
         shown = {m: x for m, x in e["metrics"].items() if m not in JSON_ONLY}
-        for k, v in _flatten(shown).items():
+        for k, v in flatten(shown).items():
             lines.append(f"| {name} | {k} | {_fmt(v)} |")
     return "\n".join(lines) + "\n"
 
 
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out

@@ -193,8 +193,9 @@ class TimeSimilarity:
         """Reference moving points predicted at reference time ``tau`` (or frame ``k`` as it is)."""
         return self._visible(self._predicted(tau, shift, k), exclude_xy, view)
 
-    def _predicted(self, tau: float, shift: bool, k: int | None = None) -> np.ndarray:
-        """Reference moving points of the sweeps near ``tau`` (or of frame ``k``), moved to ``tau`` if ``shift``."""
+    def _predicted(self, tau: float, shift: bool, k: int | None = None, velocity: bool = False) -> np.ndarray:
+        """Reference moving points of the sweeps near ``tau`` (or of frame ``k``), moved to ``tau`` if ``shift``;
+        with ``velocity`` each row also holds the point's track velocity (columns 3-5)."""
         frames = [k] if k is not None else self._frames_near(tau)
         parts = []
         for f in frames:
@@ -202,8 +203,8 @@ class TimeSimilarity:
             if not len(d.points):
                 continue
             p = d.points + d.velocity * (tau - d.t_abs)[:, None] if shift else d.points
-            parts.append(p)
-        return np.vstack(parts) if parts else np.zeros((0, 3))
+            parts.append(np.column_stack([p, d.velocity]) if velocity else p)
+        return np.vstack(parts) if parts else np.zeros((0, 6 if velocity else 3))
 
     def _visible(self, P: np.ndarray, exclude_xy: np.ndarray, view: Region) -> np.ndarray:
         """The rows of ``P`` (xyz first) inside the target's view and outside the rig radius around ``exclude_xy``."""
@@ -363,16 +364,11 @@ class TimeSimilarity:
         ``tau``: displacing the target points by ``dx`` moves the best match by ``dt = J.dx`` with
         ``J = sum_i v_i / sum_i |v_i|^2`` over the reference's moving points matched to them (least squares of
         ``Q + dx = P + v t``); ``sqrt(J' cov J)``. Infinite when nothing matched moves."""
-        cfg = self.cfg
-        order = self._frames_near(tau)
-        P = [self.dyn[f].points + self.dyn[f].velocity * (tau - self.dyn[f].t_abs)[:, None] for f in order]
-        V = [self.dyn[f].velocity for f in order]
-        if not P or not sum(len(p) for p in P):
+        PV = self._visible(self._predicted(tau, True, velocity=True), exclude_xy, view)
+        if not len(PV):
             return float("inf")
-        P, V = np.vstack(P), np.vstack(V)
-        keep = view.contains(P) & (np.linalg.norm(P[:, :2] - exclude_xy, axis=1) > cfg.rig_radius_m)
-        d, _ = cKDTree(Q).query(P[keep], distance_upper_bound=cfg.truncation_m)
-        V = V[keep][np.isfinite(d)]
+        d, _ = cKDTree(Q).query(PV[:, :3], distance_upper_bound=self.cfg.truncation_m)
+        V = PV[np.isfinite(d), 3:]
         speed2 = float(np.sum(V**2))
         if speed2 <= 0:
             return float("inf")

@@ -33,7 +33,7 @@ from lidar_fg import __version__
 from lidar_fg.errors import InputError
 from lidar_fg.integrity.stats import BetaBinomialNull, ChiSquareNull, GapNull, NegBinomialNull, ScaledChi2Null
 from lidar_fg.integrity.temporal import TimeCalibration
-from lidar_fg.io.outputs import clean_json, write_summary
+from lidar_fg.io.outputs import clean_json, flatten, write_summary
 from lidar_fg.io.paths import check_same_run
 
 if TYPE_CHECKING:
@@ -270,16 +270,6 @@ NOT_STATISTIC = ("alpha", "tests", "seed", "cusum_sim_frames", "trim_p")
 SPEED_ONLY = ("num_threads", "workers")
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out |= _flat(v, f"{prefix}{k}.")
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_mismatch(fitted_on: dict, detect_config: dict) -> list[str]:
     """The settings that define the tested statistics (the sync, its mode, and the integrity tests' parameters but
     ``NOT_STATISTIC``) in which ``detect_config`` (a ``DetectConfig.to_dict()``) differs from the configuration the
@@ -290,7 +280,7 @@ def config_mismatch(fitted_on: dict, detect_config: dict) -> list[str]:
     if not isinstance(theirs, dict):
         return ["the calibration does not record its detect configuration"]
     skip = {f"integrity.{k}" for k in NOT_STATISTIC}
-    a, b = _flat(theirs), _flat(json.loads(json.dumps(clean_json(detect_config))))  # as the file holds it
+    a, b = flatten(theirs), flatten(json.loads(json.dumps(clean_json(detect_config))))  # as the file holds it
     return [f"{k}: calibrated with {a.get(k)!r}, judged with {b.get(k)!r}" for k in sorted(set(a) | set(b))
             if k not in skip and k.rsplit(".", 1)[-1] not in SPEED_ONLY and a.get(k) != b.get(k)]
 

@@ -139,6 +139,18 @@ def clean_json(o: object) -> object:
     return o
 
 
+def flatten(d: Mapping, prefix: str = "") -> dict:
+    """Nested mappings -> one level, keys joined by dots (``{"a": {"b": 1}}`` -> ``{"a.b": 1}``)."""
+    out: dict = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out |= flatten(v, key + ".")
+        else:
+            out[key] = v
+    return out
+
+
 def write_summary(path: str | Path, summary: Mapping, indent: int | None = 2) -> Path:
     """``summary.json`` (or any JSON output, e.g. ``calibration.json``): strict JSON (NaN written as null),
     written atomically."""

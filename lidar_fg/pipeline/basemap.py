@@ -212,10 +212,12 @@ def free_space_keys(
 _DENSE_MASK_MAX = 1 << 27  # voxels (bytes) of the free-space mask; a larger box falls back to sorting
 
 
-def unpack_keys(keys: np.ndarray) -> np.ndarray:
-    """(N,) packed keys -> (N, 3) int64 voxel coordinates (the inverse of :func:`pack_keys`)."""
+def unpack_axes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N,) packed keys -> their x, y, z voxel coordinates, one 1-D int64 array per axis (the inverse of
+    :func:`pack_keys`; per-axis min / max are cheap on these, not on an (N, 3) array)."""
     mask = (1 << _B) - 1
-    return np.stack([keys >> (2 * _B), (keys >> _B) & mask, keys & mask], 1) - _OFF
+    return (keys >> (2 * _B)) - _OFF, ((keys >> _B) & mask) - _OFF, (keys & mask) - _OFF
+
 
 
 class _OutsideBoxError(Exception):
@@ -240,11 +242,8 @@ def free_window_counts(keys: np.ndarray, occupied: list[np.ndarray], free: list[
                 n_free += f[np.minimum(np.searchsorted(f, keys), len(f) - 1)] == keys
         return n_free
 
-    mask_bits = (1 << _B) - 1
-
     def dense(k: np.ndarray) -> np.ndarray:
-        axes = ((k >> (2 * _B)) - _OFF - box[0][0], ((k >> _B) & mask_bits) - _OFF - box[0][1],
-                (k & mask_bits) - _OFF - box[0][2])  # 1-D per axis: their min / max are cheap, an (N, 3) one's not
+        axes = [a - lo for a, lo in zip(unpack_axes(k), box[0], strict=True)]
         if len(k) and any(a.min() < 0 or a.max() >= e for a, e in zip(axes, extent, strict=True)):
             raise _OutsideBoxError
         return (axes[0] * extent[1] + axes[1]) * extent[2] + axes[2]
@@ -310,11 +309,9 @@ class BaseMapBuilder:
         an origin towards a return, so every voxel it passes lies in that box."""
         if not self._origins or not len(occupied):
             return None
-        ijk = np.concatenate([np.stack(self._origins), unpack_keys(occupied[[0, -1]])])
-        lo, hi = ijk.min(axis=0), ijk.max(axis=0)
-        yz = unpack_keys(occupied)[:, 1:]  # sorted keys bound x by their ends; y and z need every key
-        lo[1:], hi[1:] = np.minimum(lo[1:], yz.min(axis=0)), np.maximum(hi[1:], yz.max(axis=0))
-        return lo, hi
+        o, axes = np.stack(self._origins), unpack_axes(occupied)
+        return (np.minimum(o.min(axis=0), [a.min() for a in axes]),
+                np.maximum(o.max(axis=0), [a.max() for a in axes]))
 
     @property
     def n_windows(self) -> int:

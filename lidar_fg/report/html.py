@@ -14,7 +14,7 @@ import numpy as np
 
 from lidar_fg import __version__
 from lidar_fg.files import write_text_atomic
-from lidar_fg.io.outputs import VERDICTS
+from lidar_fg.io.outputs import VERDICTS, flatten
 from lidar_fg.metrics.rates import Rate
 from lidar_fg.report.figures import FIGURE_FUNCS, FIGURE_TITLES, FIGURES, NoFigureError, as_xyz, suspect_order
 from lidar_fg.report.inputs import ReportInputs, compute_metrics, load_report_inputs
@@ -67,15 +67,8 @@ def _table(header: Sequence[str], rows: Sequence[str], left: int = 1) -> str:
     return f"<table><tr>{th}</tr>\n" + "\n".join(f"<tr>{r}</tr>" for r in rows) + "</table>"
 
 
-def _flatten(d: Mapping, prefix: str = "") -> list[tuple[str, object]]:
-    items: list[tuple[str, object]] = []
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, Mapping):
-            items += _flatten(v, key + ".")
-        else:
-            items.append((key, v))
-    return items
+def _key_value_table(d: Mapping) -> str:
+    return _table(["key", "value"], [f'<td class="l">{_e(k)}</td>{_td(v, fmt=".4g")}' for k, v in flatten(d).items()])
 
 
 def _summary_html(inp: ReportInputs, m: dict) -> str:
@@ -163,14 +156,10 @@ def _summary_html(inp: ReportInputs, m: dict) -> str:
             parts.append(f'<p class="meta">Nulls from the calibration {_e(src)}'
                          + (f"; fitted on this sequence because the calibration lacks them: {_e(', '.join(fitted))}"
                             if fitted else "") + ".</p>")
-        parts.append(
-            _table(["key", "value"], [f'<td class="l">{_e(k)}</td>{_td(v, fmt=".4g")}' for k, v in _flatten(cal)])
-        )
+        parts.append(_key_value_table(cal))
     if extra:
         parts.append("<details><summary>Other integrity entries of summary.json</summary>")
-        parts.append(
-            _table(["key", "value"], [f'<td class="l">{_e(k)}</td>{_td(v, fmt=".4g")}' for k, v in _flatten(extra)])
-        )
+        parts.append(_key_value_table(extra))
         parts.append("</details>")
     return "\n".join(parts)
 
