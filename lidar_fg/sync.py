@@ -4,7 +4,7 @@ the factor-graph method (``fg``) or the paper's discrete assignment (``paper``) 
     run = synchronise(load_dataset("ds"), mode="offline", method="fg")
     write_outputs("out", run)            # sync.csv, trajectory.tum, summary.json, config.json
 
-Per target frame (the core loop of :func:`_online_fg`, which reads like the algorithm):
+Per target frame (the core loop of :meth:`OnlineStream.push`, which reads like the algorithm):
 predict the clock -> register against the base map -> register against the previous frame ->
 time similarity in the predicted window -> one iSAM2 update -> one output row.
 """
@@ -318,63 +318,90 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
     }
 
 
-def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
-    tgt = ds.target
-    sync = OnlineSynchronizer(cfg.online, nav, initial_pose=init.T_map_sensor[0])
-    map_cloud = prepare_map(ref, cfg.similarity.pose)
-    sim = TimeSimilarity(ref, cfg.similarity.time, init.rig.track_ids if init.rig else None)
-    rig_obs = sorted(_rig_observations(init, cfg.rig_sigma), key=lambda o: o[0])
-    place = _placer(nav, cfg.online.factors, cfg)
-    map_tree = None  # the static map's KD-tree for the coarse offset, built on first use
-    estimates: list[FrameEstimate] = []
-    contrast: list[float] = []
-    poses, rels, liks = [], [], []
-    prev_pose: TargetPose | None = None
-    i_rig = 0
-    for frame in progress_bar(tgt, len(tgt), "sync (online)", progress):
+class OnlineStream:
+    """The online loop, one target frame at a time: :meth:`push` takes a frame, returns its estimate.
+
+    Per frame: predict the clock -> register against the base map (from GNSS at the predicted time, or the
+    last motion) -> register against the previous frame -> time similarity in the predicted window -> one
+    iSAM2 update. Built on stages a-c (``ref``, ``init``) and the target's navigation; used by
+    ``synchronise(mode="online")`` and by live sources (:mod:`lidar_fg.live`). Frames must arrive in stamp order.
+    """
+
+    def __init__(self, ref: ReferenceModel, init: TargetInit, nav: Navigation, cfg: SyncConfig,
+                 timings: Timings | None = None):
+        self.ref, self.init, self.nav, self.cfg = ref, init, nav, cfg
+        self.timings = timings if timings is not None else Timings()
+        self.sync = OnlineSynchronizer(cfg.online, nav, initial_pose=init.T_map_sensor[0])
+        self.map_cloud = prepare_map(ref, cfg.similarity.pose)
+        self.sim = TimeSimilarity(ref, cfg.similarity.time, init.rig.track_ids if init.rig else None)
+        self.place = _placer(nav, cfg.online.factors, cfg)
+        self._rig_obs = sorted(_rig_observations(init, cfg.rig_sigma), key=lambda o: o[0])
+        self._i_rig = 0
+        self._map_tree: cKDTree | None = None  # the static map's KD-tree for the coarse offset, built on first use
+        self._prev: TargetPose | None = None
+        self.estimates: list[FrameEstimate] = []
+        self.poses: list[TargetPose] = []
+        self.relatives: list = []
+        self.likelihoods: list[OffsetLikelihood] = []
+
+    def push(self, frame) -> FrameEstimate:
+        """One frame in (``frame.index`` is its position in the stream), its estimate out."""
+        cfg, init, nav, timings = self.cfg, self.init, self.nav, self.timings
         t0 = time.perf_counter()
-        k = frame.index
-        pred = sync.predict(frame.stamp)
-        while i_rig < len(rig_obs) and rig_obs[i_rig][0] <= frame.stamp + pred.offset + FRAME_PERIOD:
-            sync.push_reference(*rig_obs[i_rig])  # what the reference has seen up to this frame's time
-            i_rig += 1
+        pred = self.sync.predict(frame.stamp)
+        while (self._i_rig < len(self._rig_obs)
+               and self._rig_obs[self._i_rig][0] <= frame.stamp + pred.offset + FRAME_PERIOD):
+            self.sync.push_reference(*self._rig_obs[self._i_rig])  # what the reference has seen up to this time
+            self._i_rig += 1
         start = pred.offset
         # the clock is not known yet: where the map says it is (a navigated moving target only)
         if pred.sigma > cfg.coarse_above_sigma_s and init.method == "gnss_ahrs" and nav.track is not None:
             with timings.timer("frame.coarse_offset"):
-                if map_tree is None:
-                    map_tree = cKDTree(ref.map_points)
-                co = _coarse_start(ref, [frame], [frame.stamp], nav, init, pred.window, cfg, map_tree)
+                if self._map_tree is None:
+                    self._map_tree = cKDTree(self.ref.map_points)
+                co = _coarse_start(self.ref, [frame], [frame.stamp], nav, init, pred.window, cfg, self._map_tree)
             if co is not None and np.isfinite(co.offset):
                 start = co.offset
-        T_init, twist = _predicted_pose(k, frame.stamp, start, estimates, init, nav)
+        T_init, twist = _predicted_pose(frame.index, frame.stamp, start, self.estimates, init, nav)
         with timings.timer("frame.registration"):
-            pose = register_target_frame(map_cloud, frame, T_init, cfg.similarity.pose, twist,
+            pose = register_target_frame(self.map_cloud, frame, T_init, cfg.similarity.pose, twist,
                                          _probe(nav, init, frame.stamp + start, cfg))
         rel = None
-        if prev_pose is not None and cfg.similarity.relative:
+        if self._prev is not None and cfg.similarity.relative:
             with timings.timer("frame.relative"):
-                rel = register_relative(prev_pose, pose, cfg.similarity.pose)
-        if prev_pose is not None:
-            prev_pose.prepared = None  # used by this frame's relative registration: not kept per frame
+                rel = register_relative(self._prev, pose, cfg.similarity.pose)
+        if self._prev is not None:
+            self._prev.prepared = None  # used by this frame's relative registration: not kept per frame
         with timings.timer("frame.similarity"):
-            sim.observe(pose)  # online the persistence filter sees only past frames
-            lik = sim.curve(pose, cfg.variant, window=pred.window, placement=place(pose))
+            self.sim.observe(pose)  # online the persistence filter sees only past frames
+            lik = self.sim.curve(pose, cfg.variant, window=pred.window, placement=self.place(pose))
         with timings.timer("frame.update"):
-            est = sync.push_target(_measurements(pose, rel, lik, cfg))
-        estimates.append(est)
-        contrast.append(lik.contrast)
-        poses.append(pose)
-        rels.append(rel)
-        liks.append(lik)
-        prev_pose = pose
+            est = self.sync.push_target(_measurements(pose, rel, lik, cfg))
+        self.estimates.append(est)
+        self.poses.append(pose)
+        self.relatives.append(rel)
+        self.likelihoods.append(lik)
+        self._prev = pose
         timings.add("frame.total", time.perf_counter() - t0)
-    if prev_pose is not None:
-        prev_pose.prepared = None
-    seq = SequenceResult(np.arange(len(tgt)), poses, rels, {cfg.variant: liks})
-    return estimates, {"similarity": contrast, "online_restarts": sync.n_restarts,
-                       "ntp_steps_detected": sync.tracker.n_steps, "match_scale": sync.tracker.match_scale,
-                       "sequence": seq}
+        return est
+
+    def close(self) -> SequenceResult:
+        """Release the last frame's G-ICP data; stage d's output over the stream."""
+        if self._prev is not None:
+            self._prev.prepared = None
+        n = len(self.poses)
+        return SequenceResult(np.arange(n), self.poses, self.relatives, {self.cfg.variant: self.likelihoods})
+
+
+def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
+    stream = OnlineStream(ref, init, nav, cfg, timings)
+    for frame in progress_bar(ds.target, len(ds.target), "sync (online)", progress):
+        stream.push(frame)
+    seq = stream.close()
+    sync = stream.sync
+    return stream.estimates, {"similarity": [lk.contrast for lk in stream.likelihoods],
+                              "online_restarts": sync.n_restarts, "ntp_steps_detected": sync.tracker.n_steps,
+                              "match_scale": sync.tracker.match_scale, "sequence": seq}
 
 
 def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray, np.ndarray | None]:
