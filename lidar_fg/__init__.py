@@ -17,8 +17,10 @@ A complete run, on a small simulated recording (any dataset folder will do, ``do
     lidar_fg.write_detect_outputs("out_detect", checked)  # integrity.csv, tests.csv, calibration.json, ...
     lidar_fg.write_report("out_detect", dataset=path)     # out_detect/report.html
 
-Live use, one frame at a time: :class:`OnlineSynchronizer` with :class:`FrameMeasurements`
-(``docs/estimation.md``). The command line (``lidar-fg --help``) is a thin layer over these functions.
+Live use, one frame at a time: :class:`LiveSession` (push a frame, get its estimate and verdict; a ROS 2 adapter
+over Zenoh in :mod:`lidar_fg.live.zenoh_ros2`, ``docs/live.md``); the estimator alone: :class:`OnlineSynchronizer`
+with :class:`FrameMeasurements` (``docs/estimation.md``). The command line (``lidar-fg --help``) is a thin layer
+over these functions.
 
 The names below are imported on first use, so ``import lidar_fg`` stays light.
 """
@@ -48,6 +50,7 @@ _LAZY = {
     "write_report": "lidar_fg.report",
     "OnlineSynchronizer": "lidar_fg.estimation",
     "FrameMeasurements": "lidar_fg.estimation",
+    "LiveSession": "lidar_fg.live",
 }
 
 

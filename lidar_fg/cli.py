@@ -223,6 +223,72 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _zenoh_config(args: argparse.Namespace):
+    from lidar_fg.live.zenoh_ros2 import ZenohConfig
+
+    return ZenohConfig(mode=args.zenoh_mode, connect=args.connect or [], listen=args.listen or [],
+                       multicast_scouting=args.scout, domain_id=args.domain, points_topic=args.topic)
+
+
+def cmd_live(args: argparse.Namespace) -> int:
+    from lidar_fg.integrity import DetectConfig
+    from lidar_fg.live.session import LiveSession, write_live_outputs
+    from lidar_fg.live.zenoh_ros2 import ZenohBridge
+
+    cfg = DetectConfig.load(args.config) if args.config else DetectConfig(mode="online")
+    check_output(args.out, "live", sources=(args.dataset,), must_be_empty=False)  # before the reference is built
+    with output_lock(args.out, "live"):
+        session = LiveSession(args.dataset, cfg, calibration=args.calibration, target=args.target,
+                              progress=not args.quiet)
+        zcfg = _zenoh_config(args).replace(output_prefix=args.prefix)
+
+        def show(r) -> None:
+            row = r.row
+            print(f"frame {row.frame:6d}  offset {1e3 * row.offset:9.2f} ms  sigma {1e3 * row.offset_sigma:8.2f} ms  "
+                  f"{row.status:12s} {r.verdict.verdict:12s} {1e3 * r.seconds:6.0f} ms", flush=True)
+
+        bridge = ZenohBridge(session, zcfg, mcap=Path(args.out) / "results.mcap", on_result=None if args.quiet
+                             else show)
+        print(f"listening on {bridge.points_key}; results on {bridge.pose_key} and {bridge.result_key}", flush=True)
+        try:
+            bridge.run(max_frames=args.frames, idle_timeout=args.idle_timeout)
+        except KeyboardInterrupt:
+            print("interrupted: writing what arrived", flush=True)
+        finally:
+            bridge.close()
+            paths = write_live_outputs(args.out, bridge.results, cfg)
+    print(f"{len(bridge.results)} frames")
+    for k, v in {**paths, "mcap": Path(args.out) / "results.mcap"}.items():
+        print(f"  {k:10s} {v}")
+    return 0
+
+
+def cmd_publish(args: argparse.Namespace) -> int:
+    from lidar_fg.io.dataset import load_dataset
+    from lidar_fg.live.zenoh_ros2 import publish_frames
+
+    ds = load_dataset(args.dataset)
+    rec = ds.recordings.get(args.scanner) if args.scanner else ds.target
+    if rec is None:
+        raise InputError(f"no scanner {args.scanner!r} (scanners: {list(ds.recordings)})", ds.root)
+    frames = (rec[k] for k in range(min(len(rec), args.frames or len(rec))))
+    n = publish_frames(frames, _zenoh_config(args), rate_hz=args.rate or None, frame_id=rec.name,
+                       wait_s=args.wait)
+    print(f"published {n} frames of '{rec.name}'")
+    return 0
+
+
+def _zenoh_args(s: argparse.ArgumentParser) -> None:
+    s.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to, e.g. "
+                   "tcp/127.0.0.1:7447 (repeatable)")
+    s.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
+    s.add_argument("--zenoh-mode", default="peer", choices=["peer", "client"],
+                   help="client: through a Zenoh router (rmw_zenoh's zenohd); default peer")
+    s.add_argument("--scout", action="store_true", help="also find peers by multicast scouting")
+    s.add_argument("--domain", type=int, default=0, help="ROS_DOMAIN_ID (default 0)")
+    s.add_argument("--topic", default="points", help="the target's PointCloud2 topic (default points)")
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from lidar_fg.bench.runner import all_benchmarks, run
 
@@ -339,6 +405,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_detect)
+
+    s = sub.add_parser("live", help="live ROS 2 over Zenoh: PointCloud2 in; pose, offset and verdict out per frame")
+    s.add_argument("dataset", help="dataset folder with the reference recording and the target's scanner.json")
+    s.add_argument("--out", required=True, help="sync.csv, integrity.csv, results.mcap at the end (or on Ctrl-C)")
+    s.add_argument("--calibration", metavar="CALIB", help="nulls for the verdicts (`lidar-fg calibrate`); "
+                   "without, every verdict is unverifiable")
+    s.add_argument("--target", help="the target scanner's name (default: the first target)")
+    s.add_argument("--config", help="DetectConfig JSON (default: built-in defaults, online)")
+    s.add_argument("--prefix", default="lidar_fg", help="results on PREFIX/TARGET/pose and PREFIX/TARGET/result")
+    s.add_argument("--frames", type=int, help="stop after this many frames")
+    s.add_argument("--idle-timeout", type=float, help="stop after this many seconds without a frame")
+    s.add_argument("--quiet", action="store_true", help="no progress bars, no line per frame")
+    _zenoh_args(s)
+    s.set_defaults(func=cmd_live)
+
+    s = sub.add_parser("publish", help="publish a recorded scanner's frames as PointCloud2 over Zenoh (for `live`)")
+    s.add_argument("dataset")
+    s.add_argument("--scanner", help="default: the target")
+    s.add_argument("--rate", type=float, default=10.0, help="frames per second (0: as fast as possible)")
+    s.add_argument("--frames", type=int, help="publish only the first N frames")
+    s.add_argument("--wait", type=float, default=30.0, help="seconds to wait for a subscriber (default 30)")
+    _zenoh_args(s)
+    s.set_defaults(func=cmd_publish)
 
     s = sub.add_parser("calibrate", help="fit the integrity nulls on a clean recording: CALIB/calibration.json")
     s.add_argument("dataset", help="a clean recording (no attacks) of the rig and layout to be judged later")

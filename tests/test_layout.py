@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "lidar_fg"
-#: io -> pipeline -> guarantee -> estimation -> sync -> integrity -> report (and the core modules below them)
-CHAIN = ("io", "pipeline", "guarantee", "estimation", "sync", "integrity", "report")
+#: io -> pipeline -> guarantee -> estimation -> sync -> integrity -> live -> report (and the core modules below them)
+CHAIN = ("io", "pipeline", "guarantee", "estimation", "sync", "integrity", "live", "report")
 #: beside the chain: they import it, it never imports them (the report, at its end, reads metrics)
 BESIDE = ("metrics", "attacks", "calib", "sim", "bench", "cli", "demo")
 READS_METRICS = ("report",)

@@ -197,6 +197,17 @@ def decode_pointcloud2(msg: object) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     return xyz, fields
 
 
+def frame_from_pointcloud2(msg: object, where: Path, label: str) -> Frame:
+    """A decoded ``sensor_msgs/PointCloud2`` -> :class:`Frame`: the header stamp, per-point times converted as
+    :func:`import_bag` does (``docs/formats.md``). ValueError names ``label`` on a bad layout."""
+    s = _stamp_ns(msg)
+    try:
+        xyz, fields = decode_pointcloud2(msg)
+    except ValueError as e:
+        raise ValueError(f"{label}: {e}") from None
+    return _build_frame(where, xyz, fields, s, label)
+
+
 def _bag_kind(bag: Path) -> str:
     if bag.is_dir():
         return "mcap" if any(bag.glob("*.mcap")) else "ros2"
@@ -355,12 +366,11 @@ def import_bag(
             k = 0
             pending: dict[int, Frame] = {}  # out-of-order frames waiting for earlier stamps
             for i, msg in progress_bar(_bag_messages(reader, bag, topic), total, f"import {topic}", progress):
-                s = _stamp_ns(msg)
                 try:
-                    xyz, fields = decode_pointcloud2(msg)
+                    f = frame_from_pointcloud2(msg, bag, f"topic '{topic}', message {i}")
                 except ValueError as e:
-                    raise InputError(f"topic '{topic}', message {i}: {e}", bag, i) from None
-                pending[s] = _build_frame(bag, xyz, fields, s, f"topic '{topic}', message {i}")
+                    raise InputError(str(e), bag, i) from None
+                pending[f.stamp_ns] = f
                 while k < len(order) and order[k] in pending:
                     frame = pending.pop(order[k])
                     frame.index = k
