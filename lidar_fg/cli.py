@@ -121,6 +121,15 @@ def _print_attacks(out: Path) -> None:
         print(f"  {a:24s} frames {ks[0]}..{ks[-1]} ({len(ks)})")
 
 
+def _write_mcap(out: str, run, verdicts=None) -> Path:
+    """OUT/results.mcap of a sync run (and its verdicts): poses, points as registered and rows, for Foxglove."""
+    from lidar_fg.io.mcap_out import write_mcap
+
+    points = [p.points_sensor for p in run.sequence.poses] if run.sequence is not None else None
+    return write_mcap(Path(out) / "results.mcap", run.rows, verdicts, points, run.dataset.target.name,
+                      run.origin_world)
+
+
 def cmd_sync(args: argparse.Namespace) -> int:
     from lidar_fg.io.dataset import load_dataset
     from lidar_fg.sync import SyncConfig, synchronise, write_outputs
@@ -131,6 +140,8 @@ def cmd_sync(args: argparse.Namespace) -> int:
         run = synchronise(load_dataset(args.dataset), mode=args.mode, method=args.method, cfg=cfg,
                           progress=not args.quiet)
         paths = write_outputs(args.out, run)
+        if args.mcap:
+            paths["mcap"] = _write_mcap(args.out, run)
     s = run.summary()
     print(f"{s['target_frames']} target frames: {s['status_counts']}")
     for k, v in paths.items():
@@ -177,6 +188,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
     with output_lock(args.out, "detect"):
         run = detect(ds, cfg, progress=not args.quiet, calibration=calibration)
         paths = write_detect_outputs(args.out, run)
+        if args.mcap:
+            paths["mcap"] = _write_mcap(args.out, run.sync, run.rows)
     s = run.summary()
     print(f"{len(run.rows)} target frames at family-wise alpha {cfg.integrity.alpha}: {s['counts']}")
     cal = run.calibration
@@ -390,6 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mode", default="offline", choices=["offline", "online"])
     s.add_argument("--method", default="fg", choices=["fg", "paper"], help="fg: factor graph; paper: the baseline")
     s.add_argument("--config", help="SyncConfig JSON (as saved in OUT/config.json); default: built-in defaults")
+    s.add_argument("--mcap", action="store_true", help="also write OUT/results.mcap for Foxglove (docs/live.md)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_sync)
 
@@ -403,6 +417,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="nulls fitted on a clean recording of the same rig: a `lidar-fg calibrate` or `detect` output "
                         "folder, or its calibration.json; default: fitted on this dataset (self-calibration)")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
+    s.add_argument("--mcap", action="store_true", help="also write OUT/results.mcap for Foxglove (docs/live.md)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_detect)
 

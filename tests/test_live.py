@@ -158,3 +158,18 @@ def test_cli_live_and_publish(case, tmp_path, capsys):
     assert list(read_integrity_csv(out / "integrity.csv")["verdict"]) == ["unverifiable"] * 4  # no calibration
     assert (out / "results.mcap").stat().st_size > 0
     assert Path(out / "detect_config.json").is_file()
+
+
+def test_sync_and_detect_write_mcap(case, tmp_path):
+    from mcap.reader import make_reader
+
+    ds, *_ = case
+    out = tmp_path / "sync"
+    assert main(["sync", str(ds.root), "--out", str(out), "--mode", "online", "--mcap", "--quiet"]) == 0
+    with open(out / "results.mcap", "rb") as f:
+        reader = make_reader(f)
+        results = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/lidar_fg/target/result"])]
+    rows = read_sync_csv(out / "sync.csv")
+    assert [r["sync"]["frame"] for r in results] == list(rows["frame"])
+    assert [r["sync"]["offset"] for r in results] == pytest.approx(list(rows["offset"]), abs=1e-12)
+    assert all(r["integrity"] is None for r in results)

@@ -126,3 +126,13 @@ class McapResults:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def write_mcap(path: str | Path, rows, verdicts=None, points=None, target: str = "target",
+               origin_world: np.ndarray | None = None) -> Path:
+    """A whole run's results as one MCAP file: ``rows`` (sync.csv rows), ``verdicts`` (integrity.csv rows, or None)
+    and ``points`` (per frame (N, 3) sensor points, or None), frame by frame (:class:`McapResults`)."""
+    with McapResults(path, target, origin_world) as m:
+        for k, row in enumerate(rows):
+            m.add(row, None if verdicts is None else verdicts[k], None if points is None else points[k])
+    return Path(path)
