@@ -35,6 +35,12 @@ def cmd_import(args: argparse.Namespace) -> int:
     from lidar_fg.io import importers
 
     src = Path(args.source)
+    poses = args.T_world_sensor or []
+    if args.cloud or args.gnss_topic or args.imu_topic or args.add:
+        return _import_multi(args, src, poses)
+    if len(poses) > 1:
+        raise InputError("one --T-world-sensor FILE per single-scanner import (NAME=FILE goes with --cloud)")
+    args.T_world_sensor = poses[0] if poses else None
     common = dict(
         scanner=args.scanner,
         role=args.role,
@@ -51,6 +57,26 @@ def cmd_import(args: argparse.Namespace) -> int:
     else:
         out = importers.import_bag(src, Path(args.out), topic=args.topic, **common)
     print(f"wrote dataset {out}")
+    return 0
+
+
+def _import_multi(args: argparse.Namespace, src: Path, poses: list[str]) -> int:
+    from lidar_fg.io.bag_dataset import CloudTopic, import_bag_dataset
+
+    if not args.cloud:
+        raise InputError("--gnss-topic / --imu-topic / --add go with --cloud NAME[:ROLE[:MODEL]]=TOPIC, one per "
+                         "scanner")
+    clouds = [CloudTopic.parse(c) for c in args.cloud]
+    by_name = {c.scanner: c for c in clouds}
+    for spec in poses:
+        name, sep, file = spec.partition("=")
+        if not sep or name not in by_name:
+            raise InputError(f"--T-world-sensor {spec!r}: with --cloud, give NAME=FILE for one of {list(by_name)}")
+        by_name[name].T_world_sensor = _read_matrix(Path(file))
+    out = import_bag_dataset(src, Path(args.out), clouds, gnss_topic=args.gnss_topic, imu_topic=args.imu_topic,
+                             nav_scanner=args.nav_scanner, crs=args.crs, gnss_sigma=args.gnss_sigma,
+                             frame_format=args.format, overwrite=args.overwrite, add=args.add)
+    print(f"{'added to' if args.add else 'wrote'} dataset {out}: scanners {[c.scanner for c in clouds]}")
     return 0
 
 
@@ -349,8 +375,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--T-world-sensor",
         dest="T_world_sensor",
         metavar="FILE",
-        help="text file with the 4x4 T_world_sensor (required for --role reference)",
+        action="append",
+        help="text file with the 4x4 T_world_sensor (required for a reference); with --cloud: NAME=FILE",
     )
+    s.add_argument("--cloud", action="append", metavar="NAME[:ROLE[:MODEL]]=TOPIC",
+                   help="several scanners from one bag, one --cloud each (e.g. car:target=/car/points)")
+    s.add_argument("--gnss-topic", help="sensor_msgs/NavSatFix topic -> gnss.csv of the target (needs --crs)")
+    s.add_argument("--imu-topic", help="sensor_msgs/Imu topic (orientation) -> ahrs.csv of the target")
+    s.add_argument("--nav-scanner", help="the scanner the GNSS / IMU belong to (default: the only target)")
+    s.add_argument("--crs", help="projected CRS of the dataset, e.g. EPSG:32650 (default with --add: the dataset's)")
+    s.add_argument("--gnss-sigma", type=float, default=1.0,
+                   help="sigma (m) of fixes without a covariance (default 1.0)")
+    s.add_argument("--add", action="store_true", help="add the --cloud scanners to the existing dataset --out")
     s.add_argument("--format", default="npz", choices=["npz", "pcd", "ply", "bin", "las", "laz"])
     s.add_argument(
         "--stamp-from",

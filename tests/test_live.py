@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import make_frame
 
 from lidar_fg.cli import main
 from lidar_fg.integrity import DetectConfig, detect
@@ -30,7 +31,6 @@ from lidar_fg.live.zenoh_ros2 import (
 )
 from lidar_fg.sim import simulate
 from lidar_fg.sync import synchronise
-from tests.conftest import make_frame
 
 TREE = (6, 12)  # attacked target frames [start, end)
 

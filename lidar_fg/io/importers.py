@@ -200,7 +200,7 @@ def decode_pointcloud2(msg: object) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 def frame_from_pointcloud2(msg: object, where: Path, label: str) -> Frame:
     """A decoded ``sensor_msgs/PointCloud2`` -> :class:`Frame`: the header stamp, per-point times converted as
     :func:`import_bag` does (``docs/formats.md``). ValueError names ``label`` on a bad layout."""
-    s = _stamp_ns(msg)
+    s = stamp_ns(msg)
     try:
         xyz, fields = decode_pointcloud2(msg)
     except ValueError as e:
@@ -208,19 +208,19 @@ def frame_from_pointcloud2(msg: object, where: Path, label: str) -> Frame:
     return _build_frame(where, xyz, fields, s, label)
 
 
-def _bag_kind(bag: Path) -> str:
+def bag_kind(bag: Path) -> str:
     if bag.is_dir():
         return "mcap" if any(bag.glob("*.mcap")) else "ros2"
     return {".bag": "ros1", ".mcap": "mcap", ".db3": "ros2"}.get(bag.suffix.lower(), "unknown")
 
 
-def _open_bag(bag: Path):
+def open_bag(bag: Path):
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
     if not bag.exists():
         raise InputError("bag not found", bag)
-    kind = _bag_kind(bag)
+    kind = bag_kind(bag)
     if kind == "unknown":
         raise InputError("not a bag: expected a ROS 1 .bag, a ROS 2 bag folder, a .db3 or an .mcap file", bag)
     store = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.LATEST)
@@ -232,7 +232,7 @@ def _open_bag(bag: Path):
     return reader
 
 
-def _select_topic(reader, bag: Path, topic: str | None) -> str:
+def select_topic(reader, bag: Path, topic: str | None) -> str:
     topics = reader.topics
     clouds = sorted(name for name, info in topics.items() if info.msgtype in POINTCLOUD2)
     listing = ", ".join(f"{name} ({info.msgtype}, {info.msgcount} msgs)" for name, info in sorted(topics.items()))
@@ -248,7 +248,7 @@ def _select_topic(reader, bag: Path, topic: str | None) -> str:
     return topic
 
 
-def _bag_messages(reader, bag: Path, topic: str) -> Iterator[tuple[int, object]]:
+def bag_messages(reader, bag: Path, topic: str) -> Iterator[tuple[int, object]]:
     """(message index, deserialised message) in bag order; decode failures name bag, topic and index."""
     conns = [c for c in reader.connections if c.topic == topic]
     for i, (conn, _, raw) in enumerate(reader.messages(connections=conns)):
@@ -260,7 +260,7 @@ def _bag_messages(reader, bag: Path, topic: str) -> Iterator[tuple[int, object]]
             ) from None
 
 
-def _stamp_ns(msg: object) -> int:
+def stamp_ns(msg: object) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
 
@@ -315,75 +315,79 @@ def import_bag(
     bag, out = Path(bag), Path(out)
     args = {"name": scanner, "role": role, "model": model, "pattern": pattern, "rate_hz": rate_hz}
     _preflight(bag, out, overwrite, frame_format, {**args, "T_world_sensor": T_world_sensor, "clock": clock})
-    reader = _open_bag(bag)
+    reader = open_bag(bag)
     try:
-        topic = _select_topic(reader, bag, topic)
-        total = reader.topics[topic].msgcount
-        # pass 1: header stamps only, so that a bad bag fails before anything is written
-        stamps: list[int] = []
-        first: dict[int, int] = {}
-        field_names: set[str] = set()
-        frame_id = ""
-        for i, msg in progress_bar(_bag_messages(reader, bag, topic), total, "stamps", progress):
-            s = _stamp_ns(msg)
-            if s in first:
-                raise InputError(
-                    f"topic '{topic}': duplicate header stamp {s} ns in messages {first[s]} and {i}", bag, i
-                )
-            first[s] = i
-            stamps.append(s)
-            if i == 0:
-                field_names = {f.name for f in msg.fields}
-                frame_id = msg.header.frame_id
-        if not stamps:
-            raise InputError(f"topic '{topic}' has no messages", bag)
-        n_back = sum(1 for a, b in zip(stamps, stamps[1:], strict=False) if b < a)
-        if n_back:
-            log.warning(
-                "%s: topic '%s': %d of %d messages have a header stamp earlier than the previous one; "
-                "frames are written in stamp order",
-                bag,
-                topic,
-                n_back,
-                len(stamps),
-            )
-        info = ScannerInfo(
-            name=scanner,
-            role=role,
-            model=model,
-            pattern=pattern or _infer_pattern(model, field_names),
-            rate_hz=rate_hz if rate_hz is not None else _infer_rate(stamps),
-            T_world_sensor=T_world_sensor,
-            clock=clock,
-            extra={"frame_id": frame_id} if frame_id else {},
-        )
-        meta = {"source": {"path": str(bag), "format": _bag_kind(bag), "topic": topic, "messages": len(stamps)}}
+        topic = select_topic(reader, bag, topic)
+        stamps, info = scan_cloud_topic(reader, bag, topic, ScannerInfo(
+            name=scanner, role=role, model=model, pattern=pattern or "spinning", rate_hz=rate_hz or 10.0,
+            T_world_sensor=T_world_sensor, clock=clock), pattern is None, rate_hz is None, progress)
+        meta = {"source": {"path": str(bag), "format": bag_kind(bag), "topic": topic, "messages": len(stamps)}}
         writer = DatasetWriter(out, name=out.name, meta=meta, frame_format=frame_format, overwrite=overwrite,
                                command="import", sources=(bag,))
         try:
-            writer.add_scanner(info)
-            order = sorted(stamps)
-            k = 0
-            pending: dict[int, Frame] = {}  # out-of-order frames waiting for earlier stamps
-            for i, msg in progress_bar(_bag_messages(reader, bag, topic), total, f"import {topic}", progress):
-                try:
-                    f = frame_from_pointcloud2(msg, bag, f"topic '{topic}', message {i}")
-                except ValueError as e:
-                    raise InputError(str(e), bag, i) from None
-                pending[f.stamp_ns] = f
-                while k < len(order) and order[k] in pending:
-                    frame = pending.pop(order[k])
-                    frame.index = k
-                    writer.write_frame(scanner, frame)
-                    k += 1
+            write_cloud_topic(reader, bag, topic, writer, info, stamps, progress)
             writer.close()
         except BaseException:
             shutil.rmtree(out, ignore_errors=True)
             raise
     finally:
         reader.close()
-    log.info("%s: imported %d frames of '%s' into %s", bag, len(stamps), topic, out)
     return out
+
+
+def scan_cloud_topic(reader, bag: Path, topic: str, info: ScannerInfo, infer_pattern: bool, infer_rate: bool,
+                     progress: bool = True) -> tuple[list[int], ScannerInfo]:
+    """Pass 1 over a PointCloud2 topic: its header stamps (so that a bad bag fails before anything is written) and
+    ``info`` completed with the inferred pattern and rate and the topic's ``frame_id``."""
+    total = reader.topics[topic].msgcount
+    stamps: list[int] = []
+    first: dict[int, int] = {}
+    field_names: set[str] = set()
+    frame_id = ""
+    for i, msg in progress_bar(bag_messages(reader, bag, topic), total, f"stamps {topic}", progress):
+        s = stamp_ns(msg)
+        if s in first:
+            raise InputError(f"topic '{topic}': duplicate header stamp {s} ns in messages {first[s]} and {i}", bag, i)
+        first[s] = i
+        stamps.append(s)
+        if i == 0:
+            field_names = {f.name for f in msg.fields}
+            frame_id = msg.header.frame_id
+    if not stamps:
+        raise InputError(f"topic '{topic}' has no messages", bag)
+    n_back = sum(1 for a, b in zip(stamps, stamps[1:], strict=False) if b < a)
+    if n_back:
+        log.warning("%s: topic '%s': %d of %d messages have a header stamp earlier than the previous one; frames are "
+                    "written in stamp order", bag, topic, n_back, len(stamps))
+    info = ScannerInfo(
+        name=info.name, role=info.role, model=info.model,
+        pattern=_infer_pattern(info.model, field_names) if infer_pattern else info.pattern,
+        rate_hz=_infer_rate(stamps) if infer_rate else info.rate_hz, T_world_sensor=info.T_world_sensor,
+        clock=info.clock, gnss_lever_arm=info.gnss_lever_arm,
+        extra={**info.extra, **({"frame_id": frame_id} if frame_id else {})},
+    )
+    return stamps, info
+
+
+def write_cloud_topic(reader, bag: Path, topic: str, writer: DatasetWriter, info: ScannerInfo, stamps: list[int],
+                      progress: bool = True) -> None:
+    """Pass 2: the topic's messages as the frames of scanner ``info`` (added to ``writer``), in stamp order."""
+    writer.add_scanner(info)
+    order = sorted(stamps)
+    k = 0
+    pending: dict[int, Frame] = {}  # out-of-order frames waiting for earlier stamps
+    for i, msg in progress_bar(bag_messages(reader, bag, topic), len(stamps), f"import {topic}", progress):
+        try:
+            f = frame_from_pointcloud2(msg, bag, f"topic '{topic}', message {i}")
+        except ValueError as e:
+            raise InputError(str(e), bag, i) from None
+        pending[f.stamp_ns] = f
+        while k < len(order) and order[k] in pending:
+            frame = pending.pop(order[k])
+            frame.index = k
+            writer.write_frame(info.name, frame)
+            k += 1
+    log.info("%s: imported %d frames of '%s' as scanner '%s'", bag, len(stamps), topic, info.name)
 
 
 # ----------------------------------------------------------------------------------------------- PCD folders
