@@ -25,7 +25,9 @@ class PoseConfig(Config):
     second_pass: bool = False  # re-register once when the first pass moved the pose by more than half a voxel. Off
     # (issue 16): on development seeds (rooftop 1, 201, 202, playground 201, street 201; 40-45 frames) offline offset
     # RMSE the same or better without it (rooftop 202 9.0 -> 7.1 ms), online the same within 0.4 ms, one G-ICP less
-    # on most frames; evaluation seeds in docs/sync.md
+    # on most frames. Evaluation seeds 1001-1004 x 40 (benchmarks/results/generality_d385b44 against _8b59152):
+    # offline within 0.3 ms on all 8 rooftop/street seeds; online the same except rooftop 1003 2.2 -> 23.5 ms (the
+    # bimodal seed) and 1004 139 -> 119 ms; online map registration p95 rooftop 142 -> 72 ms, street 439 -> 231 ms
     degenerate_ratio: float = 1e-3  # > 0: keep the initial pose along information directions weaker than
     # this fraction of the strongest (solution remapping; flat decks leave x, y, yaw unobservable)
     lever_m: float = 10.0  # rotation -> displacement scale used to compare rotation and translation information
