@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -325,10 +326,14 @@ class OnlineStream:
     last motion) -> register against the previous frame -> time similarity in the predicted window -> one
     iSAM2 update. Built on stages a-c (``ref``, ``init``) and the target's navigation; used by
     ``synchronise(mode="online")`` and by live sources (:mod:`lidar_fg.live`). Frames must arrive in stamp order.
+
+    ``keep_history`` keeps every frame's estimate, registered pose and likelihood (the batch driver's
+    :meth:`close` hands them to the integrity tests); off, only the last two are kept and the persistence filter
+    forgets frames it will not look at again, so memory stays flat over streams of hours.
     """
 
     def __init__(self, ref: ReferenceModel, init: TargetInit, nav: Navigation, cfg: SyncConfig,
-                 timings: Timings | None = None):
+                 timings: Timings | None = None, keep_history: bool = True):
         self.ref, self.init, self.nav, self.cfg = ref, init, nav, cfg
         self.timings = timings if timings is not None else Timings()
         self.sync = OnlineSynchronizer(cfg.online, nav, initial_pose=init.T_map_sensor[0])
@@ -339,10 +344,12 @@ class OnlineStream:
         self._i_rig = 0
         self._map_tree: cKDTree | None = None  # the static map's KD-tree for the coarse offset, built on first use
         self._prev: TargetPose | None = None
-        self.estimates: list[FrameEstimate] = []
-        self.poses: list[TargetPose] = []
-        self.relatives: list = []
-        self.likelihoods: list[OffsetLikelihood] = []
+        self.keep_history = keep_history
+        n = None if keep_history else 2
+        self.estimates: deque[FrameEstimate] = deque(maxlen=n)
+        self.poses: deque[TargetPose] = deque(maxlen=n)
+        self.relatives: deque = deque(maxlen=n)
+        self.likelihoods: deque[OffsetLikelihood] = deque(maxlen=n)
 
     def push(self, frame) -> FrameEstimate:
         """One frame in (``frame.index`` is its position in the stream), its estimate out."""
@@ -374,6 +381,8 @@ class OnlineStream:
             self._prev.prepared = None  # used by this frame's relative registration: not kept per frame
         with timings.timer("frame.similarity"):
             self.sim.observe(pose)  # online the persistence filter sees only past frames
+            if not self.keep_history:
+                self.sim.persistence.forget_before(frame.index - cfg.similarity.time.persistence_frames)
             lik = self.sim.curve(pose, cfg.variant, window=pred.window, placement=self.place(pose))
         with timings.timer("frame.update"):
             est = self.sync.push_target(_measurements(pose, rel, lik, cfg))
@@ -389,8 +398,9 @@ class OnlineStream:
         """Release the last frame's G-ICP data; stage d's output over the stream."""
         if self._prev is not None:
             self._prev.prepared = None
-        n = len(self.poses)
-        return SequenceResult(np.arange(n), self.poses, self.relatives, {self.cfg.variant: self.likelihoods})
+        frames = np.array([p.frame for p in self.poses], dtype=np.int64)
+        liks = {self.cfg.variant: list(self.likelihoods)}
+        return SequenceResult(frames, list(self.poses), list(self.relatives), liks)
 
 
 def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
@@ -399,7 +409,7 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
         stream.push(frame)
     seq = stream.close()
     sync = stream.sync
-    return stream.estimates, {"similarity": [lk.contrast for lk in stream.likelihoods],
+    return list(stream.estimates), {"similarity": [lk.contrast for lk in stream.likelihoods],
                               "online_restarts": sync.n_restarts, "ntp_steps_detected": sync.tracker.n_steps,
                               "match_scale": sync.tracker.match_scale, "sequence": seq}
 

@@ -49,6 +49,11 @@ class PersistenceFilter:
     def add(self, frame: int, points: np.ndarray) -> None:
         self._keys[frame] = np.unique(self._k(points))
 
+    def forget_before(self, frame: int) -> None:
+        """Drop the frames before ``frame`` (online: the window of later frames no longer reaches them)."""
+        for f in [f for f in self._keys if f < frame]:
+            del self._keys[f]
+
     def persistent(self, frame: int, points: np.ndarray) -> np.ndarray:
         near = [f for f in self._keys if f != frame and abs(f - frame) <= self.frames]
         if len(near) < 3 or len(points) == 0:

@@ -89,7 +89,7 @@ class LiveSession:
     def _start(self, frame: Frame) -> OnlineStream:
         first = Recording.from_frames(self.target.info, [frame], gnss=self.target.gnss, ahrs=self.target.ahrs)
         init = initialise_target(self.ref, first, self.sync_cfg.pipeline)
-        return OnlineStream(self.ref, init, self.nav, self.sync_cfg)
+        return OnlineStream(self.ref, init, self.nav, self.sync_cfg, keep_history=False)  # flat memory
 
     def push(self, frame: Frame) -> LiveResult:
         """One target frame in (stamp order), its estimate and verdict out. A frame that cannot be used gets
