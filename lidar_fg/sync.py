@@ -61,7 +61,7 @@ from lidar_fg.pipeline.run import (
 )
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.timing import Timings
-from lidar_fg.types import FrameStatus
+from lidar_fg.types import FrameStatus, Recording
 
 log = logging.getLogger(__name__)
 
@@ -183,9 +183,9 @@ def check_inputs(ds: Dataset) -> dict:
     return report
 
 
-def navigation(ds: Dataset, T_map_world: np.ndarray) -> Navigation:
-    """The target's GNSS (in the map frame), lever arm and AHRS."""
-    tgt = ds.target
+def navigation(ds: Dataset, T_map_world: np.ndarray, target: Recording | None = None) -> Navigation:
+    """The target's GNSS (in the map frame), lever arm and AHRS (``target``: another than the dataset's first)."""
+    tgt = target if target is not None else ds.target
     lever = tgt.info.gnss_lever_arm if tgt.info.gnss_lever_arm is not None else np.zeros(3)
     gnss = gnss_in_map(tgt.gnss, T_map_world) if tgt.gnss is not None and len(tgt.gnss) >= 2 else None
     return Navigation(gnss=gnss, lever_arm_sensor=lever, ahrs=tgt.ahrs)

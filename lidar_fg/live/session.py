@@ -77,7 +77,7 @@ class LiveSession:
                               f"{type(self.calibration).__name__}")
         self.ref = build_reference_model(self.ds.reference, self.sync_cfg.pipeline, progress=progress)
         self.origin_world = invert(self.ref.T_map_world)[:3, 3]
-        self.nav = navigation(self.ds, self.ref.T_map_world)
+        self.nav = navigation(self.ds, self.ref.T_map_world, self.target)
         self.views = ReferenceViews(self.ref, self.cfg.integrity)
         self.stream: OnlineStream | None = None  # built at the first frame (its initial pose)
         self.n = 0

@@ -184,15 +184,15 @@ class ZenohBridge:
         self.ts = _typestore()
         self.results: list[LiveResult] = []
         self._queue: queue.Queue[bytes] = queue.Queue()
-        self._z = zenoh.open(zenoh_config(self.cfg))
         c, name = self.cfg, session.target.name
+        self._mcap = McapResults(mcap, name, session.origin_world) if mcap else None  # before the session: may fail
+        self._z = zenoh.open(zenoh_config(self.cfg))
         self.points_key = f"{c.domain_id}/{c.points_topic.strip('/')}/{dds_type(POINTCLOUD2)}/*"
         self.pose_key = ros2_key(c.domain_id, f"{c.output_prefix}/{name}/pose", POSE, self.ts)
         self.result_key = ros2_key(c.domain_id, f"{c.output_prefix}/{name}/result", STRING, self.ts)
         self._pub_pose = self._z.declare_publisher(self.pose_key)
         self._pub_result = self._z.declare_publisher(self.result_key)
         self._sub = self._z.declare_subscriber(self.points_key, lambda s: self._queue.put(s.payload.to_bytes()))
-        self._mcap = McapResults(mcap, name, session.origin_world) if mcap else None
         self._stop = threading.Event()
         self._idle, self._backlog_warned = 0.0, 5
         log.info("live: subscribed to %s; results on %s and %s", self.points_key, self.pose_key, self.result_key)

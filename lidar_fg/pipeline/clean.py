@@ -15,11 +15,13 @@ from scipy.interpolate import LinearNDInterpolator
 from scipy.spatial import cKDTree
 
 from lidar_fg.config import Config
+from lidar_fg.pipeline.preprocess import ransac_plane
 
 
 @dataclass
 class CleanConfig(Config):
     plane_distance: float = 0.08  # RANSAC inlier distance
+    plane_iterations: int = 500  # RANSAC hypotheses per plane
     max_planes: int = 8
     min_plane_points: int = 300
     horizontal_tilt_deg: float = 12.0  # a plane this close to horizontal is ground (when lowest) or a roof
@@ -41,29 +43,30 @@ class Plane:
 
 
 def fit_planes(points: np.ndarray, cfg: CleanConfig) -> list[Plane]:
-    """Sequential RANSAC (Open3D ``segment_plane``): the largest planes, labelled ground / wall / other."""
-    import open3d as o3d
-
+    """Sequential RANSAC (:func:`~lidar_fg.pipeline.preprocess.ransac_plane`, seeded): the largest planes, labelled
+    ground / wall / other. Not Open3D's ``segment_plane``: its parallel RANSAC gave another ground fill from one
+    process to the next on the same data, seed set or not (rooftop seed 202: 2925 or 3799 fill points)."""
     remaining = np.arange(len(points))
     planes: list[Plane] = []
     cos_h = np.cos(np.radians(cfg.horizontal_tilt_deg))
     sin_v = np.sin(np.radians(cfg.vertical_tilt_deg))
-    o3d.utility.random.seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
     for _ in range(cfg.max_planes):
         if len(remaining) < cfg.min_plane_points:
             break
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[remaining]))
-        model, inl = pc.segment_plane(cfg.plane_distance, 3, 500)
+        P = points[remaining]
+        fit = ransac_plane(P, rng, cfg.plane_distance, cfg.plane_iterations, max_tilt_deg=None, orient="origin",
+                           min_inliers=cfg.min_plane_points)
+        if fit is None:
+            break
+        n, d = fit
+        inl = np.flatnonzero(np.abs(P @ n + d) < cfg.plane_distance)
         if len(inl) < cfg.min_plane_points:
             break
-        n = np.asarray(model[:3], float)
-        d = float(model[3])
-        s = np.linalg.norm(n)
-        n, d = n / s, d / s
         if n[2] < 0:
             n, d = -n, -d
         kind = "ground" if n[2] >= cos_h else "wall" if abs(n[2]) <= sin_v else "other"
-        idx = remaining[np.asarray(inl)]
+        idx = remaining[inl]
         planes.append(Plane(kind, n, d, len(idx), idx))
         remaining = np.setdiff1d(remaining, idx, assume_unique=True)
     # among horizontal planes only the lowest at each place is ground; higher ones are roofs/tables
