@@ -31,13 +31,13 @@ class PoseConfig(Config):
     degenerate_ratio: float = 1e-3  # > 0: keep the initial pose along information directions weaker than
     # this fraction of the strongest (solution remapping; flat decks leave x, y, yaw unobservable)
     lever_m: float = 10.0  # rotation -> displacement scale used to compare rotation and translation information
-    probe_m: float = 0.3  # > 0: a navigated target's frames are registered again from the initial pose moved this far
+    probe_m: float = 0.0  # > 0: a navigated target's frames are registered again from the initial pose moved this far
     # along (and across) the velocity, to measure how much of its start the registration keeps (position.probe_basin),
     # and the time match places them by it (estimation.coupling.placement). Off by default: 0.3 m helped on rooftop
     # development seed 202 (14.6 -> 3.0 ms), street 201 (5.3 -> 2.5 ms) and rooftop evaluation seed 1004 (188 -> 60 ms)
     # but hurt rooftop seed 201 (5.8 -> 10.0 ms) and seed 1 (45 frames: 4.1 -> 28.3 ms, which made clean frames fail the
     # integrity tests); docs/similarity.md
-    probe_across: bool = False  # probe across the velocity too
+    probe_across: bool = True  # probe across the velocity too
     probe_scales_information: bool = False  # also scale the map factor's information along a probe by (1 - r)^2
     # (off: measured worse on every development seed it changed, e.g. rooftop seed 1, 22 frames: 24.6 vs 7.8 ms; the
     # probe then only places the frame for the time match, see estimation.coupling.placement)
