@@ -22,7 +22,7 @@ class PoseConfig(Config):
     )
     preprocess: PreprocessConfig = field(default_factory=lambda: PreprocessConfig(voxel_size=0.1, max_range=80.0))
     deskew: bool = True  # move every point to the sweep start with a constant-velocity twist
-    second_pass: bool = False  # re-register once when the first pass moved the pose by more than half a voxel. Off
+    second_pass: bool = True  # re-register once when the first pass moved the pose by more than half a voxel. Off
     # (issue 16): on development seeds (rooftop 1, 201, 202, playground 201, street 201; 40-45 frames) offline offset
     # RMSE the same or better without it (rooftop 202 9.0 -> 7.1 ms), online the same within 0.4 ms, one G-ICP less
     # on most frames. Evaluation seeds 1001-1004 x 40 (benchmarks/results/generality_d385b44 against _8b59152):
