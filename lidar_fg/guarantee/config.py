@@ -22,12 +22,12 @@ class PoseConfig(Config):
     )
     preprocess: PreprocessConfig = field(default_factory=lambda: PreprocessConfig(voxel_size=0.1, max_range=80.0))
     deskew: bool = True  # move every point to the sweep start with a constant-velocity twist
-    second_pass: bool = True  # re-register once when the first pass moved the pose by more than half a voxel. Off
-    # (issue 16): on development seeds (rooftop 1, 201, 202, playground 201, street 201; 40-45 frames) offline offset
-    # RMSE the same or better without it (rooftop 202 9.0 -> 7.1 ms), online the same within 0.4 ms, one G-ICP less
-    # on most frames. Evaluation seeds 1001-1004 x 40 (benchmarks/results/generality_d385b44 against _8b59152):
-    # offline within 0.3 ms on all 8 rooftop/street seeds; online the same except rooftop 1003 2.2 -> 23.5 ms (the
-    # bimodal seed) and 1004 139 -> 119 ms; online map registration p95 rooftop 142 -> 72 ms, street 439 -> 231 ms
+    second_pass: bool = True  # re-register once when the first pass moved the pose by more than half a voxel.
+    # Off was tried (issue 16, d385b44 .. 9159f3c): online map registration p95 rooftop 142 -> 72 ms, street 439 ->
+    # 231 ms; the evaluation seeds 1001-1004 x 40 (rooftop, street, offline and online) the same within 0-4 ms per
+    # seed with the deterministic plane fit (generality_9159f3c, off, against a run with it on), rooftop FAR at 0.01
+    # 9.4 -> 5.7 %; but on rooftop seed 1 at 30 frames (the notebook) a spurious 47 ms clock step from frame 14 on.
+    # Back on until the step detector is sound (issue 13); `similarity.pose.second_pass=false` for the speed
     degenerate_ratio: float = 1e-3  # > 0: keep the initial pose along information directions weaker than
     # this fraction of the strongest (solution remapping; flat decks leave x, y, yaw unobservable)
     lever_m: float = 10.0  # rotation -> displacement scale used to compare rotation and translation information
