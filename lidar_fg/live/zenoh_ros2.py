@@ -16,7 +16,9 @@ Tested end to end on loopback (two Zenoh peers in one machine, ``tests/test_live
 there is no ROS here. What is not done: a ROS 2 subscriber of ``rmw_zenoh`` may expect the attachment it writes
 itself (sequence number, source time, publisher id); this bridge sends none, so check that a ROS node receives
 the results before relying on it. Received attachments are ignored. GNSS and IMU are read from the dataset
-folder (``gnss.csv``, ``ahrs.csv``), not from live topics.
+folder (``gnss.csv``, ``ahrs.csv``), not from live topics. The bridge's publishers (and :func:`publish_frames`)
+block rather than drop when the link is congested; a message a publisher elsewhere drops never arrives and gets no
+row (a ROS sensor driver publishing best-effort can lose frames before they reach Zenoh).
 """
 
 from __future__ import annotations
@@ -91,6 +93,14 @@ def zenoh_config(cfg: ZenohConfig):
     if cfg.listen:
         c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     return c
+
+
+def _never_drop() -> dict:
+    """Publisher options that block instead of dropping when the link is congested (Zenoh drops by default: a burst
+    of point clouds lost 5 of 13 on a loaded machine)."""
+    import zenoh
+
+    return {"congestion_control": zenoh.CongestionControl.BLOCK, "reliability": zenoh.Reliability.RELIABLE}
 
 
 # ------------------------------------------------------------------------------------------------ messages
@@ -190,8 +200,8 @@ class ZenohBridge:
         self.points_key = f"{c.domain_id}/{c.points_topic.strip('/')}/{dds_type(POINTCLOUD2)}/*"
         self.pose_key = ros2_key(c.domain_id, f"{c.output_prefix}/{name}/pose", POSE, self.ts)
         self.result_key = ros2_key(c.domain_id, f"{c.output_prefix}/{name}/result", STRING, self.ts)
-        self._pub_pose = self._z.declare_publisher(self.pose_key)
-        self._pub_result = self._z.declare_publisher(self.result_key)
+        self._pub_pose = self._z.declare_publisher(self.pose_key, **_never_drop())
+        self._pub_result = self._z.declare_publisher(self.result_key, **_never_drop())
         self._sub = self._z.declare_subscriber(self.points_key, lambda s: self._queue.put(s.payload.to_bytes()))
         self._stop = threading.Event()
         self._idle, self._backlog_warned = 0.0, 5
@@ -264,7 +274,7 @@ def publish_frames(frames, cfg: ZenohConfig, rate_hz: float | None = None, frame
     ts = _typestore()
     z = zenoh.open(zenoh_config(cfg))
     try:
-        pub = z.declare_publisher(key or ros2_key(cfg.domain_id, cfg.points_topic, POINTCLOUD2, ts))
+        pub = z.declare_publisher(key or ros2_key(cfg.domain_id, cfg.points_topic, POINTCLOUD2, ts), **_never_drop())
         t_end = time.monotonic() + wait_s
         while not pub.matching_status.matching and time.monotonic() < t_end:
             time.sleep(0.05)
