@@ -56,7 +56,9 @@ def main() -> None:
     t_build = time.perf_counter() - t
     res = []
     for f in progress(ds.target, len(ds.target), "live"):
-        res.append(session.push(f))
+        r = session.push(f)
+        r.points_sensor = None  # only the rows are scored: keeping every cloud would grow the process
+        res.append(r)
     truth = load_dataset(full).truth()
     # the judged half's frames in the whole recording: by stamp (the simulator may drop a frame)
     k = np.searchsorted(truth.frames["stamp"], [r.row.stamp for r in res])

@@ -142,6 +142,13 @@ def test_add_a_scanner_to_an_existing_dataset(tmp_path: Path) -> None:
     assert not list(tmp_path.glob(".ds.import-*"))  # the temporary folder is gone
     with pytest.raises(InputError, match="already has scanner"):
         import_bag_dataset(bag, out, CLOUDS[1:], add=True, progress=False)
+    # a dataset without a crs takes the one its new GNSS is in
+    bare = import_bag_dataset(bag, tmp_path / "bare", CLOUDS[:1], progress=False)
+    assert load_dataset(bare).crs is None
+    import_bag_dataset(bag, bare, CLOUDS[1:], gnss_topic="/car/fix", crs=CRS, add=True, progress=False)
+    ds = load_dataset(bare)
+    assert ds.crs == CRS
+    np.testing.assert_allclose(ds.target.gnss.xyz[0], latlon_to_crs([LAT], [LON], [ALT], CRS)[0], atol=1e-6)
 
 
 def test_bad_requests_fail_before_writing(tmp_path: Path) -> None:

@@ -173,3 +173,42 @@ def test_sync_and_detect_write_mcap(case, tmp_path):
     assert [r["sync"]["frame"] for r in results] == list(rows["frame"])
     assert [r["sync"]["offset"] for r in results] == pytest.approx(list(rows["offset"]), abs=1e-12)
     assert all(r["integrity"] is None for r in results)
+
+
+def test_a_failing_first_frame_gets_its_row_and_the_stream_starts_on_the_next(case, monkeypatch):
+    from lidar_fg.sync import OnlineStream
+
+    ds, online, cfg, cal = case
+    real_push, calls = OnlineStream.push, {"n": 0}
+
+    def push_failing_once(self, frame):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("indeterminate system (injected)")
+        return real_push(self, frame)
+
+    monkeypatch.setattr(OnlineStream, "push", push_failing_once)
+    session = LiveSession(ds, cfg, calibration=cal)
+    results = [session.push(ds.target[k]) for k in range(4)]
+    assert [r.row.frame for r in results] == [0, 1, 2, 3]
+    assert results[0].row.status == "unverifiable" and "injected" in results[0].row.reason
+    assert all(np.isfinite(r.row.offset) for r in results[1:])  # a stream started again from frame 1
+    truth = np.asarray(ds.truth().frames["offset_true"])[1:4]
+    err = np.abs(np.array([r.row.offset for r in results[1:]]) - truth)
+    assert np.all(err <= 3 * np.array([r.row.offset_sigma for r in results[1:]]))  # the sigma covers the error
+
+
+def test_pose_covariance_goes_to_the_map_axes():
+    from scipy.spatial.transform import Rotation
+
+    from lidar_fg.io.outputs import SyncRow
+    from lidar_fg.live.zenoh_ros2 import POSE, _typestore, pose_cdr
+
+    q = Rotation.from_euler("z", 90, degrees=True).as_quat()  # the sensor's x axis along the map's y axis
+    row = SyncRow(0, 1.0, t_est=1.5, x=10.0, y=20.0, z=1.0, qx=q[0], qy=q[1], qz=q[2], qw=q[3])
+    cov = np.diag([1e-4, 2e-4, 3e-4, 0.04, 0.09, 0.16])  # [rot, trans] in the sensor frame
+    msg = _typestore().deserialize_cdr(pose_cdr(row, cov, np.array([10.0, 20.0, 0.0])), POSE)
+    C = np.asarray(msg.pose.covariance).reshape(6, 6)
+    np.testing.assert_allclose(np.diag(C), [0.09, 0.04, 0.16, 2e-4, 1e-4, 3e-4], atol=1e-12)
+    assert (msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z) == (0.0, 0.0, 1.0)
+    assert msg.header.frame_id == "map" and msg.header.stamp.sec == 1 and msg.header.stamp.nanosec == 500_000_000

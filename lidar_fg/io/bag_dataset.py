@@ -18,13 +18,19 @@ Rules (what each file gets):
   not -1), ``stamp`` = ``header.stamp`` (the scanner's host clock, as the format wants), the scanner's attitude
   ``R_world_sensor = R_world_imu R_imu_sensor`` as roll, pitch, yaw (intrinsic Z-Y-X; ROS orientations are in ENU,
   the projected CRS's axes), ``sigma`` from ``orientation_covariance`` (the largest, in degrees) or ``ahrs_sigma``;
+* headings: ROS orientations are in ENU (east, north, up); the projected CRS's grid north differs from true north
+  by the meridian convergence (about 0.4 deg at the test's position in UTM zone 50, several degrees far from a
+  zone's central meridian). It is **not** corrected: the AHRS yaw carries it (the map registration refines the
+  pose from there);
 * ``gnss_lever_arm`` of the nav scanner: the NavSatFix ``frame_id`` in the scanner's frame, from ``/tf_static``;
   ``R_imu_sensor`` likewise from the Imu's ``frame_id``. A frame the tree does not connect is an error when the
-  messages name one, and the identity / zero lever arm (with a warning) when they name none.
+  messages name one; when they name none, the lever arm is zero (with a warning) and the IMU is taken as aligned
+  with the scanner (with a warning).
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import shutil
@@ -261,8 +267,9 @@ def import_bag_dataset(
                                                                                  "GNSS"), crs, gnss_sigma)
                 info_n = _with_lever_arm(info_n, tf, sensor_frame, gnss_frame, bag)
             if imu_topic:
-                ahrs = ahrs_from_imu(reader, bag, _typed_topic(reader, bag, imu_topic, IMU, "IMU"),
-                                     lambda f: _R_imu_sensor(tf, f, sensor_frame, bag), ahrs_sigma)
+                # resolved (and warned about) once per frame_id
+                R_of = functools.lru_cache(maxsize=None)(lambda f: _R_imu_sensor(tf, f, sensor_frame, bag))
+                ahrs = ahrs_from_imu(reader, bag, _typed_topic(reader, bag, imu_topic, IMU, "IMU"), R_of, ahrs_sigma)
             scanned[i] = (topic_n, stamps_n, info_n)
         meta = {"source": {"path": str(bag), "format": bag_kind(bag),
                            "topics": {c.scanner: t for c, (t, _, _) in zip(clouds, scanned, strict=True)},
@@ -278,7 +285,7 @@ def import_bag_dataset(
                 writer.write_ahrs(nav_scanner, ahrs)
             writer.close()
             if add:
-                _merge_into(out, dst, names, meta["source"])
+                _merge_into(out, dst, names, meta["source"], crs)
         except BaseException:
             shutil.rmtree(dst, ignore_errors=True)
             raise
@@ -307,7 +314,11 @@ def _with_lever_arm(info: ScannerInfo, tf: TfTree, sensor_frame: str, gnss_frame
 
 
 def _R_imu_sensor(tf: TfTree, imu_frame: str, sensor_frame: str, bag: Path) -> np.ndarray:
-    if not imu_frame or not sensor_frame or imu_frame.lstrip("/") == sensor_frame.lstrip("/"):
+    if imu_frame and sensor_frame and imu_frame.lstrip("/") == sensor_frame.lstrip("/"):
+        return np.eye(3)
+    if not imu_frame or not sensor_frame:
+        log.warning("%s: no frame_id on the %s; the IMU is taken as aligned with the scanner", bag,
+                    "IMU messages" if not imu_frame else "point clouds")
         return np.eye(3)
     T = tf.lookup(imu_frame, sensor_frame)
     if T is None:
@@ -316,9 +327,16 @@ def _R_imu_sensor(tf: TfTree, imu_frame: str, sensor_frame: str, bag: Path) -> n
     return T[:3, :3]
 
 
-def _merge_into(out: Path, new: Path, names: list[str], source: dict) -> None:
-    """Move the scanners just written to ``new`` into the dataset ``out`` and list them in its dataset.json."""
+def _merge_into(out: Path, new: Path, names: list[str], source: dict, crs: str | None) -> None:
+    """Move the scanners just written to ``new`` into the dataset ``out`` and list them in its dataset.json (with
+    ``crs`` when the dataset had none: the new GNSS is in it)."""
     meta = json.loads((out / "dataset.json").read_text())
+    stray = [n for n in names if (out / n).exists()]
+    if stray:
+        raise InputError(f"folders {stray} exist in the dataset without being its scanners; move them away",
+                         out / "dataset.json")
+    if crs and not meta.get("crs"):
+        meta["crs"] = crs
     for n in names:
         shutil.move(str(new / n), str(out / n))
     meta["scanners"] = list(meta.get("scanners", [])) + names

@@ -319,8 +319,9 @@ def import_bag(
     try:
         topic = select_topic(reader, bag, topic)
         stamps, info = scan_cloud_topic(reader, bag, topic, ScannerInfo(
-            name=scanner, role=role, model=model, pattern=pattern or "spinning", rate_hz=rate_hz or 10.0,
-            T_world_sensor=T_world_sensor, clock=clock), pattern is None, rate_hz is None, progress)
+            name=scanner, role=role, model=model, pattern="spinning" if pattern is None else pattern,
+            rate_hz=10.0 if rate_hz is None else rate_hz, T_world_sensor=T_world_sensor, clock=clock),
+            pattern is None, rate_hz is None, progress)
         meta = {"source": {"path": str(bag), "format": bag_kind(bag), "topic": topic, "messages": len(stamps)}}
         writer = DatasetWriter(out, name=out.name, meta=meta, frame_format=frame_format, overwrite=overwrite,
                                command="import", sources=(bag,))
@@ -387,6 +388,8 @@ def write_cloud_topic(reader, bag: Path, topic: str, writer: DatasetWriter, info
             frame.index = k
             writer.write_frame(info.name, frame)
             k += 1
+    if k != len(order):  # a message that decoded in pass 1 did not in pass 2: never a silent loss
+        raise InputError(f"topic '{topic}': {len(order) - k} of {len(order)} frames were not written", bag)
     log.info("%s: imported %d frames of '%s' as scanner '%s'", bag, len(stamps), topic, info.name)
 
 

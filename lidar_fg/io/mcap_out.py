@@ -77,17 +77,26 @@ class McapResults:
         self.path = Path(path)
         if self.path.is_dir():
             raise InputError("is a folder, not an .mcap file name", self.path)
+        if not self.path.parent.is_dir():
+            raise InputError("the folder to write the .mcap file into does not exist", self.path.parent)
         self.origin_world = np.zeros(3) if origin_world is None else np.asarray(origin_world, float)
-        self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
-        self._w = Writer(self._file)
-        self._w.start(profile="", library="lidar_fg")
-        self._channel = {}
-        for kind, schema in (("pose", "foxglove.PoseInFrame"), ("points", "foxglove.PointCloud"),
-                             ("result", "lidar_fg.FrameResult")):
-            sid = self._w.register_schema(name=schema, encoding="jsonschema",
-                                          data=json.dumps(SCHEMAS[schema]).encode())
-            self._channel[kind] = self._w.register_channel(topic=f"/lidar_fg/{target}/{kind}",
-                                                           message_encoding="json", schema_id=sid)
+        try:
+            self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        except OSError as e:
+            raise InputError(f"cannot write ({e.strerror})", self.path) from None
+        try:
+            self._w = Writer(self._file)
+            self._w.start(profile="", library="lidar_fg")
+            self._channel = {}
+            for kind, schema in (("pose", "foxglove.PoseInFrame"), ("points", "foxglove.PointCloud"),
+                                 ("result", "lidar_fg.FrameResult")):
+                sid = self._w.register_schema(name=schema, encoding="jsonschema",
+                                              data=json.dumps(SCHEMAS[schema]).encode())
+                self._channel[kind] = self._w.register_channel(topic=f"/lidar_fg/{target}/{kind}",
+                                                               message_encoding="json", schema_id=sid)
+        except BaseException:
+            self._file.close()
+            raise
         self.n = 0
 
     def add(self, row: SyncRow, verdict: IntegrityRow | None = None, points_sensor: np.ndarray | None = None,

@@ -5,7 +5,9 @@
     result.row.offset, result.row.offset_sigma, result.row.status, result.verdict.verdict
 
 The estimate is the online synchroniser's (:class:`lidar_fg.sync.OnlineStream`, the same code as ``sync --mode
-online``: on the same frames the rows are identical). The verdict runs the spatial integrity tests of the frame
+online``: on the same frames the rows are identical, except for a fixed target without a pose, which the live
+session locates by global registration of its first frame alone where the batch run uses its first
+``PipelineConfig.global_reg_frames``). The verdict runs the spatial integrity tests of the frame
 (``global_chi2``, ``free_space``, ``missing_return``) at its estimated pose and time with nulls from a calibration
 folder (``lidar-fg calibrate``); the sequence tests (``time_nis``, ``time_cusum``, ``duplicate``) are not run live.
 Without a calibration every verdict is ``unverifiable``: a single frame cannot fit a null.
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +49,8 @@ class LiveResult:
     row: SyncRow  # the sync.csv row: offset, sigma, pose (world frame), status
     verdict: IntegrityRow  # the integrity.csv row: clean / spoofed / unverifiable
     seconds: float  # wall time of the push (sync and tests)
-    pose_covariance: np.ndarray | None = None  # (6, 6) [rot, trans] marginal of the pose, map frame
+    pose_covariance: np.ndarray | None = None  # (6, 6) [rot, trans] marginal of the pose, in the sensor frame
+    # (GTSAM's right perturbation, as FrameEstimate.pose_covariance)
     points_sensor: np.ndarray | None = None  # the frame's points as registered (preprocessed, deskewed), sensor frame
 
 
@@ -87,7 +90,8 @@ class LiveSession:
         return self.cfg.sync
 
     def _start(self, frame: Frame) -> OnlineStream:
-        first = Recording.from_frames(self.target.info, [frame], gnss=self.target.gnss, ahrs=self.target.ahrs)
+        # a copy: Recording.from_frames renumbers its frames, and this one keeps its index in the stream
+        first = Recording.from_frames(self.target.info, [replace(frame)], gnss=self.target.gnss, ahrs=self.target.ahrs)
         init = initialise_target(self.ref, first, self.sync_cfg.pipeline)
         return OnlineStream(self.ref, init, self.nav, self.sync_cfg, keep_history=False)  # flat memory
 
@@ -101,8 +105,10 @@ class LiveSession:
             if self.stream is None:
                 self.stream = self._start(frame)
             est = self.stream.push(frame)
-        except (ValueError, np.linalg.LinAlgError, InputError, IndexError) as e:
+        except Exception as e:  # (a stream never stops on one frame; the row says why)
             log.warning("frame %d (stamp %d ns): not synchronised: %s", frame.index, frame.stamp_ns, e)
+            if self.stream is not None and not self.stream.estimates:
+                self.stream = None  # its first frame failed: start again from the next one
             row = SyncRow(frame.index, frame.stamp, status=FrameStatus.UNVERIFIABLE.value, reason=f"failed: {e}")
             return LiveResult(row, IntegrityRow(frame.index), time.perf_counter() - t0)
         lik, pose = self.stream.likelihoods[-1], self.stream.poses[-1]
@@ -120,7 +126,7 @@ class LiveSession:
             rp, rm2 = registration_residuals(pose)
             ev = frame_evidence(est.frame, transform_points(T, pose.points_sensor), T[:3, 3], est.t_est, self.ref,
                                 self.views, icfg, rp, rm2, set(rig.track_ids) if rig else set())
-        except (ValueError, np.linalg.LinAlgError, MemoryError) as e:
+        except Exception as e:  # (the verdict says unverifiable, the stream goes on)
             log.warning("frame %d: integrity evidence failed: %s", est.frame, e)
             ev = FrameEvidence(est.frame, problem=f"evidence failed: {e}")
         rows, _, _ = decide([ev], None, None, self.calibration, icfg, self.origin_world)

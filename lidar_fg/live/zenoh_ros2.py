@@ -33,9 +33,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from lidar_fg.config import Config
-from lidar_fg.errors import InputError
 from lidar_fg.io.importers import frame_from_pointcloud2
 from lidar_fg.io.mcap_out import MAP_FRAME, McapResults, finite_json
 from lidar_fg.io.outputs import IntegrityRow, SyncRow
@@ -148,8 +148,12 @@ def pose_cdr(row: SyncRow, covariance: np.ndarray | None, origin_world: np.ndarr
     p = np.array([row.x, row.y, row.z]) - origin_world
     cov = np.zeros(36)
     if covariance is not None and np.all(np.isfinite(covariance)):
-        order = [3, 4, 5, 0, 1, 2]  # ours [rot, trans] -> ROS [x y z rx ry rz]
-        cov = np.asarray(covariance, float)[np.ix_(order, order)].reshape(-1)
+        # ours: [rot, trans] in the sensor frame (GTSAM's right perturbation); ROS: [x y z rx ry rz] along the axes
+        # of the header's frame (map)
+        R = Rotation.from_quat([row.qx, row.qy, row.qz, row.qw]).as_matrix()
+        A = np.kron(np.eye(2), R)
+        order = [3, 4, 5, 0, 1, 2]
+        cov = (A @ np.asarray(covariance, float) @ A.T)[np.ix_(order, order)].reshape(-1)
     pose = T["geometry_msgs/msg/Pose"](
         position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
         orientation=T["geometry_msgs/msg/Quaternion"](x=float(row.qx), y=float(row.qy), z=float(row.qz),
@@ -195,14 +199,19 @@ class ZenohBridge:
         self.results: list[LiveResult] = []
         self._queue: queue.Queue[bytes] = queue.Queue()
         c, name = self.cfg, session.target.name
-        self._mcap = McapResults(mcap, name, session.origin_world) if mcap else None  # before the session: may fail
-        self._z = zenoh.open(zenoh_config(self.cfg))
         self.points_key = f"{c.domain_id}/{c.points_topic.strip('/')}/{dds_type(POINTCLOUD2)}/*"
         self.pose_key = ros2_key(c.domain_id, f"{c.output_prefix}/{name}/pose", POSE, self.ts)
         self.result_key = ros2_key(c.domain_id, f"{c.output_prefix}/{name}/result", STRING, self.ts)
-        self._pub_pose = self._z.declare_publisher(self.pose_key, **_never_drop())
-        self._pub_result = self._z.declare_publisher(self.result_key, **_never_drop())
-        self._sub = self._z.declare_subscriber(self.points_key, lambda s: self._queue.put(s.payload.to_bytes()))
+        self._mcap = McapResults(mcap, name, session.origin_world) if mcap else None
+        self._z = self._sub = None
+        try:
+            self._z = zenoh.open(zenoh_config(self.cfg))
+            self._pub_pose = self._z.declare_publisher(self.pose_key, **_never_drop())
+            self._pub_result = self._z.declare_publisher(self.result_key, **_never_drop())
+            self._sub = self._z.declare_subscriber(self.points_key, lambda s: self._queue.put(s.payload.to_bytes()))
+        except BaseException:
+            self.close()
+            raise
         self._stop = threading.Event()
         self._idle, self._backlog_warned = 0.0, 5
         log.info("live: subscribed to %s; results on %s and %s", self.points_key, self.pose_key, self.result_key)
@@ -236,7 +245,7 @@ class ZenohBridge:
     def _handle(self, raw: bytes) -> None:
         try:
             frame = frame_from_cdr(raw, self.ts, where=self.points_key)
-        except (ValueError, InputError) as e:
+        except Exception as e:  # (any undecodable message gets its row; the stream goes on)
             k = self.session.n
             self.session.n += 1  # the frame has its index and its row, like any other
             log.warning("live: frame %d: %s", k, e)
@@ -252,15 +261,21 @@ class ZenohBridge:
         self._pub_result.put(string_cdr(result_json(res), self.ts))
         if self._mcap is not None:
             self._mcap.add(res.row, res.verdict, res.points_sensor, res.seconds)
-        self.results.append(res)
         if self.on_result is not None:
             self.on_result(res)
+        res.points_sensor = None  # the results are kept for the outputs: their clouds would grow without bound
+        self.results.append(res)
 
     def close(self) -> None:
+        """Finish the MCAP file and leave Zenoh; safe to call twice."""
         if self._mcap is not None:
             self._mcap.close()
-        self._sub.undeclare()
-        self._z.close()
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._sub = None
+        if self._z is not None:
+            self._z.close()
+            self._z = None
 
 
 def publish_frames(frames, cfg: ZenohConfig, rate_hz: float | None = None, frame_id: str = "lidar",
