@@ -120,8 +120,13 @@ def test_one_bag_gives_reference_target_gnss_ahrs_and_lever_arm(tmp_path: Path, 
     # lever arm: the antenna in the lidar frame
     arm = R_BASE_LIDAR.T @ (P_BASE_GPS - P_BASE_LIDAR)
     np.testing.assert_allclose(ds.target.info.gnss_lever_arm, arm, atol=1e-9)
-    # AHRS: the lidar's attitude, R_world_imu R_imu_lidar
-    R = Q_WORLD_IMU.as_matrix() @ R_BASE_IMU.T @ R_BASE_LIDAR
+    # AHRS: the lidar's attitude, R_grid_enu R_enu_imu R_imu_lidar; the grid turn is pyproj's meridian convergence
+    # at the fixes' median position (-0.385 deg here)
+    from pyproj import Proj
+
+    k_med = np.median(k)
+    conv = Proj(CRS).get_factors(LON, LAT + 1e-5 * k_med).meridian_convergence
+    R = Rotation.from_euler("z", conv, degrees=True).as_matrix() @ Q_WORLD_IMU.as_matrix() @ R_BASE_IMU.T @ R_BASE_LIDAR
     yaw, pitch, roll = Rotation.from_matrix(R).as_euler("ZYX", degrees=True)
     a = ds.target.ahrs
     assert len(a) == 6

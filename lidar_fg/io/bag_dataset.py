@@ -18,10 +18,10 @@ Rules (what each file gets):
   not -1), ``stamp`` = ``header.stamp`` (the scanner's host clock, as the format wants), the scanner's attitude
   ``R_world_sensor = R_world_imu R_imu_sensor`` as roll, pitch, yaw (intrinsic Z-Y-X; ROS orientations are in ENU,
   the projected CRS's axes), ``sigma`` from ``orientation_covariance`` (the largest, in degrees) or ``ahrs_sigma``;
-* headings: ROS orientations are in ENU (east, north, up); the projected CRS's grid north differs from true north
-  by the meridian convergence (about 0.4 deg at the test's position in UTM zone 50, several degrees far from a
-  zone's central meridian). It is **not** corrected: the AHRS yaw carries it (the map registration refines the
-  pose from there);
+* headings: ROS orientations are in ENU (east, north, up), the projected CRS's axes are grid east and north; the
+  two differ by the meridian convergence (-0.4 deg at the test's position in UTM zone 50, several degrees far from
+  a zone's central meridian). With a GNSS topic the attitude is turned by the convergence at the fixes' median
+  position (:func:`grid_convergence_deg`); without one it is left in ENU, with a warning;
 * ``gnss_lever_arm`` of the nav scanner: the NavSatFix ``frame_id`` in the scanner's frame, from ``/tf_static``;
   ``R_imu_sensor`` likewise from the Imu's ``frame_id``. A frame the tree does not connect is an error when the
   messages name one; when they name none, the lever arm is zero (with a warning) and the IMU is taken as aligned
@@ -139,8 +139,10 @@ def _typed_topic(reader, bag: Path, topic: str, types: tuple[str, ...], what: st
     return topic
 
 
-def gnss_from_navsatfix(reader, bag: Path, topic: str, crs: str, default_sigma: float) -> tuple[GnssSeries, str]:
-    """The topic's fixes as a :class:`GnssSeries` in ``crs`` (rules in the module docstring) and their frame_id."""
+def gnss_from_navsatfix(reader, bag: Path, topic: str, crs: str,
+                        default_sigma: float) -> tuple[GnssSeries, str, tuple[float, float]]:
+    """The topic's fixes as a :class:`GnssSeries` in ``crs`` (rules in the module docstring), their frame_id and
+    their median (lat, lon)."""
     t, llh, sigma, frame_id, skipped, unknown = [], [], [], "", 0, 0
     for _, m in bag_messages(reader, bag, topic):
         frame_id = frame_id or m.header.frame_id
@@ -166,12 +168,24 @@ def gnss_from_navsatfix(reader, bag: Path, topic: str, crs: str, default_sigma: 
     t_s, llh_a, sig = np.asarray(t)[order], np.asarray(llh)[order], np.asarray(sigma)[order]
     keep = np.r_[True, np.diff(t_s) > 0]  # a repeated stamp: the first fix
     xyz = latlon_to_crs(llh_a[keep, 0], llh_a[keep, 1], llh_a[keep, 2], crs)
-    return GnssSeries(t_s[keep], xyz, sig[keep]), frame_id
+    where = (float(np.median(llh_a[:, 0])), float(np.median(llh_a[:, 1])))
+    return GnssSeries(t_s[keep], xyz, sig[keep]), frame_id, where
 
 
-def ahrs_from_imu(reader, bag: Path, topic: str, R_imu_sensor_of, default_sigma_deg: float) -> AhrsSeries:
+def grid_convergence_deg(lat: float, lon: float, crs: str) -> float:
+    """Angle (deg, counter-clockwise) from grid north to true north in ``crs`` at (lat, lon): the direction of a
+    small step north, projected. An ENU heading becomes a grid heading by adding it."""
+    a = latlon_to_crs(np.array([lat, lat + 1e-5]), np.array([lon, lon]), np.zeros(2), crs)
+    d = a[1] - a[0]
+    return float(np.degrees(np.arctan2(d[1], d[0])) - 90.0)
+
+
+def ahrs_from_imu(reader, bag: Path, topic: str, R_imu_sensor_of, default_sigma_deg: float,
+                  grid_turn_deg: float = 0.0) -> AhrsSeries:
     """The topic's orientations as the scanner's attitude (rules in the module docstring). ``R_imu_sensor_of``:
-    frame_id -> the 3x3 rotation from the scanner frame into that IMU frame."""
+    frame_id -> the 3x3 rotation from the scanner frame into that IMU frame; ``grid_turn_deg``: the meridian
+    convergence that takes ENU to the grid axes."""
+    R_grid_enu = Rotation.from_euler("z", grid_turn_deg, degrees=True).as_matrix()
     stamps, rpy, sigma, skipped = [], [], [], 0
     for _, m in bag_messages(reader, bag, topic):
         q = m.orientation
@@ -180,7 +194,7 @@ def ahrs_from_imu(reader, bag: Path, topic: str, R_imu_sensor_of, default_sigma_
         if cov[0] == -1 or not np.all(np.isfinite(quat)) or np.linalg.norm(quat) < 0.5:
             skipped += 1
             continue
-        R = Rotation.from_quat(quat).as_matrix() @ R_imu_sensor_of(m.header.frame_id)
+        R = R_grid_enu @ Rotation.from_quat(quat).as_matrix() @ R_imu_sensor_of(m.header.frame_id)
         stamps.append(stamp_ns(m) * 1e-9)
         rpy.append(rpy_from_T(make_T(R), degrees=True))
         c = cov.reshape(3, 3).diagonal()
@@ -262,14 +276,20 @@ def import_bag_dataset(
             i = names.index(nav_scanner)
             topic_n, stamps_n, info_n = scanned[i]
             sensor_frame = info_n.extra.get("frame_id", "")
+            turn = 0.0
             if gnss_topic:
-                gnss, gnss_frame = gnss_from_navsatfix(reader, bag, _typed_topic(reader, bag, gnss_topic, NAVSATFIX,
-                                                                                 "GNSS"), crs, gnss_sigma)
+                gnss, gnss_frame, where = gnss_from_navsatfix(reader, bag, _typed_topic(
+                    reader, bag, gnss_topic, NAVSATFIX, "GNSS"), crs, gnss_sigma)
                 info_n = _with_lever_arm(info_n, tf, sensor_frame, gnss_frame, bag)
+                turn = grid_convergence_deg(*where, crs)
+            elif imu_topic:
+                log.warning("%s: no GNSS topic: the IMU headings stay in ENU (true north), not turned to the grid "
+                            "of the dataset's CRS (the meridian convergence, up to a few degrees)", bag)
             if imu_topic:
                 # resolved (and warned about) once per frame_id
                 R_of = functools.lru_cache(maxsize=None)(lambda f: _R_imu_sensor(tf, f, sensor_frame, bag))
-                ahrs = ahrs_from_imu(reader, bag, _typed_topic(reader, bag, imu_topic, IMU, "IMU"), R_of, ahrs_sigma)
+                ahrs = ahrs_from_imu(reader, bag, _typed_topic(reader, bag, imu_topic, IMU, "IMU"), R_of, ahrs_sigma,
+                                     turn)
             scanned[i] = (topic_n, stamps_n, info_n)
         meta = {"source": {"path": str(bag), "format": bag_kind(bag),
                            "topics": {c.scanner: t for c, (t, _, _) in zip(clouds, scanned, strict=True)},
