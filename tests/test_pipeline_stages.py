@@ -320,3 +320,15 @@ def test_global_registration_on_a_simulated_playground(tmp_path):
     assert init.method == "global_registration"
     assert e["init_t_error_median_m"] < 0.3 and e["init_r_error_median_deg"] < 1.0
     assert not init.global_registration.ambiguous and init.global_registration.score_ratio < 0.6
+
+
+def test_ahrs_attitude_interpolates_across_the_roll_and_yaw_wrap():
+    """An upside-down scanner's roll crosses +-180 deg between two samples: the pose between them stays upside down."""
+    from lidar_fg.types import AhrsSeries, GnssSeries
+
+    ahrs = AhrsSeries(np.array([0.0, 1.0]), np.array([[179.0, 2.0, 179.0], [-179.0, 2.0, -179.0]]), np.ones(2))
+    gnss = GnssSeries(np.array([0.0, 1.0]), np.zeros((2, 3)), np.full(2, 0.02))
+    T = pose_from_gnss_ahrs(0.5, 0.0, gnss, ahrs, None)
+    expected = T_from_rpy(180.0, 2.0, 180.0, degrees=True)[:3, :3]
+    angle = Rotation.from_matrix(T[:3, :3].T @ expected).magnitude()
+    assert np.degrees(angle) < 1e-6

@@ -81,9 +81,11 @@ def identify_rig(tracks: list[Track], gnss_map: GnssSeries, cfg: LocateConfig) -
 
 
 def attitude_at(ahrs: AhrsSeries, stamp: float) -> np.ndarray:
-    """AHRS roll, pitch, yaw (deg) interpolated at a scanner-clock stamp (yaw unwrapped)."""
+    """AHRS roll, pitch, yaw (deg) interpolated at a scanner-clock stamp (roll and yaw unwrapped: an upside-down
+    scanner's roll crosses +-180 deg, and interpolating through 0 turned it the right way up)."""
     rpy = ahrs.rpy_deg.copy()
-    rpy[:, 2] = np.degrees(np.unwrap(np.radians(rpy[:, 2])))
+    for a in (0, 2):
+        rpy[:, a] = np.degrees(np.unwrap(np.radians(rpy[:, a])))
     return np.array([np.interp(stamp, ahrs.stamp, rpy[:, a]) for a in range(3)])
 
 
