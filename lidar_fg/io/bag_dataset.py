@@ -16,8 +16,8 @@ Rules (what each file gets):
   ``position_covariance``, or ``gnss_sigma`` when the covariance type is unknown;
 * ``<nav scanner>/ahrs.csv``: one row per ``sensor_msgs/Imu`` with an orientation (``orientation_covariance[0]``
   not -1), ``stamp`` = ``header.stamp`` (the scanner's host clock, as the format wants), the scanner's attitude
-  ``R_world_sensor = R_world_imu R_imu_sensor`` as roll, pitch, yaw (intrinsic Z-Y-X; ROS orientations are in ENU,
-  the projected CRS's axes), ``sigma`` from ``orientation_covariance`` (the largest, in degrees) or ``ahrs_sigma``;
+  ``R_grid_sensor = R_grid_enu R_enu_imu R_imu_sensor`` as roll, pitch, yaw (intrinsic Z-Y-X; ``R_grid_enu``: next
+  item), ``sigma`` from ``orientation_covariance`` (the largest, in degrees) or ``ahrs_sigma``;
 * headings: ROS orientations are in ENU (east, north, up), the projected CRS's axes are grid east and north; the
   two differ by the meridian convergence (-0.4 deg at the test's position in UTM zone 50, several degrees far from
   a zone's central meridian). With a GNSS topic the attitude is turned by the convergence at the fixes' median
