@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from lidar_fg.geometry import T_from_columns
 from lidar_fg.guarantee.sequence import run_sequence
 from lidar_fg.guarantee.time_similarity import TimeSimilarity
 from lidar_fg.io import load_dataset
@@ -29,12 +29,44 @@ from lidar_fg.sync import SyncConfig
 
 def true_poses_map(ds) -> np.ndarray:
     """(K, 4, 4) true ``T_map_sensor`` of the target frames (the map frame of the reference's model)."""
-    tf = ds.truth().frames
-    T_map_world = map_origin(ds.reference.info.T_world_sensor)
-    out = np.tile(np.eye(4), (len(tf["frame"]), 1, 1))
-    out[:, :3, :3] = Rotation.from_quat(np.column_stack([tf[k] for k in ("qx", "qy", "qz", "qw")])).as_matrix()
-    out[:, :3, 3] = np.column_stack([tf["x"], tf["y"], tf["z"]])
-    return T_map_world @ out
+    return map_origin(ds.reference.info.T_world_sensor) @ T_from_columns(ds.truth().frames)
+
+
+@dataclass
+class AtTruePoses:
+    """Stage d of a simulated dataset registered from the true poses, and a time similarity that has seen them."""
+
+    ds: object
+    cfg: SyncConfig
+    ref: object
+    T_true: np.ndarray  # (K, 4, 4) true T_map_sensor
+    true_offset: np.ndarray  # (K,) s
+    seq: object  # the guarantee's SequenceResult
+    sim: TimeSimilarity
+
+
+def arguments(doc: str) -> argparse.Namespace:
+    """``DATASET [--set KEY=VALUE ...] [--json OUT]``, the command line of the bias scripts."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--json", type=Path)
+    return ap.parse_args()
+
+
+def at_true_poses(dataset: Path, overrides: list[str]) -> AtTruePoses:
+    """Stages a-c, then every target frame registered from its true pose, the persistence filter fed with them."""
+    ds = load_dataset(dataset)
+    cfg = SyncConfig().with_overrides(overrides)
+    ref = build_reference_model(ds.reference, cfg.pipeline, progress=False)
+    init = initialise_target(ref, ds.target, cfg.pipeline)
+    rig = init.rig.track_ids if init.rig else None
+    T_true = true_poses_map(ds)
+    seq = run_sequence(ref, ds.target, T_true, cfg.similarity, modes=(cfg.variant,), rig_track_ids=rig)
+    sim = TimeSimilarity(ref, cfg.similarity.time, rig)
+    for p in seq.poses:
+        sim.observe(p)
+    return AtTruePoses(ds, cfg, ref, T_true, np.asarray(ds.truth().frames["offset_true"], float), seq, sim)
 
 
 def summary(err_ms: np.ndarray, sigma_ms: np.ndarray, informative: np.ndarray) -> dict:
@@ -47,22 +79,9 @@ def summary(err_ms: np.ndarray, sigma_ms: np.ndarray, informative: np.ndarray) -
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset", type=Path)
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--json", type=Path)
-    a = ap.parse_args()
-    ds = load_dataset(a.dataset)
-    cfg = SyncConfig().with_overrides(a.set)
-    ref = build_reference_model(ds.reference, cfg.pipeline, progress=False)
-    init = initialise_target(ref, ds.target, cfg.pipeline)
-    rig = init.rig.track_ids if init.rig else None
-    T_true = true_poses_map(ds)
-    true_offset = np.asarray(ds.truth().frames["offset_true"], float)
-    seq = run_sequence(ref, ds.target, T_true, cfg.similarity, modes=(cfg.variant,), rig_track_ids=rig)
-    sim = TimeSimilarity(ref, cfg.similarity.time, rig)
-    for p in seq.poses:
-        sim.observe(p)
+    a = arguments(__doc__)
+    run = at_true_poses(a.dataset, a.set)
+    cfg, T_true, true_offset, seq, sim = run.cfg, run.T_true, run.true_offset, run.seq, run.sim
     cols = {k: [] for k in ("reg_err", "reg_sigma", "reg_inf", "true_err", "true_sigma", "true_inf", "pos_err_cm")}
     for k, p in enumerate(seq.poses):
         at_reg = seq.likelihoods[cfg.variant][k]

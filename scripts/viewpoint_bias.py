@@ -18,19 +18,13 @@ docs/similarity.md, bias budget ("Viewpoint and actor shape").
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
-from time_match_bias import true_poses_map
+from time_match_bias import arguments, at_true_poses
 
-from lidar_fg.guarantee.sequence import run_sequence
-from lidar_fg.guarantee.time_similarity import TimeSimilarity
-from lidar_fg.io import load_dataset
-from lidar_fg.pipeline.run import build_reference_model, initialise_target, map_origin
-from lidar_fg.sync import SyncConfig
+from lidar_fg.pipeline.run import map_origin
 
 
 class Actors:
@@ -69,23 +63,10 @@ class Actors:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("dataset", type=Path)
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--json", type=Path)
-    a = ap.parse_args()
-    ds = load_dataset(a.dataset)
-    cfg = SyncConfig().with_overrides(a.set)
-    ref = build_reference_model(ds.reference, cfg.pipeline, progress=False)
-    init = initialise_target(ref, ds.target, cfg.pipeline)
-    rig = init.rig.track_ids if init.rig else None
-    T_true = true_poses_map(ds)
-    true_offset = np.asarray(ds.truth().frames["offset_true"], float)
+    a = arguments(__doc__)
+    run = at_true_poses(a.dataset, a.set)
+    ds, cfg, T_true, true_offset, seq, sim = run.ds, run.cfg, run.T_true, run.true_offset, run.seq, run.sim
     act = Actors(ds)
-    seq = run_sequence(ref, ds.target, T_true, cfg.similarity, modes=(cfg.variant,), rig_track_ids=rig)
-    sim = TimeSimilarity(ref, cfg.similarity.time, rig)
-    for p in seq.poses:
-        sim.observe(p)
     pairs, need = [], {"target": [], "reference": []}
     for k, p in enumerate(seq.poses):
         p = replace(p, T_map_sensor=T_true[k])
@@ -95,7 +76,7 @@ def main() -> None:
         Q = p.points_map[idx]
         qa, qi = act.assign(Q, p.stamp + true_offset[k] + tq)
         tau = p.stamp + true_offset[k] + float(np.mean(tq))
-        refs = [sim.dyn[f] for f in sim._frames_near(tau) if len(sim.dyn[f].raw)]
+        refs = [sim.dyn[f] for f in sim.frames_near(tau) if len(sim.dyn[f].raw)]
         R = np.vstack([d.raw for d in refs]) if refs else np.zeros((0, 3))
         ra, ri = act.assign(R, np.concatenate([d.t_abs for d in refs])) if refs else (np.zeros(0, int), None)
         for i in np.unique(qa[qa >= 0]):

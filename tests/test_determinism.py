@@ -42,6 +42,7 @@ def test_plane_fit_finds_the_planes():
     ground = next(p for p in planes if p.kind == "ground")
     wall = next(p for p in planes if p.kind == "wall")
     np.testing.assert_allclose(ground.normal, [0, 0, 1], atol=0.01)
+    # measured: d -0.49984, 6067 inliers (wall points near the ground's height count too)
     assert abs(ground.d + 0.5) < 0.01 and ground.n_inliers >= 0.99 * 6000
     np.testing.assert_allclose(np.abs(wall.normal), [0, 1, 0], atol=0.01)
     assert abs(abs(wall.d) - 7.0) < 0.01

@@ -87,7 +87,7 @@ class TimeSimilarity:
         self.rig = set(rig_track_ids or [])
         self.persistence: PersistenceFilter | None = None
         self._allowed = np.arange(len(ref.frames))
-        # _allowed and their sweep mid-times sorted by mid-time (built by _frames_near)
+        # _allowed and their sweep mid-times sorted by mid-time (built by frames_near)
         self._allowed_by_mid: tuple[np.ndarray, np.ndarray] | None = None
         self.ref_region = Region.from_points(ref.basemap.points, self.cfg.region_cell_m)
         self.origin = ref.T_map_sensor[:3, 3]
@@ -181,7 +181,7 @@ class TimeSimilarity:
         return Region.from_points(pose.points_map, self.cfg.region_cell_m, 1)
 
     # -- reference at candidate times ---------------------------------------------------------------------
-    def _frames_near(self, tau: float) -> list[int]:
+    def frames_near(self, tau: float) -> list[int]:
         """The (allowed) reference sweeps nearest to reference time ``tau``, at most ``reference_frames_per_candidate``
         and none farther than 1.5 sweep periods."""
         n = self.cfg.reference_frames_per_candidate
@@ -201,7 +201,7 @@ class TimeSimilarity:
     def _predicted(self, tau: float, shift: bool, k: int | None = None, velocity: bool = False) -> np.ndarray:
         """Reference moving points of the sweeps near ``tau`` (or of frame ``k``), moved to ``tau`` if ``shift``;
         with ``velocity`` each row also holds the point's track velocity (columns 3-5)."""
-        frames = [k] if k is not None else self._frames_near(tau)
+        frames = [k] if k is not None else self.frames_near(tau)
         parts = []
         for f in frames:
             d = self.dyn[f]
@@ -347,7 +347,7 @@ class TimeSimilarity:
         q = pose.points_map[idx]  # the dynamic points where they were measured (not pushed back)
         sensor = pose.T_map_sensor[:3, 3]
         tau = pose.stamp + out.offset + float(np.mean(tq)) if len(tq) else pose.stamp + out.offset
-        parts = [self.dyn[f] for f in self._frames_near(tau) if len(self.dyn[f].raw)]
+        parts = [self.dyn[f] for f in self.frames_near(tau) if len(self.dyn[f].raw)]
         if not parts:
             out.refinement = TimeRefinement(False, why="no reference moving points near the peak")
             return

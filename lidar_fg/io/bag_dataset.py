@@ -43,7 +43,7 @@ from scipy.spatial.transform import Rotation
 
 from lidar_fg.errors import InputError
 from lidar_fg.files import write_text_atomic
-from lidar_fg.geometry import invert, make_T, rpy_from_T
+from lidar_fg.geometry import T_from_xyz_quat, invert, make_T, rpy_from_T
 from lidar_fg.io.dataset import DatasetWriter, load_dataset
 from lidar_fg.io.importers import (
     bag_kind,
@@ -125,8 +125,7 @@ def read_tf_static(reader, bag: Path) -> TfTree:
         for _, msg in bag_messages(reader, bag, topic):
             for tr in msg.transforms:
                 t, q = tr.transform.translation, tr.transform.rotation
-                T = make_T(Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix(), np.array([t.x, t.y, t.z]))
-                tree.add(tr.header.frame_id, tr.child_frame_id, T)
+                tree.add(tr.header.frame_id, tr.child_frame_id, T_from_xyz_quat([t.x, t.y, t.z], [q.x, q.y, q.z, q.w]))
     return tree
 
 
