@@ -232,6 +232,7 @@ def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: Sync
         m.offset_peak, m.offset_sigma = float(lik.offset), float(lik.sigma)
         m.offset_informative = bool(lik.informative)
         m.offset_on_edge = bool(lik.on_edge)
+        m.offset_pose_gradient, m.offset_position = lik.pose_gradient, lik.position
     return m
 
 

@@ -14,13 +14,17 @@ from lidar_fg.estimation.factors import (
     B,
     D,
     FactorBuilder,
+    FactorConfig,
     L,
+    M,
     O,
+    S,
     X,
     clock_process_error,
     gnss_error,
     rig_error,
     rpy_to_body_jacobian,
+    time_match_error,
 )
 from lidar_fg.estimation.measurements import Navigation
 from lidar_fg.geometry import T_from_rpy
@@ -126,6 +130,58 @@ def test_rig_factor_zero_at_truth() -> None:
     v.insert(O(0), 0.25)
     f = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(2), [X(0), O(0)], rig_error(t_k - 0.25, t_c, c, vel, b))
     np.testing.assert_allclose(f.unwhitenedError(v), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("systematic", [False, True])
+def test_time_match_on_pose_jacobians(systematic: bool) -> None:
+    v = gtsam.Values()
+    v.insert(O(4), 0.137)
+    v.insert(X(4), _pose(3))
+    keys = [O(4), X(4)]
+    if systematic:
+        v.insert(S(0), 0.013)
+        keys.append(S(0))
+    check_jacobians(time_match_error(0.1, np.array([0.5, -0.3, 0.1]), np.array([1.0, 2.0, 0.3])), keys, v)
+
+
+def test_time_match_on_pose_follows_the_position() -> None:
+    """A match made with the sensor at p0 (peak 0.10 s, gradient 0.8 s/m along x): with the pose held 5 cm further
+    along x the offset is 0.10 + 0.8 * 0.05 = 0.14 s; with the shared systematic S free (prior 2 cm of surface,
+    |J| 2 cm = 16 ms) the offset's sigma grows by that in quadrature."""
+    p0, J = np.array([3.0, 4.0, 0.5]), np.array([0.8, 0.0, 0.0])
+    b = FactorBuilder(FactorConfig(time_match_on_pose=True, time_match_systematic_m=0.02), _nav())
+    assert not FactorBuilder(FactorConfig()).couples_time_to_pose  # a fixed target (no GNSS): a prior on O(k)
+    sigmas = []
+    for key in (None, S(0)):
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        T = gtsam.Pose3(gtsam.Rot3(), p0 + [0.05, 0.0, 0.0])
+        g.add(gtsam.PriorFactorPose3(X(0), T, gtsam.noiseModel.Isotropic.Sigma(6, 1e-4)))
+        g.add(b.time_match(0, 0.10, 0.01, J, p0, key))
+        v.insert(X(0), T)
+        v.insert(O(0), 0.0)
+        if key is not None:
+            g.add(b.systematic_prior(key, J))
+            v.insert(key, 0.0)
+        r = gtsam.LevenbergMarquardtOptimizer(g, v).optimize()
+        assert r.atDouble(O(0)) == pytest.approx(0.14, abs=1e-6)
+        sigmas.append(np.sqrt(gtsam.Marginals(g, r).marginalCovariance(O(0))[0, 0]))
+    assert sigmas[0] == pytest.approx(0.01, rel=1e-3)
+    assert sigmas[1] == pytest.approx(np.hypot(0.01, 0.8 * 0.02), rel=1e-3)
+
+
+def test_map_bias_shared_by_a_segment() -> None:
+    """With the registration bias M(j) the map factor measures M(j)^-1 X(k): at M = identity it is the plain map
+    prior; frames of one segment share M(0), the next segment gets M(1)."""
+    nav = _nav()
+    b = FactorBuilder(FactorConfig(map_bias_sigma=0.05, map_bias_segment_s=10.0), nav)
+    assert b.map_bias_key(105.0, 100.0) == M(0) and b.map_bias_key(111.0, 100.0) == M(1)
+    assert FactorBuilder(FactorConfig(), nav).map_bias_key(105.0, 100.0) is None  # off by default
+    T, info = _pose(2), np.diag([1e4] * 3 + [400.0] * 3)
+    v = gtsam.Values()
+    v.insert(X(0), _pose(5))
+    v.insert(M(0), gtsam.Pose3())
+    plain = b.map_prior(0, T.matrix(), info).error(v)
+    assert b.map_prior(0, T.matrix(), info, M(0)).error(v) == pytest.approx(plain, rel=1e-9)
 
 
 def test_clock_process_jacobians_and_covariance() -> None:

@@ -17,7 +17,11 @@ Factors (the custom ones have analytic Jacobians, checked numerically in tests/t
 * odometry: ``BetweenFactorPose3(X(k-1), X(k))``; without odometry a loose motion prior takes its place;
 * clock: the process factor above (custom, 2-D, exact discrete covariance) and the jitter factor;
   across a detected NTP step the bias process noise is inflated by ``step_sigma``;
-* time match: ``PriorFactorDouble`` on ``O(k)`` with a Huber or Cauchy kernel (a wrong match is an outlier);
+* time match: ``PriorFactorDouble`` on ``O(k)`` with a Huber or Cauchy kernel (a wrong match is an outlier); for a
+  target with GNSS (``time_match_on_pose``) a custom factor on ``O(k), X(k)`` [, ``S(j)``]: the peak moves with the
+  estimated position by the match's pose gradient, and the matches of a segment share a systematic error ``S(j)``;
+* registration bias (``map_bias_sigma`` > 0, a target with GNSS): the map registrations of a segment measure
+  ``M(j)^-1 X(k)``, ``M(j)`` a translation shared by the segment's frames with a zero-mean prior;
 * GNSS pose-time coupling (custom, ``X(k), O(k)``): ``p + R lever - g(s_k + O)``, with ``g`` the GNSS
   track interpolated at the candidate time and its segment velocity the derivative w.r.t. ``O``;
 * rig observation (custom, ``X(k), O(k)`` [, ``L(0)``]): the reference sees the rig centroid ``c`` at its
@@ -37,13 +41,13 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, D, L, O, X
+from gtsam.symbol_shorthand import B, D, L, M, O, S, X
 
 from lidar_fg.config import Config
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import T_from_rpy
 
-__all__ = ["B", "D", "L", "O", "X", "FactorBuilder", "FactorConfig", "FrameFactors", "rpy_to_body_jacobian"]
+__all__ = ["B", "D", "L", "M", "O", "S", "X", "FactorBuilder", "FactorConfig", "FrameFactors", "rpy_to_body_jacobian"]
 
 KERNELS = ("none", "huber", "cauchy")
 PPM = 1e-6  # unit of the drift variables D(k)
@@ -88,6 +92,14 @@ class FactorConfig(Config):
     motion_sigma_trans: float = 1.0  # m/sqrt(s): loose motion prior used when a frame has no odometry
     motion_sigma_rot_deg: float = 20.0  # deg/sqrt(s)
     initial_pose_sigma_trans: float = 100.0  # m: pose prior on the first frame (the initial alignment)
+    time_match_on_pose: bool = True  # for a target with GNSS, the time match as a factor on O(k) and X(k): its peak
+    # moves with the pose by the match's pose gradient (TimeSimilarity.pose_gradient); docs/similarity.md
+    time_match_systematic_m: float = 0.02  # m: > 0 (with time_match_on_pose): the matches of a segment share a
+    # systematic error S(j) (s), prior sigma this many metres of actor surface (seen from behind by one scanner, from
+    # the front by the other) times |J| of the match that opens the segment
+    map_bias_sigma: float = 0.0  # m: > 0: a navigated target's registrations share a systematic position error M(j)
+    # per segment of map_bias_segment_s (prior sigma per axis), instead of erring independently frame by frame
+    map_bias_segment_s: float = 10.0
     initial_pose_sigma_rot_deg: float = 90.0
 
     choices = {"time_match_kernel": KERNELS, "gnss_kernel": KERNELS, "rig_kernel": KERNELS}
@@ -140,6 +152,26 @@ def clock_process_error(dt: float):
             for i in range(4):
                 H[i] = J[i]
         return np.array([b1 - b0 - d0 * a, d1 - d0])
+
+    return error
+
+
+def time_match_error(peak: float, gradient: np.ndarray, position: np.ndarray):
+    """r = O - peak - J (p - p0) [- S] over keys (O(k), X(k) [, S(j)]): the match made with the sensor at ``p0``
+    peaks ``J (p - p0)`` later when the sensor was at ``p`` (``J`` the pose gradient, s/m, map frame); ``S(j)`` (s) a
+    systematic error the segment's matches share."""
+    J, p0 = np.asarray(gradient, float), np.asarray(position, float)
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        k = this.keys()
+        pose = v.atPose3(k[1])
+        sys_s = v.atDouble(k[2]) if len(k) > 2 else 0.0
+        if H is not None:
+            H[0] = np.ones((1, 1))
+            H[1] = np.hstack([np.zeros(3), -J @ pose.rotation().matrix()]).reshape(1, 6)
+            if len(k) > 2:
+                H[2] = -np.ones((1, 1))
+        return np.array([v.atDouble(k[0]) - peak - J @ (pose.translation() - p0) - sys_s])
 
     return error
 
@@ -216,8 +248,27 @@ class FactorBuilder:
 
     # --- single factors -----------------------------------------------------------------------------------
 
-    def map_prior(self, k: int, T_map_sensor: np.ndarray, information: np.ndarray) -> gtsam.NonlinearFactor:
-        return gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_map_sensor), information_model(information))
+    def map_prior(self, k: int, T_map_sensor: np.ndarray, information: np.ndarray,
+                  bias_key: int | None = None) -> gtsam.NonlinearFactor:
+        """The registration as a prior on ``X(k)``; with ``bias_key`` (a Pose3 ``M(j)``, translation only) the
+        registration measures ``M(j)^-1 X(k)``: the pose less a systematic error shared by the segment's frames."""
+        if bias_key is None:
+            return gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_map_sensor), information_model(information))
+        return gtsam.BetweenFactorPose3(bias_key, X(k), gtsam.Pose3(T_map_sensor), information_model(information))
+
+    def map_bias_prior(self, key: int) -> gtsam.NonlinearFactor:
+        """Zero-mean prior of a segment's registration bias ``M(j)`` (rotation held at identity)."""
+        s = self.cfg.map_bias_sigma
+        return gtsam.PriorFactorPose3(key, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 1e-6),
+                                                                                                 np.full(3, s)]))
+
+    def map_bias_key(self, stamp: float, stamp0: float) -> int | None:
+        """``M(j)`` for a frame at ``stamp`` (segments of ``map_bias_segment_s`` from ``stamp0``), or None when
+        the bias is not modelled (``map_bias_sigma`` 0, or a target without GNSS: its clock does not move its pose)."""
+        c = self.cfg
+        if c.map_bias_sigma <= 0 or self.nav.track is None:
+            return None
+        return M(self.segment(stamp, stamp0))
 
     def odometry(self, k: int, T_prev_curr: np.ndarray, information: np.ndarray) -> gtsam.NonlinearFactor:
         return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(T_prev_curr), information_model(information))
@@ -253,10 +304,38 @@ class FactorBuilder:
     def jitter(self, k: int) -> gtsam.NonlinearFactor:
         return gtsam.BetweenFactorDouble(B(k), O(k), 0.0, self.jitter_noise)
 
-    def time_match(self, k: int, peak: float, sigma: float) -> gtsam.NonlinearFactor:
+    def time_match(self, k: int, peak: float, sigma: float, gradient: np.ndarray | None = None,
+                   position: np.ndarray | None = None, systematic_key: int | None = None) -> gtsam.NonlinearFactor:
+        """The match as a prior on ``O(k)``; with its pose ``gradient`` (s/m) and the ``position`` it was made at,
+        a factor on ``O(k), X(k)`` whose peak moves with the estimated position (:func:`time_match_error`)."""
         c = self.cfg
         noise = _robust(c.time_match_kernel, c.time_match_kernel_k, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
-        return gtsam.PriorFactorDouble(O(k), float(peak), noise)
+        if gradient is None or position is None or not self.couples_time_to_pose:
+            return gtsam.PriorFactorDouble(O(k), float(peak), noise)
+        keys = [O(k), X(k)] + ([systematic_key] if systematic_key is not None else [])
+        return gtsam.CustomFactor(noise, keys, time_match_error(peak, gradient, position))
+
+    @property
+    def couples_time_to_pose(self) -> bool:
+        """Time matches are factors on the pose too (``time_match_on_pose``) for a target with GNSS, whose clock
+        moves its pose; a fixed target's pose does not depend on its clock (playground evaluation seeds 1002 / 1004
+        offline: 3.1 / 1.8 ms as priors, 7.8 / 4.0 ms coupled)."""
+        return self.cfg.time_match_on_pose and self.nav.track is not None
+
+    def segment(self, stamp: float, stamp0: float) -> int:
+        return int(max(stamp - stamp0, 0.0) // max(self.cfg.map_bias_segment_s, 1e-3))
+
+    def systematic_key(self, stamp: float, stamp0: float) -> int | None:
+        """``S(j)`` for a time match at ``stamp`` (segments of ``map_bias_segment_s``), None when not modelled."""
+        if self.cfg.time_match_systematic_m <= 0 or not self.couples_time_to_pose:
+            return None
+        return S(self.segment(stamp, stamp0))
+
+    def systematic_prior(self, key: int, gradient: np.ndarray) -> gtsam.NonlinearFactor:
+        """Zero-mean prior of ``S(j)``: ``time_match_systematic_m`` of surface times ``|J|`` (s/m) of the match that
+        opens the segment."""
+        sigma = max(self.cfg.time_match_systematic_m * float(np.linalg.norm(gradient)), 1e-6)
+        return gtsam.PriorFactorDouble(key, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
 
     def gnss(self, k: int, stamp: float, offset_guess: float) -> gtsam.NonlinearFactor | None:
         """GNSS pose-time factor, or None when the GNSS track does not cover ``stamp + offset_guess``."""
@@ -316,6 +395,8 @@ class FactorBuilder:
         rig_velocity: callable | None = None,
         initial_pose: np.ndarray | None = None,
         restart_priors: tuple[float, float, np.ndarray] | None = None,
+        map_bias_key: int | None = None,
+        systematic_key: int | None = None,
     ) -> FrameFactors:
         """Factors and initial values of frame ``m.frame``.
 
@@ -326,7 +407,8 @@ class FactorBuilder:
         before this frame; ``rig_velocity(t_c)``: sensor velocity (map frame) for rig observations;
         ``initial_pose``: the initial alignment for the first frame's pose prior (else ``T_guess``);
         ``restart_priors``: (bias sigma, drift sigma, 6x6 pose covariance) replacing the first-frame priors
-        when the online estimator re-roots its graph at this frame.
+        when the online estimator re-roots its graph at this frame; ``map_bias_key``: the segment's registration
+        bias ``M(j)`` (:meth:`map_bias_key`; its value and prior are the caller's).
         """
         k, g, vals = m.frame, gtsam.NonlinearFactorGraph(), gtsam.Values()
         used = {"map": False, "odometry": False, "motion_prior": False, "time_match": False, "gnss": False,
@@ -356,10 +438,12 @@ class FactorBuilder:
                 used["motion_prior"] = True
         g.add(self.jitter(k))
         if m.has_map:
-            g.add(self.map_prior(k, m.T_map_sensor, m.map_information))
+            g.add(self.map_prior(k, m.T_map_sensor, m.map_information, map_bias_key))
             used["map"] = True
+            used["map_bias"] = map_bias_key
         if m.has_time_match and accept_match:
-            g.add(self.time_match(k, m.offset_peak, m.offset_sigma))
+            g.add(self.time_match(k, m.offset_peak, m.offset_sigma, m.offset_pose_gradient, m.offset_position,
+                                  systematic_key))
             used["time_match"] = True
         f = self.gnss(k, m.stamp, offset_guess)
         if f is not None:

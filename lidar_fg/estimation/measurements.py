@@ -37,6 +37,8 @@ class FrameMeasurements:
         offset_informative: False when the likelihood was flat / ambiguous (the peak is then ignored).
         offset_on_edge: the likelihood's best offset lay on the edge of its search window (the clock may be
             outside it: the tracker widens the next window).
+        offset_pose_gradient, offset_position: how the peak moves per metre the frame moves (s/m, map frame) and the
+            sensor position the match was made at; with them the time match is a factor on the pose as well.
         rig_observations: the reference saw the target rig as a moving cluster: tuples of
             (reference time t_c (s), cluster centroid xyz in the map frame (m), horizontal sigma (m)).
         problem: why the frame's points could not be used (empty, invalid, no registration), or "".
@@ -52,6 +54,8 @@ class FrameMeasurements:
     offset_sigma: float | None = None
     offset_informative: bool = False
     offset_on_edge: bool = False
+    offset_pose_gradient: np.ndarray | None = None
+    offset_position: np.ndarray | None = None
     rig_observations: list[tuple[float, np.ndarray, float]] = field(default_factory=list)
     problem: str = ""  # why the frame's own data could not be used ("" when it could)
 

@@ -79,6 +79,8 @@ class OnlineSynchronizer:
         self._bias_sigma = self.cfg.factors.prior_offset_sigma
         self._in_graph = False
         self._rig_offset_in_graph = False  # L(0) inserted (estimate_rig_offset): re-stamped every frame to stay
+        self._shared_in_graph: set[int] = set()  # segment variables S(j), M(j) in the graph (re-stamped while used)
+        self._stamp0: float | None = None  # first frame's stamp: the segments count from it
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -148,12 +150,18 @@ class OnlineSynchronizer:
         if first and last is not None:  # re-rooting after a failure
             restart_priors = (max(self._bias_sigma, 1e-4), cfg.factors.prior_drift_sigma,
                               last.pose_covariance if last.pose_covariance is not None else np.diag([1.0] * 6))
+        self._stamp0 = m.stamp if self._stamp0 is None else self._stamp0
+        sys_key = self.builder.systematic_key(m.stamp, self._stamp0) if (
+            accepted and m.offset_pose_gradient is not None) else None
+        bias_key = self.builder.map_bias_key(m.stamp, self._stamp0) if m.has_map else None
         ff = self.builder.frame(m, first=first, dt=dt, offset_guess=offset_guess, drift_guess=drift_guess,
                                 T_guess=T_guess, T_prev_curr_guess=motion, accept_match=accepted,
                                 step=gate is not None and gate.step, rig_velocity=rig_velocity,
-                                initial_pose=self.initial_pose, restart_priors=restart_priors)
+                                initial_pose=self.initial_pose, restart_priors=restart_priors,
+                                map_bias_key=bias_key, systematic_key=sys_key)
         keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if cfg.factors.estimate_drift else [])
-        keys += self._rig_offset_key(ff)
+        keys += self._rig_offset_key(ff) + self._segment_keys(ff, self.builder.segment(m.stamp, self._stamp0),
+                                                              sys_key, bias_key, m.offset_pose_gradient)
         stamps = {k: m.stamp for k in keys}
         t1 = time.perf_counter()
         try:
@@ -185,9 +193,24 @@ class OnlineSynchronizer:
             ff.values.insertPoint3(L(0), self.builder.rig_offset_sensor)
         return [L(0)]  # in the graph once an update with it succeeds (:meth:`_updated`)
 
+    def _segment_keys(self, ff, segment: int, sys_key: int | None, bias_key: int | None,
+                      gradient: np.ndarray | None) -> list[int]:
+        """The segment's shared variables (:meth:`FactorBuilder.systematic_key`, ``map_bias_key``): inserted with their
+        priors on first use and re-stamped with every frame of their segment, so the lag window keeps them while
+        it lasts; a past segment's leave with the lag (segments only move forward)."""
+        current = {key for key in (sys_key, bias_key) if key is not None}
+        self._shared_in_graph = {k for k in self._shared_in_graph if gtsam.Symbol(k).index() == segment}
+        for key, prior, value in ((sys_key, lambda k: self.builder.systematic_prior(k, gradient), 0.0),
+                                  (bias_key, self.builder.map_bias_prior, gtsam.Pose3())):
+            if key is not None and key not in self._shared_in_graph:
+                ff.graph.add(prior(key))
+                ff.values.insert(key, value)
+        return sorted(current | self._shared_in_graph)
+
     def _updated(self, keys: list[int]) -> None:
         self._in_graph = True
         self._rig_offset_in_graph = self._rig_offset_in_graph or L(0) in keys
+        self._shared_in_graph.update(k for k in keys if chr(gtsam.Symbol(k).chr()) in "sm")
 
     # --- outputs ------------------------------------------------------------------------------------------
 
@@ -214,6 +237,7 @@ class OnlineSynchronizer:
         self.n_restarts += 1
         self._smoother = self._new_smoother()
         self._in_graph = self._rig_offset_in_graph = False
+        self._shared_in_graph = set()
         last = self._last
         cov = last.pose_covariance if last is not None and last.pose_covariance is not None else np.eye(6)
         priors = (max(self._bias_sigma, 1e-4), self.cfg.factors.prior_drift_sigma, cov)

@@ -233,9 +233,20 @@ class Smoother:
         for k, m in enumerate(frames):
             dt = m.stamp - frames[k - 1].stamp if k else 0.0
             motion = invert(T_guess[k - 1]) @ T_guess[k] if k else None
+            bias_key = self.builder.map_bias_key(m.stamp, frames[0].stamp) if m.has_map else None
+            if bias_key is not None and not values.exists(bias_key):
+                graph.add(self.builder.map_bias_prior(bias_key))
+                values.insert(bias_key, gtsam.Pose3())
+            sys_key = None
+            if m.has_time_match and accept[k] and m.offset_pose_gradient is not None:
+                sys_key = self.builder.systematic_key(m.stamp, frames[0].stamp)
+                if sys_key is not None and not values.exists(sys_key):
+                    graph.add(self.builder.systematic_prior(sys_key, m.offset_pose_gradient))
+                    values.insert(sys_key, 0.0)
             ff = self.builder.frame(m, first=k == 0, dt=dt, offset_guess=off_guess[k], drift_guess=drift_guess[k],
                                     T_guess=T_guess[k], T_prev_curr_guess=motion, accept_match=accept[k],
-                                    step=step[k], rig_velocity=rig_velocity, initial_pose=self.initial_pose)
+                                    step=step[k], rig_velocity=rig_velocity, initial_pose=self.initial_pose,
+                                    map_bias_key=bias_key, systematic_key=sys_key)
             graph.push_back(ff.graph)
             values.insert(ff.values)
             used.append(ff.used)

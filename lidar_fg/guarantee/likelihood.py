@@ -41,6 +41,10 @@ class OffsetLikelihood:
     n_target: int = 0  # dynamic target points used
     n_reference: int = 0  # reference moving points in view (at the peak)
     sigma_pose: float = 0.0  # part of ``sigma`` (in quadrature) due to the target position's uncertainty
+    pose_gradient: np.ndarray | None = field(default=None, repr=False)  # (3,) s/m, map frame: how far the peak moves
+    # per metre the frame's points move (``TimeSimilarity.pose_gradient``); with ``position`` (where the sensor was
+    # when the curve was evaluated) the graph couples the match to the pose it estimates
+    position: np.ndarray | None = field(default=None, repr=False)
     refinement: TimeRefinement | None = field(default=None, repr=False)  # when the refinement was attempted
     seconds: float = 0.0
 

@@ -332,10 +332,14 @@ class TimeSimilarity:
         out = summarise(pose.frame, s, variant, offsets, cost, n_ref, len(Q), cfg, time.perf_counter() - t0)
         if variant == "continuous" and cfg.refine.enabled and out.informative:
             self._refine(pose, out, idx, tq, view, placement)
-        if placement is not None and informative_input and np.isfinite(out.offset):
+        if informative_input and np.isfinite(out.offset):
             Qd, _, excl = placed(out.offset)
-            out.sigma_pose = self.pose_sigma(Qd, s + out.offset, excl, view, placement.covariance)
-            out.sigma = float(np.hypot(out.sigma, out.sigma_pose))
+            J = self.pose_gradient(Qd, s + out.offset, excl, view)
+            if placement is not None:
+                out.sigma_pose = float("inf") if J is None else float(np.sqrt(max(J @ placement.covariance @ J, 0.0)))
+                out.sigma = float(np.hypot(out.sigma, out.sigma_pose))
+            elif J is not None:
+                out.pose_gradient, out.position = J, pose.T_map_sensor[:3, 3].copy()
         out.seconds = time.perf_counter() - t0
         return out
 
@@ -364,21 +368,24 @@ class TimeSimilarity:
         if res.ok:
             out.offset, out.sigma = res.offset, max(res.sigma, cfg.sigma_floor_s)
 
-    def pose_sigma(self, Q: np.ndarray, tau: float, exclude_xy: np.ndarray, view: Region, cov: np.ndarray) -> float:
-        """Offset sigma (s) that the target position's uncertainty ``cov`` (3x3, map) causes at reference time
-        ``tau``: displacing the target points by ``dx`` moves the best match by ``dt = J.dx`` with
-        ``J = sum_i v_i / sum_i |v_i|^2`` over the reference's moving points matched to them (least squares of
-        ``Q + dx = P + v t``); ``sqrt(J' cov J)``. Infinite when nothing matched moves."""
+    def pose_gradient(self, Q: np.ndarray, tau: float, exclude_xy: np.ndarray, view: Region) -> np.ndarray | None:
+        """How the best match moves with the target's position at reference time ``tau`` (s/m, map frame):
+        displacing the target points by ``dx`` moves it by ``dt = J.dx`` with ``J = sum_i v_i / sum_i |v_i|^2`` over
+        the reference's moving points matched to them (least squares of ``Q + dx = P + v t``). None when nothing
+        matched moves."""
         PV = self._visible(self._predicted(tau, True, velocity=True), exclude_xy, view)
         if not len(PV):
-            return float("inf")
+            return None
         d, _ = cKDTree(Q).query(PV[:, :3], distance_upper_bound=self.cfg.truncation_m)
         V = PV[np.isfinite(d), 3:]
         speed2 = float(np.sum(V**2))
-        if speed2 <= 0:
-            return float("inf")
-        J = V.sum(axis=0) / speed2
-        return float(np.sqrt(max(J @ cov @ J, 0.0)))
+        return V.sum(axis=0) / speed2 if speed2 > 0 else None
+
+    def pose_sigma(self, Q: np.ndarray, tau: float, exclude_xy: np.ndarray, view: Region, cov: np.ndarray) -> float:
+        """Offset sigma (s) that the target position's uncertainty ``cov`` (3x3, map) causes at reference time
+        ``tau``: ``sqrt(J' cov J)`` with ``J`` the :meth:`pose_gradient`. Infinite when nothing matched moves."""
+        J = self.pose_gradient(Q, tau, exclude_xy, view)
+        return float("inf") if J is None else float(np.sqrt(max(J @ cov @ J, 0.0)))
 
     def offset_likelihood(self, pose: TargetPose, window: tuple[float, float] | None = None,
                           placement: Placement | None = None) -> OffsetLikelihood:
