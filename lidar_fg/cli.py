@@ -150,10 +150,13 @@ def _print_attacks(out: Path) -> None:
 def _write_mcap(out: str, run, verdicts=None) -> Path:
     """OUT/results.mcap of a sync run (and its verdicts): poses, points as registered and rows, for Foxglove."""
     from lidar_fg.io.mcap_out import write_mcap
+    from lidar_fg.io.paths import add_to_manifest
 
     points = [p.points_sensor for p in run.sequence.poses] if run.sequence is not None else None
-    return write_mcap(Path(out) / "results.mcap", run.rows, verdicts, points, run.dataset.target.name,
+    path = write_mcap(Path(out) / "results.mcap", run.rows, verdicts, points, run.dataset.target.name,
                       run.origin_world)
+    add_to_manifest(out, [path])  # the run's manifest lists it with the rest of the run's outputs
+    return path
 
 
 def cmd_sync(args: argparse.Namespace) -> int:
@@ -391,8 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument(
         "--stamp-from",
         default="auto",
-        choices=["auto", "name", "field"],
-        help="PCD folders: frame stamp from the file name or the per-point time field",
+        choices=["auto", "name", "field", "list"],
+        help="frame folders: stamp from the file name, the per-point time field, or a list (KITTI timestamps.txt)",
     )
     s.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     s.set_defaults(func=cmd_import)

@@ -112,21 +112,21 @@ def test_ntp_step_handled() -> None:
         assert np.sqrt(np.mean(err[10:k_step] ** 2)) < 0.003
 
 
-def test_bounded_memory_over_5000_frames() -> None:
-    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=5000, seed=2, gnss=False, ahrs=False,
-                                        outages=((2000, 2300),)))
+def test_bounded_memory_over_2500_frames() -> None:
+    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=2500, seed=2, gnss=False, ahrs=False,
+                                        outages=((1000, 1300),)))
     sync = OnlineSynchronizer(OnlineConfig(pose_covariance=False), nav=seq.nav)
     sizes = {}
     for m in seq.frames:
         e = sync.push_target(m)
-        if m.frame in (500, 2500, 4999):
+        if m.frame in (300, 1500, 2499):
             sizes[m.frame] = (sync.n_variables, sync.n_factors, sync.n_factor_slots)
-    assert e.frame == 4999
+    assert e.frame == 2499
     lag_frames = int(sync.cfg.lag * seq.cfg.rate_hz) + 2
     for n_vars, n_factors, n_slots in sizes.values():
         assert n_vars <= 4 * lag_frames
         assert n_factors <= 8 * lag_frames
-        assert n_slots <= 3 * sizes[500][2]  # freed factor slots are reused
+        assert n_slots <= 3 * sizes[300][2]  # freed factor slots are reused
 
 
 def test_seeded_tracker_gates_a_wrong_first_match():

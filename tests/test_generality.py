@@ -120,7 +120,7 @@ def test_shortfalls_follow_the_design_targets():
 
 
 def test_one_seed_scored_against_truth(tmp_path):
-    rec = run_seed("playground", FIRST_EVALUATION_SEED, 6, tmp_path)
+    rec = run_seed("playground", FIRST_EVALUATION_SEED, 6, tmp_path, modes=("offline", "online"))  # paper: test_sync
     ds = load_dataset(tmp_path / "dataset")
     for mode in ("offline", "online"):
         m = rec[mode]
@@ -134,7 +134,6 @@ def test_one_seed_scored_against_truth(tmp_path):
         z2 = (err / (sig * 1e3)) ** 2
         assert m["nees_offset"] == pytest.approx(float(np.mean(z2[np.isfinite(z2)])))
         assert 0.0 <= m["assignment"] <= 1.0 and isinstance(m["fails"], list)
-    assert "error" not in rec["paper"], rec["paper"].get("traceback")  # the paper's method on the same data
     assert rec["offline"]["verdict_frames"] <= 6 and set(rec["offline"]["far_at"]) == set(ALPHAS)
     assert rec["scene"]["target_mobile"] is False  # playground: a fixed target
 

@@ -288,6 +288,37 @@ def test_pcd_folder_synthetic(tmp_path: Path) -> None:
         import_pcd_folder(src4, tmp_path / "ds5", progress=False)
 
 
+def test_kitti_folder_stamps_from_timestamps_txt(tmp_path: Path) -> None:
+    """KITTI raw: velodyne_points/data/0000000000.bin ... with velodyne_points/timestamps.txt (local date-times,
+    read as UTC, one line per file in name order); the names hold no stamp, so auto takes the list."""
+    rng = np.random.default_rng(5)
+    data = tmp_path / "2011_09_26_drive_0001_sync" / "velodyne_points" / "data"
+    for k in range(3):
+        pts = rng.normal(scale=10.0, size=(40, 4)).astype(np.float32)
+        data.mkdir(parents=True, exist_ok=True)
+        pts.tofile(data / f"{k:010d}.bin")
+    lines = ["2011-09-26 13:02:25.964389445", "2011-09-26 13:02:26.067888424", "2011-09-26 13:02:26.171768000"]
+    (data.parent / "timestamps.txt").write_text("\n".join(lines) + "\n")
+    t0 = int(datetime(2011, 9, 26, 13, 2, 25, tzinfo=UTC).timestamp()) * 1_000_000_000
+    expect = [t0 + 964389445, t0 + 1_067888424, t0 + 1_171768000]
+    for how in ("auto", "list"):
+        out = import_pcd_folder(data, tmp_path / f"ds_{how}", stamp_from=how, progress=False)
+        rec = load_dataset(out).target
+        assert rec.stamps_ns.tolist() == expect
+        assert len(rec[1].points) == 40
+    meta = json.loads((tmp_path / "ds_auto" / "dataset.json").read_text())
+    assert meta["source"]["stamp_from"] == "list"
+    (data.parent / "timestamps.txt").write_text("\n".join(lines[:2]) + "\n")
+    with pytest.raises(InputError, match="2 stamps for 3 frame files"):
+        import_pcd_folder(data, tmp_path / "ds_short", progress=False)
+    (data.parent / "timestamps.txt").write_text("\n".join([lines[0], "soon", lines[2]]) + "\n")
+    with pytest.raises(InputError, match="line 2: 'soon' is no stamp"):
+        import_pcd_folder(data, tmp_path / "ds_bad", progress=False)
+    (data.parent / "timestamps.txt").unlink()
+    with pytest.raises(InputError, match="no stamp list"):
+        import_pcd_folder(data, tmp_path / "ds_none", stamp_from="list", progress=False)
+
+
 @pytest.fixture
 def real() -> Path:
     if not REAL.is_dir():

@@ -173,6 +173,9 @@ def test_sync_and_detect_write_mcap(case, tmp_path):
     assert [r["sync"]["frame"] for r in results] == list(rows["frame"])
     assert [r["sync"]["offset"] for r in results] == pytest.approx(list(rows["offset"]), abs=1e-12)
     assert all(r["integrity"] is None for r in results)
+    from lidar_fg.io.paths import read_marker
+
+    assert "results.mcap" in read_marker(out)["files"]  # in the run's manifest with its other outputs
 
 
 def test_a_failing_first_frame_gets_its_row_and_the_stream_starts_on_the_next(case, monkeypatch):

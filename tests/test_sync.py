@@ -7,6 +7,7 @@ gives the paper baseline, and a copy with a stretch of reference frames deleted 
 from __future__ import annotations
 
 import json
+import logging
 import re
 import shutil
 from pathlib import Path
@@ -40,11 +41,35 @@ def cli_offline(rooftop, tmp_path_factory) -> Path:
     return out
 
 
+class _Records(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
 @pytest.fixture(scope="module")
-def paper(rooftop, tmp_path_factory) -> Path:
+def paper_run(rooftop, tmp_path_factory):
+    """The paper's method on the dataset, with the INFO log of the run (one run serves both tests)."""
     out = tmp_path_factory.mktemp("sync") / "paper"
-    write_outputs(out, synchronise(load_dataset(rooftop), "offline", "paper"))
-    return out
+    log, handler = logging.getLogger("lidar_fg"), _Records()
+    level = log.level
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    try:
+        run = synchronise(load_dataset(rooftop), "offline", "paper")
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(level)
+    write_outputs(out, run)
+    return out, run, "\n".join(handler.messages)
+
+
+@pytest.fixture(scope="module")
+def paper(paper_run) -> Path:
+    return paper_run[0]
 
 
 @pytest.fixture(scope="module")
@@ -144,13 +169,9 @@ def test_online_outage_is_unverifiable_with_growing_sigma(outage):
     assert np.any(status[: OUTAGE[0]] == "ok")  # tied to the reference before the outage
 
 
-def test_info_log_says_what_each_stage_found(rooftop, tmp_path, caplog):
+def test_info_log_says_what_each_stage_found(paper_run):
     """-v (INFO) tells what each stage found: the reference model, the initial poses, stage d and the sync."""
-    import logging
-
-    with caplog.at_level(logging.INFO, logger="lidar_fg"):
-        run = synchronise(load_dataset(rooftop), "offline", "paper")
-    text = "\n".join(r.getMessage() for r in caplog.records)
+    _, run, text = paper_run
     assert f"reference 'reference': {len(run.reference.frames)} sweeps; base map {len(run.reference.basemap)}" in text
     assert f"target 'target': {FRAMES} frames; initial poses from GNSS and AHRS" in text
     m = re.search(rf"stage d: (\d+) of {FRAMES} frames registered against the base map", text)

@@ -1,4 +1,4 @@
-"""Importers: ROS bags (``sensor_msgs/PointCloud2``) and folders of PCD/PLY files into dataset folders.
+"""Importers: ROS bags (``sensor_msgs/PointCloud2``) and folders of PCD/PLY/KITTI ``.bin`` files into dataset folders.
 
 Both write one scanner with :class:`~lidar_fg.io.dataset.DatasetWriter` (``docs/formats.md``) and build
 frames with the reader conventions of :mod:`lidar_fg.io.frames`: points with NaN/inf coordinates or time
@@ -29,7 +29,8 @@ name). Decreasing header stamps (out-of-order receipt) are *not* an error: the f
 stamp order and the count of out-of-order messages is logged as a warning, because the header stamp,
 not the receive order, is what the dataset contract stores.
 
-PCD/PLY folders: see :func:`import_pcd_folder`.
+PCD/PLY/``.bin`` folders: see :func:`import_pcd_folder` (stamps from file names, per-point times, or a stamp list
+such as KITTI's ``timestamps.txt``, :func:`read_stamp_list`).
 """
 
 from __future__ import annotations
@@ -430,6 +431,53 @@ def stamp_from_filename(name: str) -> int | None:
     return None
 
 
+#: frame files a folder import reads
+FOLDER_EXTENSIONS = (".pcd", ".ply", ".bin")
+#: where a folder import's stamps come from (:func:`import_pcd_folder`)
+STAMP_FROM = ("auto", "name", "field", "list")
+#: stamp lists looked for beside the frame files and one folder up (KITTI raw: ``velodyne_points/timestamps.txt``
+#: for ``velodyne_points/data/*.bin``)
+STAMP_LISTS = ("timestamps.txt",)
+
+
+def find_stamp_list(folder: Path) -> Path | None:
+    """The stamp list (:data:`STAMP_LISTS`) in ``folder`` or its parent, or None."""
+    for d in (folder, folder.parent):
+        for name in STAMP_LISTS:
+            if (d / name).is_file():
+                return d / name
+    return None
+
+
+def _stamp_line(line: str) -> int | None:
+    """ns of one stamp-list line: ``YYYY-MM-DD hh:mm:ss[.fraction]`` (KITTI; read as UTC), Unix seconds with a
+    fraction, or integer ns."""
+    line = line.strip()
+    if re.fullmatch(r"\d{16,}", line):
+        return int(line)
+    if re.fullmatch(r"\d{9,10}\.\d+", line):
+        sec, frac = line.split(".")
+        return int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9])
+    m = _DATETIME_NAME.fullmatch(line)
+    return None if m is None else stamp_from_filename(line)
+
+
+def read_stamp_list(path: Path, n_files: int) -> list[int]:
+    """Frame stamps (ns) from a list file, one line per frame file in name order (KITTI ``timestamps.txt``:
+    ``2011-09-26 13:02:25.964389445``, the instant the scanner faced forward, read as UTC like date-time file
+    names). The line count must equal ``n_files``; a line that is no stamp is an error naming its number."""
+    lines = [x for x in Path(path).read_text(errors="replace").splitlines() if x.strip()]
+    if len(lines) != n_files:
+        raise InputError(f"{len(lines)} stamps for {n_files} frame files (one line per file, in name order)", path)
+    out = []
+    for i, line in enumerate(lines, 1):
+        ns = _stamp_line(line)
+        if ns is None:
+            raise InputError(f"line {i}: {line.strip()[:40]!r} is no stamp (date-time, Unix s, or ns)", path)
+        out.append(ns)
+    return out
+
+
 def _pcd_stamp(path: Path, frame: Frame | None, stamp_from: str) -> int:
     """Stamp of one PCD/PLY file per ``stamp_from`` (frame read with stamp 0, or None for names only)."""
     by_name = stamp_from_filename(path.name)
@@ -491,35 +539,45 @@ def import_pcd_folder(
     progress: bool = True,
     stamp_from: str = "auto",
 ) -> Path:
-    """Import a folder of ``.pcd``/``.ply`` files (one frame each) into a dataset folder; return ``out``.
+    """Import a folder of ``.pcd``/``.ply``/KITTI ``.bin`` files (one frame each) into a dataset folder; return
+    ``out``.
 
     ``stamp_from``:
       * ``"name"``: the stamp the file name encodes (:func:`stamp_from_filename`);
       * ``"field"``: the earliest per-point absolute time (e.g. PJLab ``timestamp``, Unix s);
-      * ``"auto"`` (default): the name, unless the file's absolute per-point times disagree with it by more
+      * ``"list"``: a stamp list beside the files or one folder up (KITTI ``timestamps.txt``,
+        :func:`read_stamp_list`), one line per file in name order;
+      * ``"auto"`` (default): the list when there is one and no file name holds a stamp (KITTI's
+        ``0000000000.bin``); else the name, unless the file's absolute per-point times disagree with it by more
         than :data:`SAME_CLOCK_S` (a local-time name: PJLab names are UTC+8 and mark the sweep end) or the
         name has none; then the field, with a warning.
     Absolute per-point times become ``t`` relative to the stamp; relative ones are converted per the module
     docstring. Other files in the folder are ignored. Files with duplicate stamps are an error.
     """
     folder, out = Path(folder), Path(out)
-    if stamp_from not in ("auto", "name", "field"):
-        raise InputError(f"stamp_from must be 'auto', 'name' or 'field', got {stamp_from!r}")
+    if stamp_from not in STAMP_FROM:
+        raise InputError(f"stamp_from must be one of {', '.join(STAMP_FROM)}, got {stamp_from!r}")
     if not folder.is_dir():
         raise InputError("folder not found", folder)
     args = {"name": scanner, "role": role, "model": model, "pattern": pattern, "rate_hz": rate_hz}
     _preflight(folder, out, overwrite, frame_format, {**args, "T_world_sensor": T_world_sensor, "clock": clock})
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in (".pcd", ".ply"))
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in FOLDER_EXTENSIONS)
     if not files:
-        raise InputError("no .pcd or .ply files", folder)
+        raise InputError(f"no {', '.join(FOLDER_EXTENSIONS)} files", folder)
+    stamp_list = find_stamp_list(folder) if stamp_from in ("auto", "list") else None
+    if stamp_from == "list" and stamp_list is None:
+        raise InputError(f"no stamp list ({', '.join(STAMP_LISTS)}) here or one folder up", folder)
+    if stamp_from == "auto" and stamp_list is not None and all(stamp_from_filename(p.name) is None for p in files):
+        stamp_from = "list"
+    listed = read_stamp_list(stamp_list, len(files)) if stamp_from == "list" else None
     # pass 1: stamps (reading the points unless they come from names only); keep what fits in the cache
     cache: dict[Path, Frame] = {}
     held = 0
     stamped: list[tuple[int, Path]] = []
     field_names: set[str] = set()
-    for p in progress_bar(files, len(files), "stamps", progress and stamp_from != "name"):
-        frame = None if stamp_from == "name" else read_frame(p, 0)
-        stamped.append((_pcd_stamp(p, frame, stamp_from), p))
+    for i, p in enumerate(progress_bar(files, len(files), "stamps", progress and stamp_from not in ("name", "list"))):
+        frame = None if stamp_from in ("name", "list") else read_frame(p, 0)
+        stamped.append((listed[i] if listed is not None else _pcd_stamp(p, frame, stamp_from), p))
         if frame is not None:
             field_names |= set(frame.extra)
             if held + len(frame) <= _CACHE_POINTS:
@@ -539,7 +597,8 @@ def import_pcd_folder(
         T_world_sensor=T_world_sensor,
         clock=clock,
     )
-    meta = {"source": {"path": str(folder), "format": "pcd folder", "files": len(files), "stamp_from": stamp_from}}
+    meta = {"source": {"path": str(folder), "format": "pcd folder", "files": len(files), "stamp_from": stamp_from,
+                       **({"stamp_list": str(stamp_list)} if listed is not None else {})}}
     writer = DatasetWriter(out, name=out.name, meta=meta, frame_format=frame_format, overwrite=overwrite,
                            command="import", sources=(folder,))
     try:

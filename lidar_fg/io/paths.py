@@ -117,6 +117,16 @@ def mark_output(out: str | Path, command: str, files: Iterable[str | Path] | Non
     return d["run_id"]
 
 
+def add_to_manifest(out: str | Path, files: Iterable[str | Path]) -> None:
+    """Add ``files`` (written after the run's outputs, by the same run) to the manifest of ``out``'s marker; a
+    folder without a manifest is left as it is."""
+    d = read_marker(out)
+    if d is None or "files" not in d:
+        return
+    d["files"] = sorted(set(d["files"]) | {Path(f).name for f in files})
+    write_text_atomic(Path(out) / MARKER, json.dumps(d) + "\n")
+
+
 def check_same_run(out: str | Path, names: Iterable[str]) -> dict | None:
     """Raise :class:`InputError` unless the files ``names`` (those present in ``out``) were all written by the
     last, finished run in ``out`` (its marker's manifest). Returns the marker; None for a folder without a
