@@ -80,6 +80,61 @@ def _import_multi(args: argparse.Namespace, src: Path, poses: list[str]) -> int:
     return 0
 
 
+DATASET_OR_BAG = ("dataset folder, or a ROS 1/2 bag or MCAP file with --cloud (imported first into --dataset-out, "
+                  "default OUT_dataset beside OUT)")
+
+
+def _bag_topic_arguments(s: argparse.ArgumentParser, on_the_fly: bool = False) -> None:
+    """The options that read several topics of one bag into one dataset (``import``; ``sync`` / ``detect`` given
+    a bag instead of a dataset folder)."""
+    g = s.add_argument_group("a bag instead of a dataset folder (imported into a dataset folder first)") if on_the_fly \
+        else s
+    if on_the_fly:
+        g.add_argument("--dataset-out", metavar="DIR",
+                       help="where the bag's dataset is written (default: OUT_dataset beside OUT; not inside OUT, "
+                            "which must not hold its source)")
+    g.add_argument("--T-world-sensor", dest="T_world_sensor", metavar="FILE", action="append",
+                   help="text file with the 4x4 T_world_sensor (required for a reference); with --cloud: NAME=FILE")
+    g.add_argument("--cloud", action="append", metavar="NAME[:ROLE[:MODEL]]=TOPIC",
+                   help="several scanners from one bag, one --cloud each (e.g. car:target=/car/points)")
+    g.add_argument("--gnss-topic", help="sensor_msgs/NavSatFix topic -> gnss.csv of the target (needs --crs)")
+    g.add_argument("--imu-topic", help="sensor_msgs/Imu topic (orientation) -> ahrs.csv of the target")
+    g.add_argument("--nav-scanner", help="the scanner the GNSS / IMU belong to (default: the only target)")
+    g.add_argument("--crs", help="projected CRS of the dataset, e.g. EPSG:32650 (default with --add: the dataset's)")
+    g.add_argument("--gnss-sigma", type=float, default=1.0,
+                   help="sigma (m) of fixes without a covariance (default 1.0)")
+
+
+def _dataset_argument(args: argparse.Namespace) -> str:
+    """The dataset folder ``sync`` / ``detect`` read: ``args.dataset`` itself, or, when it is a bag and ``--cloud``
+    is given, the dataset imported from it into ``--dataset-out`` (default ``OUT_dataset`` beside ``OUT``; replacing
+    one an earlier import wrote there). The caller has checked ``--out`` against ``args.dataset`` and holds its
+    lock."""
+    src = Path(args.dataset)
+    if (src / "dataset.json").is_file() or not (src.is_file() or _is_ros2_bag(src)):
+        given = [o for o, v in (("--cloud", args.cloud), ("--gnss-topic", args.gnss_topic),
+                                ("--imu-topic", args.imu_topic), ("--T-world-sensor", args.T_world_sensor),
+                                ("--dataset-out", args.dataset_out)) if v]
+        if given:
+            raise InputError(f"{', '.join(given)} read a bag; this is not one (a dataset folder?)", src)
+        return args.dataset
+    if not args.cloud:
+        raise InputError("a bag: give its point-cloud topics with --cloud NAME:ROLE[:MODEL]=TOPIC (one per scanner; "
+                         "the reference's pose with --T-world-sensor NAME=FILE)", src)
+    args.source, args.add, args.format = src, False, "npz"
+    here = Path(args.out).resolve()
+    out_dir = Path(args.dataset_out).resolve() if args.dataset_out else here.parent / f"{here.name}_dataset"
+    if out_dir == here or here in out_dir.parents:
+        raise InputError(f"--dataset-out {out_dir} lies in --out, which must not hold its source; put it beside", here)
+    args.out, out = str(out_dir), args.out
+    args.overwrite = out_dir.exists()  # only an earlier run's import: DatasetWriter refuses anything else
+    try:
+        _import_multi(args, src, args.T_world_sensor or [])
+    finally:
+        args.out = out
+    return str(out_dir)
+
+
 def _read_matrix(path: Path):
     import numpy as np
 
@@ -166,7 +221,8 @@ def cmd_sync(args: argparse.Namespace) -> int:
     cfg = SyncConfig.load(args.config) if args.config else SyncConfig()
     check_output(args.out, "sync", sources=(args.dataset,), must_be_empty=False)  # before the run, not after it
     with output_lock(args.out, "sync"):
-        run = synchronise(load_dataset(args.dataset), mode=args.mode, method=args.method, cfg=cfg,
+        dataset = _dataset_argument(args)
+        run = synchronise(load_dataset(dataset), mode=args.mode, method=args.method, cfg=cfg,
                           progress=not args.quiet)
         paths = write_outputs(args.out, run)
         if args.mcap:
@@ -197,6 +253,8 @@ def cmd_detect(args: argparse.Namespace) -> int:
     if args.mode:
         cfg = cfg.replace(mode=args.mode)
     check_output(args.out, "detect", sources=(args.dataset,), must_be_empty=False)  # before the run
+    with output_lock(args.out, "detect"):  # a bag is imported under the run's lock
+        args.dataset = _dataset_argument(args)
     ds = load_dataset(args.dataset)
     calibration = None
     if args.calibration:
@@ -374,21 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--clock", default="ntp", choices=["gnss", "ntp", "free"])
     s.add_argument("--pattern", choices=["spinning", "non_repetitive"], help="default: inferred")
     s.add_argument("--rate-hz", type=float, help="default: from the median stamp spacing")
-    s.add_argument(
-        "--T-world-sensor",
-        dest="T_world_sensor",
-        metavar="FILE",
-        action="append",
-        help="text file with the 4x4 T_world_sensor (required for a reference); with --cloud: NAME=FILE",
-    )
-    s.add_argument("--cloud", action="append", metavar="NAME[:ROLE[:MODEL]]=TOPIC",
-                   help="several scanners from one bag, one --cloud each (e.g. car:target=/car/points)")
-    s.add_argument("--gnss-topic", help="sensor_msgs/NavSatFix topic -> gnss.csv of the target (needs --crs)")
-    s.add_argument("--imu-topic", help="sensor_msgs/Imu topic (orientation) -> ahrs.csv of the target")
-    s.add_argument("--nav-scanner", help="the scanner the GNSS / IMU belong to (default: the only target)")
-    s.add_argument("--crs", help="projected CRS of the dataset, e.g. EPSG:32650 (default with --add: the dataset's)")
-    s.add_argument("--gnss-sigma", type=float, default=1.0,
-                   help="sigma (m) of fixes without a covariance (default 1.0)")
+    _bag_topic_arguments(s)
     s.add_argument("--add", action="store_true", help="add the --cloud scanners to the existing dataset --out")
     s.add_argument("--format", default="npz", choices=["npz", "pcd", "ply", "bin", "las", "laz"])
     s.add_argument(
@@ -437,17 +481,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_attack)
 
     s = sub.add_parser("sync", help="synchronise the target against the reference: sync.csv, trajectory.tum, ...")
-    s.add_argument("dataset")
+    s.add_argument("dataset", help=DATASET_OR_BAG)
     s.add_argument("--out", required=True)
     s.add_argument("--mode", default="offline", choices=["offline", "online"])
     s.add_argument("--method", default="fg", choices=["fg", "paper"], help="fg: factor graph; paper: the baseline")
     s.add_argument("--config", help="SyncConfig JSON (as saved in OUT/config.json); default: built-in defaults")
     s.add_argument("--mcap", action="store_true", help="also write OUT/results.mcap for Foxglove (docs/live.md)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
+    _bag_topic_arguments(s, on_the_fly=True)
     s.set_defaults(func=cmd_sync)
 
     s = sub.add_parser("detect", help="integrity tests: integrity.csv, tests.csv, suspects.json (+ the sync outputs)")
-    s.add_argument("dataset")
+    s.add_argument("dataset", help=DATASET_OR_BAG)
     s.add_argument("--out", required=True)
     s.add_argument("--alpha", type=float, help="family-wise false-alarm level per frame (default 0.01)")
     s.add_argument("--mode", choices=["offline", "online"], help="sync mode (default offline)")
@@ -458,6 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     s.add_argument("--mcap", action="store_true", help="also write OUT/results.mcap for Foxglove (docs/live.md)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
+    _bag_topic_arguments(s, on_the_fly=True)
     s.set_defaults(func=cmd_detect)
 
     s = sub.add_parser("live", help="live ROS 2 over Zenoh: PointCloud2 in; pose, offset and verdict out per frame")

@@ -197,3 +197,35 @@ def test_cli_imports_two_scanners_and_navigation(tmp_path: Path, capsys) -> None
     ds = load_dataset(tmp_path / "ds")
     assert ds.reference.info.model == "vlp32" and len(ds.target.ahrs) == 6
     assert main(["import", str(bag), "--out", str(tmp_path / "x"), "--gnss-topic", "/car/fix"]) == 2
+
+
+def test_sync_and_detect_read_a_bag_directly(tmp_path: Path, capsys) -> None:
+    """``sync BAG --cloud ...`` imports the bag into OUT_dataset (as ``import`` would), then syncs it: one row per
+    target frame; a second run into the same folders replaces the dataset it imported."""
+    from lidar_fg.io.outputs import read_sync_csv
+
+    bag = write_drive(tmp_path / "drive", "mcap")
+    pose = tmp_path / "T.txt"
+    np.savetxt(pose, np.eye(4))
+    topics = ["--cloud", "roadside:reference:vlp32=/roadside/points", "--cloud", "car:target=/car/points",
+              "--gnss-topic", "/car/fix", "--imu-topic", "/car/imu", "--crs", CRS,
+              "--T-world-sensor", f"roadside={pose}"]
+    assert main(["import", str(bag), "--out", str(tmp_path / "ds"), *topics]) == 0
+    out = tmp_path / "out"
+    for _ in range(2):
+        assert main(["sync", str(bag), "--out", str(out), "--quiet", *topics]) == 0
+    imported, expected = load_dataset(tmp_path / "out_dataset"), load_dataset(tmp_path / "ds")
+    assert [r.name for r in imported.recordings.values()] == [r.name for r in expected.recordings.values()]
+    np.testing.assert_array_equal(imported.target.gnss.xyz, expected.target.gnss.xyz)
+    assert len(read_sync_csv(out / "sync.csv")["frame"]) == len(expected.target) == 6
+    det = tmp_path / "det"
+    assert main(["detect", str(bag), "--out", str(det), "--dataset-out", str(tmp_path / "det_ds"), "--quiet",
+                 *topics]) == 0
+    assert (det / "integrity.csv").is_file() and (tmp_path / "det_ds" / "dataset.json").is_file()
+    capsys.readouterr()
+    assert main(["sync", str(bag), "--out", str(tmp_path / "o2"), "--quiet"]) == 2  # a bag needs its --cloud topics
+    assert "--cloud NAME:ROLE" in capsys.readouterr().err
+    assert main(["sync", str(bag), "--out", str(out), "--dataset-out", str(out / "ds"), *topics]) == 2
+    assert "lies in --out" in capsys.readouterr().err
+    assert main(["sync", str(tmp_path / "ds"), "--out", str(tmp_path / "o3"), "--cloud", "a:target=/x"]) == 2
+    assert "read a bag; this is not one" in capsys.readouterr().err
