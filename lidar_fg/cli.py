@@ -13,7 +13,7 @@ from pathlib import Path
 
 from lidar_fg import __version__
 from lidar_fg.errors import ConfigError, InputError, LidarFgError
-from lidar_fg.io.paths import check_output, output_lock
+from lidar_fg.io.paths import check_output, output_lock, read_marker_file
 
 log = logging.getLogger("lidar_fg")
 #: the ScenarioConfig fields that ``randomised`` and ``--vary-sensors`` draw per seed (lidar_fg.sim.randomised)
@@ -75,7 +75,8 @@ def _import_multi(args: argparse.Namespace, src: Path, poses: list[str]) -> int:
         by_name[name].T_world_sensor = _read_matrix(Path(file))
     out = import_bag_dataset(src, Path(args.out), clouds, gnss_topic=args.gnss_topic, imu_topic=args.imu_topic,
                              nav_scanner=args.nav_scanner, crs=args.crs, gnss_sigma=args.gnss_sigma,
-                             frame_format=args.format, overwrite=args.overwrite, add=args.add)
+                             frame_format=args.format, overwrite=args.overwrite, add=args.add,
+                             progress=not getattr(args, "quiet", False))
     print(f"{'added to' if args.add else 'wrote'} dataset {out}: scanners {[c.scanner for c in clouds]}")
     return 0
 
@@ -100,20 +101,23 @@ def _bag_topic_arguments(s: argparse.ArgumentParser, on_the_fly: bool = False) -
     g.add_argument("--gnss-topic", help="sensor_msgs/NavSatFix topic -> gnss.csv of the target (needs --crs)")
     g.add_argument("--imu-topic", help="sensor_msgs/Imu topic (orientation) -> ahrs.csv of the target")
     g.add_argument("--nav-scanner", help="the scanner the GNSS / IMU belong to (default: the only target)")
-    g.add_argument("--crs", help="projected CRS of the dataset, e.g. EPSG:32650 (default with --add: the dataset's)")
+    g.add_argument("--crs", help="projected CRS of the dataset, e.g. EPSG:32650"
+                   + ("" if on_the_fly else " (default with --add: the dataset's)"))
     g.add_argument("--gnss-sigma", type=float, default=1.0,
                    help="sigma (m) of fixes without a covariance (default 1.0)")
 
 
 def _dataset_argument(args: argparse.Namespace) -> str:
     """The dataset folder ``sync`` / ``detect`` read: ``args.dataset`` itself, or, when it is a bag and ``--cloud``
-    is given, the dataset imported from it into ``--dataset-out`` (default ``OUT_dataset`` beside ``OUT``; replacing
-    one an earlier import wrote there). The caller has checked ``--out`` against ``args.dataset`` and holds its
-    lock."""
+    is given, the dataset imported from it into ``--dataset-out`` (default ``OUT_dataset`` beside ``OUT``). A folder
+    there is replaced only when an earlier import of this same bag wrote it. The caller has checked ``--out`` against
+    ``args.dataset`` and holds ``--out``'s lock; ``--dataset-out`` has none (the import refuses a folder that holds
+    anything but a dataset), so two runs must not share one."""
     src = Path(args.dataset)
     if (src / "dataset.json").is_file() or not (src.is_file() or _is_ros2_bag(src)):
         given = [o for o, v in (("--cloud", args.cloud), ("--gnss-topic", args.gnss_topic),
                                 ("--imu-topic", args.imu_topic), ("--T-world-sensor", args.T_world_sensor),
+                                ("--nav-scanner", args.nav_scanner), ("--crs", args.crs),
                                 ("--dataset-out", args.dataset_out)) if v]
         if given:
             raise InputError(f"{', '.join(given)} read a bag; this is not one (a dataset folder?)", src)
@@ -121,13 +125,18 @@ def _dataset_argument(args: argparse.Namespace) -> str:
     if not args.cloud:
         raise InputError("a bag: give its point-cloud topics with --cloud NAME:ROLE[:MODEL]=TOPIC (one per scanner; "
                          "the reference's pose with --T-world-sensor NAME=FILE)", src)
-    args.source, args.add, args.format = src, False, "npz"
     here = Path(args.out).resolve()
     out_dir = Path(args.dataset_out).resolve() if args.dataset_out else here.parent / f"{here.name}_dataset"
-    if out_dir == here or here in out_dir.parents:
-        raise InputError(f"--dataset-out {out_dir} lies in --out, which must not hold its source; put it beside", here)
+    if out_dir == here or here in out_dir.parents or out_dir in here.parents:
+        raise InputError(f"--dataset-out {out_dir} and --out must lie beside each other (neither inside the other: "
+                         "--out must not hold its source, and the import replaces its folder)", here)
+    if out_dir.exists():
+        previous = (read_marker_file(out_dir / "dataset.json") or {}).get("source", {})
+        if Path(str(previous.get("path", ""))).resolve() != src.resolve():
+            raise InputError("--dataset-out exists and was not imported from this bag; name another folder, or "
+                             "remove it", out_dir)
+    args.source, args.add, args.format, args.overwrite = src, False, "npz", out_dir.exists()
     args.out, out = str(out_dir), args.out
-    args.overwrite = out_dir.exists()  # only an earlier run's import: DatasetWriter refuses anything else
     try:
         _import_multi(args, src, args.T_world_sensor or [])
     finally:
@@ -253,10 +262,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
     if args.mode:
         cfg = cfg.replace(mode=args.mode)
     check_output(args.out, "detect", sources=(args.dataset,), must_be_empty=False)  # before the run
-    with output_lock(args.out, "detect"):  # a bag is imported under the run's lock
-        args.dataset = _dataset_argument(args)
-    ds = load_dataset(args.dataset)
-    calibration = None
+    calibration = fitted_on = None
     if args.calibration:
         from lidar_fg.integrity.calibration import config_mismatch, load_calibration, rig_mismatch, rig_of
 
@@ -264,15 +270,18 @@ def cmd_detect(args: argparse.Namespace) -> int:
         if Path(calibration.source).resolve().parent == Path(args.out).resolve():
             raise InputError("the calibration lies in --out, which this run would overwrite; copy it elsewhere",
                              calibration.source)
-        for m in rig_mismatch(fitted_on, rig_of(ds)):
-            log.warning("calibration %s was fitted on another rig (%s): its nulls may not hold here",
-                        calibration.source, m)
-        changed = config_mismatch(fitted_on, cfg.to_dict())
-        if changed:
-            log.warning("calibration %s was fitted with another configuration of the tested statistics (%s%s): its "
-                        "nulls may not hold for these", calibration.source, "; ".join(changed[:5]),
-                        f"; and {len(changed) - 5} more" if len(changed) > 5 else "")
     with output_lock(args.out, "detect"):
+        args.dataset = _dataset_argument(args)  # a bag is imported first, under the run's lock
+        ds = load_dataset(args.dataset)
+        if calibration is not None:
+            for m in rig_mismatch(fitted_on, rig_of(ds)):
+                log.warning("calibration %s was fitted on another rig (%s): its nulls may not hold here",
+                            calibration.source, m)
+            changed = config_mismatch(fitted_on, cfg.to_dict())
+            if changed:
+                log.warning("calibration %s was fitted with another configuration of the tested statistics (%s%s): "
+                            "its nulls may not hold for these", calibration.source, "; ".join(changed[:5]),
+                            f"; and {len(changed) - 5} more" if len(changed) > 5 else "")
         run = detect(ds, cfg, progress=not args.quiet, calibration=calibration)
         paths = write_detect_outputs(args.out, run)
         if args.mcap:

@@ -225,7 +225,13 @@ def test_sync_and_detect_read_a_bag_directly(tmp_path: Path, capsys) -> None:
     capsys.readouterr()
     assert main(["sync", str(bag), "--out", str(tmp_path / "o2"), "--quiet"]) == 2  # a bag needs its --cloud topics
     assert "--cloud NAME:ROLE" in capsys.readouterr().err
-    assert main(["sync", str(bag), "--out", str(out), "--dataset-out", str(out / "ds"), *topics]) == 2
-    assert "lies in --out" in capsys.readouterr().err
+    for inside in (out / "ds", tmp_path):  # --dataset-out inside --out, or --out inside it
+        assert main(["sync", str(bag), "--out", str(out), "--dataset-out", str(inside), *topics]) == 2
+        assert "must lie beside each other" in capsys.readouterr().err
+    mine = tmp_path / "mine_dataset"  # an existing dataset not imported from this bag is never replaced
+    (mine / "notes.txt").parent.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    assert main(["sync", str(bag), "--out", str(tmp_path / "mine"), *topics]) == 2
+    assert "was not imported from this bag" in capsys.readouterr().err and (mine / "notes.txt").is_file()
     assert main(["sync", str(tmp_path / "ds"), "--out", str(tmp_path / "o3"), "--cloud", "a:target=/x"]) == 2
     assert "read a bag; this is not one" in capsys.readouterr().err

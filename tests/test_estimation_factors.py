@@ -150,7 +150,12 @@ def test_time_match_on_pose_follows_the_position() -> None:
     |J| 2 cm = 16 ms) the offset's sigma grows by that in quadrature."""
     p0, J = np.array([3.0, 4.0, 0.5]), np.array([0.8, 0.0, 0.0])
     b = FactorBuilder(FactorConfig(time_match_on_pose=True, time_match_systematic_m=0.02), _nav())
-    assert not FactorBuilder(FactorConfig()).couples_time_to_pose  # a fixed target (no GNSS): a prior on O(k)
+    assert b.couples_time_to_pose(105.0)  # _nav moves at ~8 m/s
+    assert not FactorBuilder(FactorConfig()).couples_time_to_pose(105.0)  # no GNSS: a prior on O(k)
+    t = 100.0 + np.arange(0, 20, 0.1)
+    parked = Navigation(gnss=GnssSeries(t, np.tile([5.0, 6.0, 0.5], (len(t), 1)), np.full(len(t), 0.02)))
+    assert not FactorBuilder(FactorConfig(), parked).couples_time_to_pose(105.0)  # standing still: its clock does
+    # not move its pose
     sigmas = []
     for key in (None, S(0)):
         g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()

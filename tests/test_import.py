@@ -17,7 +17,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from lidar_fg.errors import InputError
 from lidar_fg.io import import_bag, import_pcd_folder, load_dataset, write_frame
-from lidar_fg.io.importers import stamp_from_filename
+from lidar_fg.io.importers import read_stamp_list, stamp_from_filename
 from lidar_fg.io.paths import MARKER
 from lidar_fg.types import Frame
 
@@ -311,9 +311,12 @@ def test_kitti_folder_stamps_from_timestamps_txt(tmp_path: Path) -> None:
     (data.parent / "timestamps.txt").write_text("\n".join(lines[:2]) + "\n")
     with pytest.raises(InputError, match="2 stamps for 3 frame files"):
         import_pcd_folder(data, tmp_path / "ds_short", progress=False)
-    (data.parent / "timestamps.txt").write_text("\n".join([lines[0], "soon", lines[2]]) + "\n")
-    with pytest.raises(InputError, match="line 2: 'soon' is no stamp"):
+    (data.parent / "timestamps.txt").write_text("\n".join([lines[0], "", "soon", lines[2]]) + "\n")
+    with pytest.raises(InputError, match="line 3: 'soon' is no stamp"):  # the file's own line number
         import_pcd_folder(data, tmp_path / "ds_bad", progress=False)
+    (data.parent / "timestamps.txt").write_text("1317365234123456\n1317365234.5\n1317365234623456789\n")
+    assert read_stamp_list(data.parent / "timestamps.txt", 3) == [  # the file-name rules: 16 digits are us
+        1317365234123456000, 1317365234500000000, 1317365234623456789]
     (data.parent / "timestamps.txt").unlink()
     with pytest.raises(InputError, match="no stamp list"):
         import_pcd_folder(data, tmp_path / "ds_none", stamp_from="list", progress=False)

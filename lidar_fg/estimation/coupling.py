@@ -70,8 +70,9 @@ def placement(pose: TargetPose, nav: Navigation, cfg: FactorConfig, map_inflatio
     with retained fraction ``r`` the GNSS sensor position at ``stamp + d`` gets weight ``w = r`` (1 beyond
     ``max_retained``) against the registration, and variance ``(1 - w)^2 var_reg + w^2 var_gnss``; the other
     directions keep the registration's covariance (information / ``map_inflation``, as the map factor uses it).
-    Without probes or GNSS (a fixed target, or one too slow for its clock to move it): None, the time match then
-    uses the registered pose as it is. (A fixed target's pose error is common to all its frames and its smoothed
+    Without probes or GNSS (a fixed target, or one too slow for its clock to move it): None; the time match is then
+    made at the registered pose and, for a moving target, coupled to the estimated pose in the graph
+    (``FactorConfig.time_match_on_pose``). (A fixed target's pose error is common to all its frames and its smoothed
     pose far better than one frame's registration: that frame's covariance would not be its time match's.)"""
     if pose.probe is None and fuse:
         return fused_placement(pose, nav, cfg, map_inflation)

@@ -50,6 +50,7 @@ from lidar_fg.geometry import T_from_rpy
 __all__ = ["B", "D", "L", "M", "O", "S", "X", "FactorBuilder", "FactorConfig", "FrameFactors", "rpy_to_body_jacobian"]
 
 KERNELS = ("none", "huber", "cauchy")
+COUPLING_MIN_SPEED = 0.2  # m/s: a slower target's pose hardly depends on its clock (time matches stay priors)
 PPM = 1e-6  # unit of the drift variables D(k)
 
 
@@ -306,28 +307,39 @@ class FactorBuilder:
 
     def time_match(self, k: int, peak: float, sigma: float, gradient: np.ndarray | None = None,
                    position: np.ndarray | None = None, systematic_key: int | None = None) -> gtsam.NonlinearFactor:
-        """The match as a prior on ``O(k)``; with its pose ``gradient`` (s/m) and the ``position`` it was made at,
-        a factor on ``O(k), X(k)`` whose peak moves with the estimated position (:func:`time_match_error`)."""
+        """The match as a prior on ``O(k)``; with its pose ``gradient`` (s/m) and the ``position`` it was made at
+        (the caller decides, :meth:`coupled_match`), a factor on ``O(k), X(k)`` [, ``S(j)``] whose peak moves with the
+        estimated position (:func:`time_match_error`)."""
         c = self.cfg
         noise = _robust(c.time_match_kernel, c.time_match_kernel_k, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
-        if gradient is None or position is None or not self.couples_time_to_pose:
+        if gradient is None or position is None:
             return gtsam.PriorFactorDouble(O(k), float(peak), noise)
         keys = [O(k), X(k)] + ([systematic_key] if systematic_key is not None else [])
         return gtsam.CustomFactor(noise, keys, time_match_error(peak, gradient, position))
 
-    @property
-    def couples_time_to_pose(self) -> bool:
-        """Time matches are factors on the pose too (``time_match_on_pose``) for a target with GNSS, whose clock
-        moves its pose; a fixed target's pose does not depend on its clock (playground evaluation seeds 1002 / 1004
-        offline: 3.1 / 1.8 ms as priors, 7.8 / 4.0 ms coupled)."""
-        return self.cfg.time_match_on_pose and self.nav.track is not None
+    def couples_time_to_pose(self, t: float) -> bool:
+        """Whether a time match at (reference) time ``t`` is a factor on the pose too (``time_match_on_pose``): for a
+        target moving at least ``COUPLING_MIN_SPEED`` by its GNSS then, whose clock moves its pose; a fixed or
+        stopped target's pose does not depend on its clock (playground evaluation seeds 1002 / 1004 offline: 3.1 /
+        1.8 ms as priors, 7.8 / 4.0 ms coupled)."""
+        track = self.nav.track
+        if not self.cfg.time_match_on_pose or track is None or not np.isfinite(t) or not track.covers(t):
+            return False
+        return float(np.linalg.norm(track.velocity(t)[:2])) >= COUPLING_MIN_SPEED
 
     def segment(self, stamp: float, stamp0: float) -> int:
         return int(max(stamp - stamp0, 0.0) // max(self.cfg.map_bias_segment_s, 1e-3))
 
+    def coupled_match(self, m: FrameMeasurements, offset_guess: float) -> bool:
+        """Frame ``m``'s time match is a factor on its pose: it has a pose gradient and the target moves
+        (:meth:`couples_time_to_pose` at ``m.stamp + offset_guess``)."""
+        return (m.has_time_match and m.offset_pose_gradient is not None and m.offset_position is not None
+                and self.couples_time_to_pose(m.stamp + offset_guess))
+
     def systematic_key(self, stamp: float, stamp0: float) -> int | None:
-        """``S(j)`` for a time match at ``stamp`` (segments of ``map_bias_segment_s``), None when not modelled."""
-        if self.cfg.time_match_systematic_m <= 0 or not self.couples_time_to_pose:
+        """``S(j)`` for a coupled time match at ``stamp`` (segments of ``map_bias_segment_s``), None when not
+        modelled (``time_match_systematic_m`` 0)."""
+        if self.cfg.time_match_systematic_m <= 0 or not self.cfg.time_match_on_pose:
             return None
         return S(self.segment(stamp, stamp0))
 
@@ -408,7 +420,9 @@ class FactorBuilder:
         ``initial_pose``: the initial alignment for the first frame's pose prior (else ``T_guess``);
         ``restart_priors``: (bias sigma, drift sigma, 6x6 pose covariance) replacing the first-frame priors
         when the online estimator re-roots its graph at this frame; ``map_bias_key``: the segment's registration
-        bias ``M(j)`` (:meth:`map_bias_key`; its value and prior are the caller's).
+        bias ``M(j)`` (:meth:`map_bias_key`), ``systematic_key``: the segment's shared match error ``S(j)``
+        (:meth:`systematic_key`; used when the match is coupled, :meth:`coupled_match`); their values and priors are
+        the caller's.
         """
         k, g, vals = m.frame, gtsam.NonlinearFactorGraph(), gtsam.Values()
         used = {"map": False, "odometry": False, "motion_prior": False, "time_match": False, "gnss": False,
@@ -442,9 +456,12 @@ class FactorBuilder:
             used["map"] = True
             used["map_bias"] = map_bias_key
         if m.has_time_match and accept_match:
-            g.add(self.time_match(k, m.offset_peak, m.offset_sigma, m.offset_pose_gradient, m.offset_position,
-                                  systematic_key))
+            coupled = self.coupled_match(m, offset_guess)
+            g.add(self.time_match(k, m.offset_peak, m.offset_sigma, m.offset_pose_gradient if coupled else None,
+                                  m.offset_position, systematic_key if coupled else None))
             used["time_match"] = True
+            used["coupled"] = coupled
+            used["systematic"] = systematic_key if coupled else None
         f = self.gnss(k, m.stamp, offset_guess)
         if f is not None:
             g.add(f)

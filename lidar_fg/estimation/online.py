@@ -152,7 +152,7 @@ class OnlineSynchronizer:
                               last.pose_covariance if last.pose_covariance is not None else np.diag([1.0] * 6))
         self._stamp0 = m.stamp if self._stamp0 is None else self._stamp0
         sys_key = self.builder.systematic_key(m.stamp, self._stamp0) if (
-            accepted and m.offset_pose_gradient is not None) else None
+            accepted and self.builder.coupled_match(m, offset_guess)) else None
         bias_key = self.builder.map_bias_key(m.stamp, self._stamp0) if m.has_map else None
         ff = self.builder.frame(m, first=first, dt=dt, offset_guess=offset_guess, drift_guess=drift_guess,
                                 T_guess=T_guess, T_prev_curr_guess=motion, accept_match=accepted,
@@ -241,11 +241,16 @@ class OnlineSynchronizer:
         last = self._last
         cov = last.pose_covariance if last is not None and last.pose_covariance is not None else np.eye(6)
         priors = (max(self._bias_sigma, 1e-4), self.cfg.factors.prior_drift_sigma, cov)
+        accepted = gate is not None and gate.accepted
+        sys_key = self.builder.systematic_key(m.stamp, self._stamp0) if (
+            accepted and self.builder.coupled_match(m, offset_guess)) else None
+        bias_key = self.builder.map_bias_key(m.stamp, self._stamp0) if m.has_map else None
         ff2 = self.builder.frame(m, first=True, dt=0.0, offset_guess=offset_guess, drift_guess=drift_guess,
-                                 T_guess=T_guess, T_prev_curr_guess=None,
-                                 accept_match=gate is not None and gate.accepted, restart_priors=priors)
+                                 T_guess=T_guess, T_prev_curr_guess=None, accept_match=accepted, restart_priors=priors,
+                                 map_bias_key=bias_key, systematic_key=sys_key)
         keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if self.cfg.factors.estimate_drift else [])
-        keys += self._rig_offset_key(ff2)
+        keys += self._rig_offset_key(ff2) + self._segment_keys(ff2, self.builder.segment(m.stamp, self._stamp0),
+                                                               sys_key, bias_key, m.offset_pose_gradient)
         try:
             self._smoother.update(ff2.graph, ff2.values, {k: m.stamp for k in keys})
             self._updated(keys)

@@ -238,7 +238,7 @@ class Smoother:
                 graph.add(self.builder.map_bias_prior(bias_key))
                 values.insert(bias_key, gtsam.Pose3())
             sys_key = None
-            if m.has_time_match and accept[k] and m.offset_pose_gradient is not None:
+            if accept[k] and self.builder.coupled_match(m, off_guess[k]):
                 sys_key = self.builder.systematic_key(m.stamp, frames[0].stamp)
                 if sys_key is not None and not values.exists(sys_key):
                     graph.add(self.builder.systematic_prior(sys_key, m.offset_pose_gradient))
@@ -256,10 +256,21 @@ class Smoother:
         result, iterations = levenberg_marquardt(graph, values, cfg.max_iterations, cfg.relative_error_tol)
         return graph, values, result, used, iterations
 
+    @staticmethod
+    def _match_at(m: FrameMeasurements, used: dict, result: gtsam.Values) -> float:
+        """The offset frame ``m``'s time match gives at the estimate: its peak, moved with the estimated pose and less
+        the shared error when the match is coupled (:func:`lidar_fg.estimation.factors.time_match_error`)."""
+        if not used.get("coupled"):
+            return float(m.offset_peak)
+        p = result.atPose3(X(m.frame)).translation()
+        sys_s = result.atDouble(used["systematic"]) if used.get("systematic") is not None else 0.0
+        return float(m.offset_peak + m.offset_pose_gradient @ (p - m.offset_position) + sys_s)
+
     def _match_scale(self, frames, result: gtsam.Values, used: list[dict], n_steps: int) -> float:
         """Variance factor (:mod:`lidar_fg.estimation.scale`) of the accepted time matches about the smoothed clock
-        bias ``B(k)`` (their sigma with the jitter's), with a bias and a drift per clock segment as parameters."""
+        bias ``B(k)`` (their sigma with the jitter's), with a bias and a drift per clock segment as parameters; a
+        coupled match counts where it puts the offset at the estimated pose (:meth:`_match_at`)."""
         c = self.cfg.factors
-        z = [(m.offset_peak - result.atDouble(B(k))) / np.hypot(m.offset_sigma, c.jitter_sigma)
+        z = [(self._match_at(m, u, result) - result.atDouble(B(k))) / np.hypot(m.offset_sigma, c.jitter_sigma)
              for k, (m, u) in enumerate(zip(frames, used, strict=True)) if u["time_match"]]
         return float(np.sqrt(variance_factor(np.array(z), 2 * (1 + n_steps), c.time_match_kernel_k)))

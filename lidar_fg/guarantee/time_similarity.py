@@ -73,6 +73,14 @@ class _RefFrameDyn:
     normals: np.ndarray  # (n, 3) their surface normals, oriented toward the reference scanner
 
 
+def pose_sigma(gradient: np.ndarray | None, cov: np.ndarray) -> float:
+    """Offset sigma (s) that a target position covariance ``cov`` (3x3, map) causes in a match with pose ``gradient``
+    (:meth:`TimeSimilarity.pose_gradient`): ``sqrt(J' cov J)``; infinite without a gradient (nothing matched moves)."""
+    if gradient is None:
+        return float("inf")
+    return float(np.sqrt(max(gradient @ cov @ gradient, 0.0)))
+
+
 class TimeSimilarity:
     """Scores a registered target frame against the reference's moving objects at candidate times."""
 
@@ -269,7 +277,8 @@ class TimeSimilarity:
 
         ``frames`` restricts the reference frames used (Figure 15: every k-th frame). ``placement``: where the
         frame's points lie for each candidate offset (a navigated target, :mod:`lidar_fg.estimation.coupling`)
-        and the covariance of its position, which widens the sigma (see :meth:`pose_sigma`)."""
+        and the covariance of its position, which widens the sigma (:func:`pose_sigma`). Without a placement the
+        likelihood carries the match's :meth:`pose_gradient` and the sensor position it was made at."""
         cfg = self.cfg
         t0 = time.perf_counter()
         lo, hi = window if window is not None else (-cfg.window_s, cfg.window_s)
@@ -336,9 +345,9 @@ class TimeSimilarity:
             Qd, _, excl = placed(out.offset)
             J = self.pose_gradient(Qd, s + out.offset, excl, view)
             if placement is not None:
-                out.sigma_pose = float("inf") if J is None else float(np.sqrt(max(J @ placement.covariance @ J, 0.0)))
+                out.sigma_pose = pose_sigma(J, placement.covariance)
                 out.sigma = float(np.hypot(out.sigma, out.sigma_pose))
-            elif J is not None:
+            elif J is not None:  # the graph may move the match with the pose (FactorConfig.time_match_on_pose)
                 out.pose_gradient, out.position = J, pose.T_map_sensor[:3, 3].copy()
         out.seconds = time.perf_counter() - t0
         return out
@@ -380,12 +389,6 @@ class TimeSimilarity:
         V = PV[np.isfinite(d), 3:]
         speed2 = float(np.sum(V**2))
         return V.sum(axis=0) / speed2 if speed2 > 0 else None
-
-    def pose_sigma(self, Q: np.ndarray, tau: float, exclude_xy: np.ndarray, view: Region, cov: np.ndarray) -> float:
-        """Offset sigma (s) that the target position's uncertainty ``cov`` (3x3, map) causes at reference time
-        ``tau``: ``sqrt(J' cov J)`` with ``J`` the :meth:`pose_gradient`. Infinite when nothing matched moves."""
-        J = self.pose_gradient(Q, tau, exclude_xy, view)
-        return float("inf") if J is None else float(np.sqrt(max(J @ cov @ J, 0.0)))
 
     def offset_likelihood(self, pose: TargetPose, window: tuple[float, float] | None = None,
                           placement: Placement | None = None) -> OffsetLikelihood:

@@ -435,14 +435,15 @@ def stamp_from_filename(name: str) -> int | None:
 FOLDER_EXTENSIONS = (".pcd", ".ply", ".bin")
 #: where a folder import's stamps come from (:func:`import_pcd_folder`)
 STAMP_FROM = ("auto", "name", "field", "list")
-#: stamp lists looked for beside the frame files and one folder up (KITTI raw: ``velodyne_points/timestamps.txt``
-#: for ``velodyne_points/data/*.bin``)
+#: stamp lists looked for beside the frame files, and one folder up from a folder named ``data`` (KITTI raw:
+#: ``velodyne_points/timestamps.txt`` for ``velodyne_points/data/*.bin``)
 STAMP_LISTS = ("timestamps.txt",)
 
 
 def find_stamp_list(folder: Path) -> Path | None:
-    """The stamp list (:data:`STAMP_LISTS`) in ``folder`` or its parent, or None."""
-    for d in (folder, folder.parent):
+    """The stamp list (:data:`STAMP_LISTS`) in ``folder``, or in its parent when the folder is KITTI's ``data``;
+    None when there is none."""
+    for d in (folder, folder.parent) if folder.name == "data" else (folder,):
         for name in STAMP_LISTS:
             if (d / name).is_file():
                 return d / name
@@ -450,27 +451,24 @@ def find_stamp_list(folder: Path) -> Path | None:
 
 
 def _stamp_line(line: str) -> int | None:
-    """ns of one stamp-list line: ``YYYY-MM-DD hh:mm:ss[.fraction]`` (KITTI; read as UTC), Unix seconds with a
-    fraction, or integer ns."""
+    """ns of one stamp-list line, the whole line one stamp by the file-name rules (:func:`stamp_from_filename`):
+    integer ns (16 digits: us), Unix ``<sec>.<fraction>``, or a date-time such as KITTI's ``YYYY-MM-DD hh:mm:ss.f``
+    (read as UTC)."""
     line = line.strip()
-    if re.fullmatch(r"\d{16,}", line):
-        return int(line)
-    if re.fullmatch(r"\d{9,10}\.\d+", line):
-        sec, frac = line.split(".")
-        return int(sec) * 1_000_000_000 + int(frac.ljust(9, "0")[:9])
-    m = _DATETIME_NAME.fullmatch(line)
-    return None if m is None else stamp_from_filename(line)
+    if any(rule.fullmatch(line) for rule in (_NS_NAME, _SEC_NAME, _DATETIME_NAME)):
+        return stamp_from_filename(line)
+    return None
 
 
 def read_stamp_list(path: Path, n_files: int) -> list[int]:
     """Frame stamps (ns) from a list file, one line per frame file in name order (KITTI ``timestamps.txt``:
     ``2011-09-26 13:02:25.964389445``, the instant the scanner faced forward, read as UTC like date-time file
     names). The line count must equal ``n_files``; a line that is no stamp is an error naming its number."""
-    lines = [x for x in Path(path).read_text(errors="replace").splitlines() if x.strip()]
+    lines = [(i, x) for i, x in enumerate(Path(path).read_text(errors="replace").splitlines(), 1) if x.strip()]
     if len(lines) != n_files:
         raise InputError(f"{len(lines)} stamps for {n_files} frame files (one line per file, in name order)", path)
     out = []
-    for i, line in enumerate(lines, 1):
+    for i, line in lines:
         ns = _stamp_line(line)
         if ns is None:
             raise InputError(f"line {i}: {line.strip()[:40]!r} is no stamp (date-time, Unix s, or ns)", path)
@@ -545,7 +543,7 @@ def import_pcd_folder(
     ``stamp_from``:
       * ``"name"``: the stamp the file name encodes (:func:`stamp_from_filename`);
       * ``"field"``: the earliest per-point absolute time (e.g. PJLab ``timestamp``, Unix s);
-      * ``"list"``: a stamp list beside the files or one folder up (KITTI ``timestamps.txt``,
+      * ``"list"``: a stamp list beside the files, or one folder up from KITTI's ``data`` (``timestamps.txt``,
         :func:`read_stamp_list`), one line per file in name order;
       * ``"auto"`` (default): the list when there is one and no file name holds a stamp (KITTI's
         ``0000000000.bin``); else the name, unless the file's absolute per-point times disagree with it by more
@@ -566,7 +564,8 @@ def import_pcd_folder(
         raise InputError(f"no {', '.join(FOLDER_EXTENSIONS)} files", folder)
     stamp_list = find_stamp_list(folder) if stamp_from in ("auto", "list") else None
     if stamp_from == "list" and stamp_list is None:
-        raise InputError(f"no stamp list ({', '.join(STAMP_LISTS)}) here or one folder up", folder)
+        raise InputError(f"no stamp list ({', '.join(STAMP_LISTS)}) here (or one folder up from KITTI's data)",
+                         folder)
     if stamp_from == "auto" and stamp_list is not None and all(stamp_from_filename(p.name) is None for p in files):
         stamp_from = "list"
     listed = read_stamp_list(stamp_list, len(files)) if stamp_from == "list" else None
