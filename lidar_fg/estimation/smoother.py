@@ -256,21 +256,15 @@ class Smoother:
         result, iterations = levenberg_marquardt(graph, values, cfg.max_iterations, cfg.relative_error_tol)
         return graph, values, result, used, iterations
 
-    @staticmethod
-    def _match_at(m: FrameMeasurements, used: dict, result: gtsam.Values) -> float:
-        """The offset frame ``m``'s time match gives at the estimate: its peak, moved with the estimated pose and less
-        the shared error when the match is coupled (:func:`lidar_fg.estimation.factors.time_match_error`)."""
-        if not used.get("coupled"):
-            return float(m.offset_peak)
-        p = result.atPose3(X(m.frame)).translation()
-        sys_s = result.atDouble(used["systematic"]) if used.get("systematic") is not None else 0.0
-        return float(m.offset_peak + m.offset_pose_gradient @ (p - m.offset_position) + sys_s)
-
     def _match_scale(self, frames, result: gtsam.Values, used: list[dict], n_steps: int) -> float:
         """Variance factor (:mod:`lidar_fg.estimation.scale`) of the accepted time matches about the smoothed clock
-        bias ``B(k)`` (their sigma with the jitter's), with a bias and a drift per clock segment as parameters; a
-        coupled match counts where it puts the offset at the estimated pose (:meth:`_match_at`)."""
+        bias ``B(k)`` (their sigma with the jitter's), with a bias and a drift per clock segment as parameters. A
+        coupled match (``FactorConfig.time_match_on_pose``) counts with its raw peak too, not where it puts the offset
+        at the estimated pose: the pose it moves with absorbs part of its error, so that scatter understates it
+        (evaluation seeds, 40 frames, offline NEES scoring the coupled residuals: rooftop 1003 0.59 -> 8.5, 1004
+        25.6 -> 82.6, street 1002 0.70 -> 2.95). Where the coupling explains the raw scatter exactly (synthetic,
+        3.7x) this is conservative."""
         c = self.cfg.factors
-        z = [(self._match_at(m, u, result) - result.atDouble(B(k))) / np.hypot(m.offset_sigma, c.jitter_sigma)
+        z = [(m.offset_peak - result.atDouble(B(k))) / np.hypot(m.offset_sigma, c.jitter_sigma)
              for k, (m, u) in enumerate(zip(frames, used, strict=True)) if u["time_match"]]
         return float(np.sqrt(variance_factor(np.array(z), 2 * (1 + n_steps), c.time_match_kernel_k)))
