@@ -18,8 +18,9 @@ Factors (the custom ones have analytic Jacobians, checked numerically in tests/t
 * clock: the process factor above (custom, 2-D, exact discrete covariance) and the jitter factor;
   across a detected NTP step the bias process noise is inflated by ``step_sigma``;
 * time match: ``PriorFactorDouble`` on ``O(k)`` with a Huber or Cauchy kernel (a wrong match is an outlier); for a
-  target with GNSS (``time_match_on_pose``) a custom factor on ``O(k), X(k)`` [, ``S(j)``]: the peak moves with the
-  estimated position by the match's pose gradient, and the matches of a segment share a systematic error ``S(j)``;
+  target moving at least ``COUPLING_MIN_SPEED`` by its GNSS (``time_match_on_pose``) a custom factor on ``O(k),
+  X(k)`` [, ``S(j)``]: the peak moves with the estimated position by the match's pose gradient, and the matches of a
+  segment share a systematic error ``S(j)``;
 * registration bias (``map_bias_sigma`` > 0, a target with GNSS): the map registrations of a segment measure
   ``M(j)^-1 X(k)``, ``M(j)`` a translation shared by the segment's frames with a zero-mean prior;
 * GNSS pose-time coupling (custom, ``X(k), O(k)``): ``p + R lever - g(s_k + O)``, with ``g`` the GNSS
@@ -93,15 +94,15 @@ class FactorConfig(Config):
     motion_sigma_trans: float = 1.0  # m/sqrt(s): loose motion prior used when a frame has no odometry
     motion_sigma_rot_deg: float = 20.0  # deg/sqrt(s)
     initial_pose_sigma_trans: float = 100.0  # m: pose prior on the first frame (the initial alignment)
-    time_match_on_pose: bool = True  # for a target with GNSS, the time match as a factor on O(k) and X(k): its peak
-    # moves with the pose by the match's pose gradient (TimeSimilarity.pose_gradient); docs/similarity.md
+    initial_pose_sigma_rot_deg: float = 90.0
+    time_match_on_pose: bool = True  # for a target moving by its GNSS, the time match as a factor on O(k) and X(k): its
+    # peak moves with the pose by the match's pose gradient (TimeSimilarity.pose_gradient); docs/similarity.md
     time_match_systematic_m: float = 0.02  # m: > 0 (with time_match_on_pose): the matches of a segment share a
     # systematic error S(j) (s), prior sigma this many metres of actor surface (seen from behind by one scanner, from
     # the front by the other) times |J| of the match that opens the segment
     map_bias_sigma: float = 0.0  # m: > 0: a navigated target's registrations share a systematic position error M(j)
     # per segment of map_bias_segment_s (prior sigma per axis), instead of erring independently frame by frame
     map_bias_segment_s: float = 10.0
-    initial_pose_sigma_rot_deg: float = 90.0
 
     choices = {"time_match_kernel": KERNELS, "gnss_kernel": KERNELS, "rig_kernel": KERNELS}
 
