@@ -455,14 +455,11 @@ class FactorBuilder:
         if m.has_map:
             g.add(self.map_prior(k, m.T_map_sensor, m.map_information, map_bias_key))
             used["map"] = True
-            used["map_bias"] = map_bias_key
         if m.has_time_match and accept_match:
             coupled = self.coupled_match(m, offset_guess)
             g.add(self.time_match(k, m.offset_peak, m.offset_sigma, m.offset_pose_gradient if coupled else None,
                                   m.offset_position, systematic_key if coupled else None))
             used["time_match"] = True
-            used["coupled"] = coupled
-            used["systematic"] = systematic_key if coupled else None
         f = self.gnss(k, m.stamp, offset_guess)
         if f is not None:
             g.add(f)

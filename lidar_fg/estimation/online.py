@@ -151,9 +151,7 @@ class OnlineSynchronizer:
             restart_priors = (max(self._bias_sigma, 1e-4), cfg.factors.prior_drift_sigma,
                               last.pose_covariance if last.pose_covariance is not None else np.diag([1.0] * 6))
         self._stamp0 = m.stamp if self._stamp0 is None else self._stamp0
-        sys_key = self.builder.systematic_key(m.stamp, self._stamp0) if (
-            accepted and self.builder.coupled_match(m, offset_guess)) else None
-        bias_key = self.builder.map_bias_key(m.stamp, self._stamp0) if m.has_map else None
+        sys_key, bias_key = self._segment_variables(m, accepted, offset_guess)
         ff = self.builder.frame(m, first=first, dt=dt, offset_guess=offset_guess, drift_guess=drift_guess,
                                 T_guess=T_guess, T_prev_curr_guess=motion, accept_match=accepted,
                                 step=gate is not None and gate.step, rig_velocity=rig_velocity,
@@ -192,6 +190,13 @@ class OnlineSynchronizer:
             ff.graph.add(self.builder.rig_offset_prior())
             ff.values.insertPoint3(L(0), self.builder.rig_offset_sensor)
         return [L(0)]  # in the graph once an update with it succeeds (:meth:`_updated`)
+
+    def _segment_variables(self, m: FrameMeasurements, accepted: bool, offset_guess: float):
+        """The keys of the segment's shared match error ``S(j)`` (an accepted, coupled match) and registration
+        bias ``M(j)`` (a registered frame) that frame ``m`` uses, None where it uses none."""
+        sys_key = self.builder.systematic_key(m.stamp, self._stamp0) if (
+            accepted and self.builder.coupled_match(m, offset_guess)) else None
+        return sys_key, self.builder.map_bias_key(m.stamp, self._stamp0) if m.has_map else None
 
     def _segment_keys(self, ff, segment: int, sys_key: int | None, bias_key: int | None,
                       gradient: np.ndarray | None) -> list[int]:
@@ -242,9 +247,7 @@ class OnlineSynchronizer:
         cov = last.pose_covariance if last is not None and last.pose_covariance is not None else np.eye(6)
         priors = (max(self._bias_sigma, 1e-4), self.cfg.factors.prior_drift_sigma, cov)
         accepted = gate is not None and gate.accepted
-        sys_key = self.builder.systematic_key(m.stamp, self._stamp0) if (
-            accepted and self.builder.coupled_match(m, offset_guess)) else None
-        bias_key = self.builder.map_bias_key(m.stamp, self._stamp0) if m.has_map else None
+        sys_key, bias_key = self._segment_variables(m, accepted, offset_guess)
         ff2 = self.builder.frame(m, first=True, dt=0.0, offset_guess=offset_guess, drift_guess=drift_guess,
                                  T_guess=T_guess, T_prev_curr_guess=None, accept_match=accepted, restart_priors=priors,
                                  map_bias_key=bias_key, systematic_key=sys_key)
