@@ -224,20 +224,25 @@ def _write_mcap(out: str, run, verdicts=None) -> Path:
 
 
 def cmd_sync(args: argparse.Namespace) -> int:
+    from lidar_fg.fleet import synchronise_targets, write_fleet_outputs
     from lidar_fg.io.dataset import load_dataset
-    from lidar_fg.sync import SyncConfig, synchronise, write_outputs
+    from lidar_fg.sync import SyncConfig
 
     cfg = SyncConfig.load(args.config) if args.config else SyncConfig()
     check_output(args.out, "sync", sources=(args.dataset,), must_be_empty=False)  # before the run, not after it
     with output_lock(args.out, "sync"):
         dataset = _dataset_argument(args)
-        run = synchronise(load_dataset(dataset), mode=args.mode, method=args.method, cfg=cfg,
-                          progress=not args.quiet)
-        paths = write_outputs(args.out, run)
+        runs = synchronise_targets(load_dataset(dataset), mode=args.mode, method=args.method, cfg=cfg,
+                                   targets=args.target, workers=args.workers, scheduler=args.scheduler,
+                                   progress=not args.quiet)
+        paths = write_fleet_outputs(args.out, runs)
         if args.mcap:
-            paths["mcap"] = _write_mcap(args.out, run)
-    s = run.summary()
-    print(f"{s['target_frames']} target frames: {s['status_counts']}")
+            for name, run in runs.items():
+                where = Path(args.out) / name if len(runs) > 1 else Path(args.out)
+                paths[f"mcap ({name})" if len(runs) > 1 else "mcap"] = _write_mcap(where, run)
+    for name, run in runs.items():
+        s = run.summary()
+        print(f"{name + ': ' if len(runs) > 1 else ''}{s['target_frames']} target frames: {s['status_counts']}")
     for k, v in paths.items():
         print(f"  {k:10s} {v}")
     return 0
@@ -489,13 +494,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_attack)
 
-    s = sub.add_parser("sync", help="synchronise the target against the reference: sync.csv, trajectory.tum, ...")
+    s = sub.add_parser("sync", help="synchronise every target against the reference: sync.csv, trajectory.tum, ...")
     s.add_argument("dataset", help=DATASET_OR_BAG)
     s.add_argument("--out", required=True)
     s.add_argument("--mode", default="offline", choices=["offline", "online"])
     s.add_argument("--method", default="fg", choices=["fg", "paper"], help="fg: factor graph; paper: the baseline")
     s.add_argument("--config", help="SyncConfig JSON (as saved in OUT/config.json); default: built-in defaults")
     s.add_argument("--mcap", action="store_true", help="also write OUT/results.mcap for Foxglove (docs/live.md)")
+    s.add_argument("--target", action="append", metavar="NAME",
+                   help="synchronise only this target (repeatable; default: every target of the dataset, each into "
+                        "OUT/<target>/ when there are several)")
+    par = s.add_mutually_exclusive_group()
+    par.add_argument("--workers", type=int, metavar="N",
+                     help="one task per target on a local Dask cluster of N worker processes (docs/scale.md)")
+    par.add_argument("--scheduler", metavar="ADDRESS", help="one task per target on an existing Dask cluster "
+                     "(e.g. tcp://host:8786); the dataset must lie at the same path on every worker")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     _bag_topic_arguments(s, on_the_fly=True)
     s.set_defaults(func=cmd_sync)

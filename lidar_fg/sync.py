@@ -147,7 +147,7 @@ GNSS_MAX_DISTANCE_M = 10_000.0
 
 def check_inputs(ds: Dataset) -> dict:
     """Checks before any heavy work: frames present, stamps in nanoseconds (spacing against ``rate_hz``);
-    warnings for what runs but deserves a look (several references or targets: the first ones are used;
+    warnings for what runs but deserves a look (several references: the first one is used;
     target stamps outside the reference's time span; GNSS far from the reference). Returns the time spans and
     their overlap (``summary.json``: ``"inputs"``)."""
     ref, tgt = ds.reference, ds.target
@@ -162,9 +162,9 @@ def check_inputs(ds: Dataset) -> dict:
                     f"{rec.info.role} scanner '{rec.name}': frames are {spacing_s:.3g} s apart (median of the "
                     f"file-name stamps) but rate_hz is {rec.info.rate_hz:g} ({expected_s:.3g} s): file names must be "
                     "stamps in integer nanoseconds (or rate_hz is wrong)", rec.where)
-    for role, recs in (("reference", ds.references), ("target", ds.targets)):
-        if len(recs) > 1:
-            log.warning("%d %s scanners in %s: only the first, '%s', is used", len(recs), role, ds.root, recs[0].name)
+    if len(ds.references) > 1:
+        log.warning("%d reference scanners in %s: only the first, '%s', is used", len(ds.references), ds.root,
+                    ref.name)
     t_ref, t_tgt = ref.stamps_ns * 1e-9, tgt.stamps_ns * 1e-9
     margin = 1.0  # s: the clock-offset prior's range and more
     inside = float(np.mean((t_tgt >= t_ref[0] - margin) & (t_tgt <= t_ref[-1] + margin)))
@@ -463,9 +463,13 @@ def _paper(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool
 
 # ------------------------------------------------------------------------------------------------ driver
 def synchronise(
-    ds: Dataset, mode: str = "offline", method: str = "fg", cfg: SyncConfig | None = None, progress: bool = False
+    ds: Dataset, mode: str = "offline", method: str = "fg", cfg: SyncConfig | None = None, progress: bool = False,
+    target: str | None = None, reference_model: ReferenceModel | None = None,
 ) -> SyncRun:
-    """Synchronise the dataset's (first) target against its (first) reference; one row per target frame."""
+    """Synchronise one target (``target``: its name; default the dataset's first) against the dataset's (first)
+    reference; one row per target frame. ``reference_model``: stages a-c on that reference, built before (by
+    :func:`~lidar_fg.pipeline.run.build_reference_model` with ``cfg.pipeline``) and shared by several targets
+    (:mod:`lidar_fg.fleet` runs every target of a dataset)."""
     if mode not in MODES:
         raise InputError(f"mode must be one of {MODES}, got {mode!r}")
     if method not in METHODS:
@@ -474,10 +478,19 @@ def synchronise(
         raise InputError("the paper's method is a batch assignment; use --mode offline with --method paper")
     cfg = cfg or SyncConfig()
     timings = Timings()
+    if target is None and len(ds.targets) > 1:
+        log.warning("%d target scanners in %s: only the first, '%s', is synchronised here (every target: "
+                    "lidar_fg.fleet.synchronise_targets, or `lidar-fg sync`)", len(ds.targets), ds.root,
+                    ds.target.name)
+    if len(ds.targets) > 1 or target is not None:
+        ds = ds.select(target)
     tgt = ds.target
     inputs = check_inputs(ds)
-    with timings.timer("stages_a_c.reference"):
-        ref = build_reference_model(ds.reference, cfg.pipeline, progress=progress)
+    if reference_model is None:
+        with timings.timer("stages_a_c.reference"):
+            ref = build_reference_model(ds.reference, cfg.pipeline, progress=progress)
+    else:
+        ref = reference_model
     with timings.timer("stages_a_c.target"):
         init = initialise_target(ref, tgt, cfg.pipeline)
     nav = navigation(ds, ref.T_map_world)

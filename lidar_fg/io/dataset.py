@@ -72,6 +72,7 @@ class Dataset:
     recordings: dict[str, Recording]
     crs: str | None = None
     meta: dict = field(default_factory=dict)
+    truth_root: Path | None = None  # where this view's truth lies (default ROOT/truth; see :meth:`select`)
 
     @property
     def references(self) -> list[Recording]:
@@ -95,9 +96,33 @@ class Dataset:
             raise InputError("dataset has no target scanner", self.root / "dataset.json")
         return self.targets[0]
 
+    @property
+    def truth_dir(self) -> Path:
+        """``ROOT/truth``, or ``ROOT/truth/<target>`` for a view of one target of several (:meth:`select`)."""
+        return self.truth_root if self.truth_root is not None else self.root / "truth"
+
+    def select(self, target: str | None = None, reference: str | None = None) -> Dataset:
+        """A view with one target (``target``: its name; default the first) and the references (``reference``:
+        only that one). Frames stay on disk; the view's truth is ``truth/<target>/`` when the simulator wrote one
+        per target (several targets), else ``truth/``."""
+        tgt = self._named(target, self.targets, "target") if target is not None else self.target
+        refs = [self._named(reference, self.references, "reference")] if reference is not None else self.references
+        per_target = self.root / "truth" / tgt.name
+        truth_root = per_target if (per_target / "frames.csv").is_file() else self.truth_root
+        keep = {r.name for r in refs} | {tgt.name}
+        recordings = {n: r for n, r in self.recordings.items() if n in keep}
+        return Dataset(self.root, self.name, recordings, self.crs, self.meta, truth_root)
+
+    def _named(self, name: str, recs: list[Recording], role: str) -> Recording:
+        for r in recs:
+            if r.name == name:
+                return r
+        raise InputError(f"no {role} scanner named {name!r} (the {role}s: {', '.join(r.name for r in recs) or 'none'})",
+                         self.root / "dataset.json")
+
     def truth(self) -> Truth | None:
         """Ground truth, when the folder has ``truth/`` (never read by sync or detect)."""
-        return read_truth(self.root / "truth") if (self.root / "truth").is_dir() else None
+        return read_truth(self.truth_dir) if self.truth_dir.is_dir() else None
 
     def require_truth(self, why: str) -> Truth:
         """:meth:`truth`, or an :class:`InputError` naming the folder and ``why`` the truth is needed."""
