@@ -23,7 +23,7 @@ from lidar_fg.errors import InputError
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import write_summary
 from lidar_fg.io.paths import check_name, check_output, mark_output
-from lidar_fg.pipeline.run import ReferenceModel, build_reference_model
+from lidar_fg.pipeline.run import ReferenceModel, build_reference_models
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.sync import SyncConfig, SyncRun, synchronise, write_outputs
 
@@ -61,7 +61,7 @@ def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", 
     if workers is not None and workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
     t0 = time.perf_counter()
-    ref = build_reference_model(ds.select(names[0]).reference, cfg.pipeline, progress=progress)
+    ref = build_reference_models(ds.references, cfg.pipeline, progress=progress)
     t_ref = time.perf_counter() - t0
     log.info("reference model: %d frames, %d map points, built in %.1f s; %d targets", len(ref.frames),
              len(ref.map_points), t_ref, len(names))

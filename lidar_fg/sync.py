@@ -39,13 +39,13 @@ from lidar_fg.guarantee import (
     SequenceResult,
     SimilarityConfig,
     TargetPose,
-    TimeSimilarity,
     prepare_map,
     register_relative,
     register_target_frame,
     run_sequence,
     twist_between,
 )
+from lidar_fg.guarantee.references import time_similarity
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
 from lidar_fg.io.paths import check_output, mark_output
@@ -55,7 +55,7 @@ from lidar_fg.pipeline.run import (
     PipelineConfig,
     ReferenceModel,
     TargetInit,
-    build_reference_model,
+    build_reference_models,
     gnss_in_map,
     initialise_target,
 )
@@ -147,11 +147,10 @@ GNSS_MAX_DISTANCE_M = 10_000.0
 
 def check_inputs(ds: Dataset) -> dict:
     """Checks before any heavy work: frames present, stamps in nanoseconds (spacing against ``rate_hz``);
-    warnings for what runs but deserves a look (several references: the first one is used;
-    target stamps outside the reference's time span; GNSS far from the reference). Returns the time spans and
-    their overlap (``summary.json``: ``"inputs"``)."""
-    ref, tgt = ds.reference, ds.target
-    for rec in (ref, tgt):
+    warnings for what runs but deserves a look (target stamps outside the references' time span; GNSS far from
+    every reference). Returns the time spans and their overlap (``summary.json``: ``"inputs"``)."""
+    refs, tgt = ds.references, ds.target
+    for rec in (*refs, tgt):
         if not len(rec):
             raise InputError(f"{rec.info.role} scanner '{rec.name}' has no frames", rec.where)
         if len(rec) >= 3:
@@ -162,23 +161,30 @@ def check_inputs(ds: Dataset) -> dict:
                     f"{rec.info.role} scanner '{rec.name}': frames are {spacing_s:.3g} s apart (median of the "
                     f"file-name stamps) but rate_hz is {rec.info.rate_hz:g} ({expected_s:.3g} s): file names must be "
                     "stamps in integer nanoseconds (or rate_hz is wrong)", rec.where)
-    if len(ds.references) > 1:
-        log.warning("%d reference scanners in %s: only the first, '%s', is used", len(ds.references), ds.root,
-                    ref.name)
-    t_ref, t_tgt = ref.stamps_ns * 1e-9, tgt.stamps_ns * 1e-9
+    if len(refs) > 1:
+        log.info("%d reference scanners in %s: all in the map frame of the first, '%s'; each target frame is timed "
+                 "by the reference that sees it best", len(refs), ds.root, refs[0].name)
+    t_ref = np.concatenate([r.stamps_ns for r in refs]) * 1e-9
+    t_ref0, t_ref1 = float(t_ref.min()), float(t_ref.max())
+    t_tgt = tgt.stamps_ns * 1e-9
     margin = 1.0  # s: the clock-offset prior's range and more
-    inside = float(np.mean((t_tgt >= t_ref[0] - margin) & (t_tgt <= t_ref[-1] + margin)))
+    inside = float(np.mean((t_tgt >= t_ref0 - margin) & (t_tgt <= t_ref1 + margin)))
     if inside < 0.5:
         log.warning("only %.0f %% of the target's frames lie within the reference's time span (%.3f-%.3f s, +-%g s): "
-                    "frames outside it are unverifiable", 100 * inside, t_ref[0], t_ref[-1], margin)
-    report = {"reference_span_s": [float(t_ref[0]), float(t_ref[-1])], "target_span_s": [float(t_tgt[0]),
-              float(t_tgt[-1])], "target_frames_within_reference_span": inside, "span_margin_s": margin,
-              "references": len(ds.references), "targets": len(ds.targets)}
-    if tgt.gnss is not None and len(tgt.gnss) and ref.info.T_world_sensor is not None:
-        d = float(np.median(np.linalg.norm(tgt.gnss.xyz - ref.info.T_world_sensor[:3, 3], axis=1)))
+                    "frames outside it are unverifiable", 100 * inside, t_ref0, t_ref1, margin)
+    report = {"reference_span_s": [t_ref0, t_ref1], "target_span_s": [float(t_tgt[0]), float(t_tgt[-1])],
+              "target_frames_within_reference_span": inside, "span_margin_s": margin,
+              "references": len(refs), "targets": len(ds.targets)}
+    placed = [r for r in refs if r.info.T_world_sensor is not None]
+    if tgt.gnss is not None and len(tgt.gnss) and placed:
+        dist = {r.name: float(np.median(np.linalg.norm(tgt.gnss.xyz - r.info.T_world_sensor[:3, 3], axis=1)))
+                for r in placed}
+        near = min(dist, key=dist.get)
+        d = dist[near]
         if d > GNSS_MAX_DISTANCE_M:
-            log.warning("the target's GNSS fixes lie %.0f m (median) from the reference '%s': wrong CRS or wrong "
-                        "fixes? Frames cannot be verified that far away", d, ref.name)
+            log.warning("the target's GNSS fixes lie %.0f m (median) from the reference '%s'%s: wrong CRS or wrong "
+                        "fixes? Frames cannot be verified that far away", d, near,
+                        " (the nearest)" if len(placed) > 1 else "")
         report["gnss_median_distance_to_reference_m"] = d
     return report
 
@@ -192,9 +198,12 @@ def navigation(ds: Dataset, T_map_world: np.ndarray, target: Recording | None = 
 
 
 def _rig_observations(init, sigma: float) -> list[tuple[float, np.ndarray, float]]:
-    if init.rig is None:
-        return []
-    return [(float(c.t), np.asarray(c.centroid, float), sigma) for c in init.rig.clusters]
+    """The rig's centroids as every reference saw it: (reference time, map-frame position, sigma)."""
+    return [(float(c.t), np.asarray(c.centroid, float), sigma) for c in init.rig_sightings]
+
+
+def _neighbour_rig_ids(init) -> list[list[int] | None]:
+    return [None if r is None else r.track_ids for r in init.neighbour_rigs]
 
 
 def _placer(nav: Navigation, factors: FactorConfig, cfg: SyncConfig):
@@ -283,6 +292,7 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
                 cfg.similarity,
                 modes=(cfg.variant,),
                 rig_track_ids=init.rig.track_ids if init.rig else None,
+                neighbour_rig_ids=_neighbour_rig_ids(init),
                 placement=_placer(nav, cfg.smoother.factors, cfg),
                 probes=[_probe(nav, init, s + o, cfg) for s, o in zip(tgt.stamps, offsets, strict=True)],
                 progress=progress,
@@ -339,7 +349,8 @@ class OnlineStream:
         self.timings = timings if timings is not None else Timings()
         self.sync = OnlineSynchronizer(cfg.online, nav, initial_pose=init.T_map_sensor[0])
         self.map_cloud = prepare_map(ref, cfg.similarity.pose)
-        self.sim = TimeSimilarity(ref, cfg.similarity.time, init.rig.track_ids if init.rig else None)
+        self.sim = time_similarity(ref, cfg.similarity.time, init.rig.track_ids if init.rig else None,
+                                   _neighbour_rig_ids(init))
         self.place = _placer(nav, cfg.online.factors, cfg)
         self._rig_obs = sorted(_rig_observations(init, cfg.rig_sigma), key=lambda o: o[0])
         self._i_rig = 0
@@ -383,7 +394,7 @@ class OnlineStream:
         with timings.timer("frame.similarity"):
             self.sim.observe(pose)  # online the persistence filter sees only past frames
             if not self.keep_history:
-                self.sim.persistence.forget_before(frame.index - cfg.similarity.time.persistence_frames)
+                self.sim.forget_before(frame.index - cfg.similarity.time.persistence_frames)
             lik = self.sim.curve(pose, cfg.variant, window=pred.window, placement=self.place(pose))
         with timings.timer("frame.update"):
             est = self.sync.push_target(_measurements(pose, rel, lik, cfg))
@@ -488,7 +499,7 @@ def synchronise(
     inputs = check_inputs(ds)
     if reference_model is None:
         with timings.timer("stages_a_c.reference"):
-            ref = build_reference_model(ds.reference, cfg.pipeline, progress=progress)
+            ref = build_reference_models(ds.references, cfg.pipeline, progress=progress)
     else:
         ref = reference_model
     with timings.timer("stages_a_c.target"):
@@ -508,7 +519,7 @@ def synchronise(
     cov = np.stack([e.pose_covariance if e.pose_covariance is not None else np.full((6, 6), np.nan) for e in estimates])
     info = {
         "initial_pose_method": init.method,
-        "rig_sightings": 0 if init.rig is None else len(init.rig.clusters),
+        "rig_sightings": len(init.rig_sightings),
         "basemap": repr(ref.basemap),
         "inputs": inputs,
         **extra,

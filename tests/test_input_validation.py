@@ -133,15 +133,15 @@ def test_what_runs_but_deserves_a_look_is_reported(tmp_path, caplog):
             w.write_frame("tgt", make_frame(50, stamp_ns=3600 * 10**9 + k * 10**8, seed=k + 3))  # an hour later
     t = 3600.0 + 0.1 * np.arange(4)
     write_gnss_csv(root / "tgt" / "gnss.csv", GnssSeries(t, np.tile([50_000.0, 0.0, 0.0], (4, 1)), np.full(4, 0.02)))
-    with caplog.at_level("WARNING"):
+    with caplog.at_level("INFO"):
         report = check_inputs(load_dataset(root))
     assert report["target_frames_within_reference_span"] == 0.0 and report["references"] == 2
     assert report["target_span_s"][0] == pytest.approx(3600.0) and report["reference_span_s"][1] == pytest.approx(1.3)
     assert report["gnss_median_distance_to_reference_m"] == pytest.approx(50_000.0)
     text = caplog.text
-    assert "2 reference scanners" in text and "only the first, 'ref', is used" in text
+    assert "2 reference scanners" in text and "all in the map frame of the first, 'ref'" in text
     assert "0 % of the target's frames lie within the reference's time span" in text
-    assert "GNSS fixes lie 50000 m (median) from the reference 'ref'" in text
+    assert "GNSS fixes lie 50000 m (median) from the reference 'ref' (the nearest)" in text
 
 
 @pytest.mark.parametrize(

@@ -47,6 +47,7 @@ class OffsetLikelihood:
     position: np.ndarray | None = field(default=None, repr=False)
     refinement: TimeRefinement | None = field(default=None, repr=False)  # when the refinement was attempted
     seconds: float = 0.0
+    reference: str = ""  # the reference that gave the match, with several (guarantee.references); "" with one
 
     @property
     def t_est(self) -> float:

@@ -15,7 +15,7 @@ from lidar_fg.guarantee.deskew import twists_from_poses
 from lidar_fg.guarantee.likelihood import OffsetLikelihood
 from lidar_fg.guarantee.paper import PaperConfig, PaperTimeGuarantee
 from lidar_fg.guarantee.position import Placement, TargetPose, prepare_map, register_relative, register_target_frame
-from lidar_fg.guarantee.time_similarity import TimeSimilarity
+from lidar_fg.guarantee.references import time_similarity
 from lidar_fg.pipeline.run import ReferenceModel
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.registration import RegistrationResult
@@ -54,12 +54,14 @@ def run_sequence(
     placement: Callable[[TargetPose], Placement] | None = None,
     probes: list[np.ndarray | None] | None = None,
     progress: bool = False,
+    neighbour_rig_ids: list[list[int] | None] | None = None,
 ) -> SequenceResult:
     """Stage d over a target recording: register every frame against the base map (deskewed with the
     twist of the initial poses), relative poses, the persistence filter, then each mode's likelihood
-    (``placement(pose)``: where a frame lies for each candidate offset, see :meth:`TimeSimilarity.curve`;
+    (``placement(pose)``: where a frame lies for each candidate offset, see ``TimeSimilarity.curve``;
     ``probes``: per frame, map-frame basin probes or None, see :func:`register_target_frame`; ``progress``: a bar per
-    loop)."""
+    loop). With ``ref.neighbours`` (several references) the map is all their static maps and each frame's time
+    match the best of theirs (:mod:`lidar_fg.guarantee.references`; ``neighbour_rig_ids``: the rig's tracks in each)."""
     cfg = cfg or SimilarityConfig()
     frames = np.arange(len(target)) if frames is None else np.asarray(frames)
     map_cloud = prepare_map(ref, cfg.pose)
@@ -81,7 +83,7 @@ def run_sequence(
         rel.append(r)
     if poses:
         poses[-1].prepared = None  # nothing after stage d's registrations needs it (and it does not pickle)
-    sim = TimeSimilarity(ref, cfg.time, rig_track_ids)
+    sim = time_similarity(ref, cfg.time, rig_track_ids, neighbour_rig_ids)
     for p in poses:
         sim.observe(p)
     paper = PaperTimeGuarantee(ref, paper_cfg) if "paper" in modes else None

@@ -169,6 +169,11 @@ class TimeSimilarity:
             )
         self.persistence.add(pose.frame, pose.points_map[self._candidates(pose)])
 
+    def forget_before(self, frame: int) -> None:
+        """Let the persistence filter drop frames before ``frame`` (a long stream)."""
+        if self.persistence is not None:
+            self.persistence.forget_before(frame)
+
     def target_dynamic(self, pose: TargetPose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The target's dynamic part: candidates (see ``_candidates``) minus persistent voxels, in clusters.
 

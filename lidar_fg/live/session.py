@@ -35,7 +35,7 @@ from lidar_fg.integrity.spatial import FrameEvidence, ReferenceViews, frame_evid
 from lidar_fg.io.dataset import Dataset, load_dataset
 from lidar_fg.io.outputs import IntegrityRow, SyncRow, write_integrity_csv, write_sync_csv, write_trajectory_tum
 from lidar_fg.io.paths import mark_output
-from lidar_fg.pipeline.run import build_reference_model, initialise_target
+from lidar_fg.pipeline.run import build_reference_models, initialise_target
 from lidar_fg.sync import OnlineStream, SyncConfig, navigation
 from lidar_fg.types import Frame, FrameStatus, Recording
 
@@ -78,7 +78,7 @@ class LiveSession:
         if self.calibration is not None and not isinstance(self.calibration, Calibration):
             raise ConfigError(f"calibration must be a folder, a calibration.json or a Calibration, got "
                               f"{type(self.calibration).__name__}")
-        self.ref = build_reference_model(self.ds.reference, self.sync_cfg.pipeline, progress=progress)
+        self.ref = build_reference_models(self.ds.references, self.sync_cfg.pipeline, progress=progress)
         self.origin_world = invert(self.ref.T_map_world)[:3, 3]
         self.nav = navigation(self.ds, self.ref.T_map_world, self.target)
         self.views = ReferenceViews(self.ref, self.cfg.integrity)

@@ -68,11 +68,25 @@ class ReferenceModel:
     planes: list[Plane]
     ground_fill: np.ndarray  # ground points added where the reference left gaps
     timings: Timings
+    name: str = "reference"
+    # the dataset's other references, built in this model's map frame (:func:`build_reference_models`): their
+    # static maps join this one's for registration, their sweeps give time matches where they see the target
+    neighbours: list[ReferenceModel] = field(default_factory=list)
+
+    @property
+    def own_map_points(self) -> np.ndarray:
+        """This reference's static map: base-map voxel centroids plus the filled ground."""
+        return np.vstack([self.basemap.points, self.ground_fill])
 
     @property
     def map_points(self) -> np.ndarray:
-        """Static map for registration: base-map voxel centroids plus the filled ground."""
-        return np.vstack([self.basemap.points, self.ground_fill])
+        """Static map for registration: this reference's and its neighbours' (one map frame)."""
+        return np.vstack([self.own_map_points] + [n.own_map_points for n in self.neighbours])
+
+    @property
+    def all_references(self) -> list[ReferenceModel]:
+        """This model and its neighbours."""
+        return [self, *self.neighbours]
 
 
 @dataclass
@@ -86,16 +100,35 @@ class TargetInit:
     region: Region | None = None
     timings: Timings = field(default_factory=Timings)
     global_registration: GlobalRegistration | None = None  # fixed targets: hypotheses, score, ambiguity
+    neighbour_rigs: list[RigObservation | None] = field(default_factory=list)  # the rig as each neighbour sees it
+
+    @property
+    def rig_sightings(self) -> list[Cluster]:
+        """The rig's clusters as every reference saw it (reference-clock times, one map frame)."""
+        return [c for r in [self.rig, *self.neighbour_rigs] if r is not None for c in r.clusters]
 
 
-def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, progress: bool = False) -> ReferenceModel:
+def build_reference_models(refs: list[Recording], cfg: PipelineConfig | None = None,
+                           progress: bool = False) -> ReferenceModel:
+    """Stages a-c on every reference, all in the first one's map frame: the first's model with the others as
+    its :attr:`~ReferenceModel.neighbours`."""
+    if not refs:
+        raise InputError("dataset has no reference scanner")
+    first = build_reference_model(refs[0], cfg, progress)
+    first.neighbours = [build_reference_model(r, cfg, progress, T_map_world=first.T_map_world) for r in refs[1:]]
+    return first
+
+
+def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, progress: bool = False,
+                          T_map_world: np.ndarray | None = None) -> ReferenceModel:
     """Stages a-c on the reference: preprocess every frame, build the base map, detect and track moving
-    objects, fit ground and wall planes and fill ground gaps."""
+    objects, fit ground and wall planes and fill ground gaps. ``T_map_world``: the map frame (default: the
+    world shifted to the reference's rounded position, :func:`map_origin`)."""
     cfg = cfg or PipelineConfig()
     if not ref.info.is_reference or ref.info.T_world_sensor is None:
         raise InputError(f"scanner '{ref.name}' is not a surveyed reference")
     timings = Timings()
-    T_map_world = map_origin(ref.info.T_world_sensor)
+    T_map_world = map_origin(ref.info.T_world_sensor) if T_map_world is None else np.asarray(T_map_world, float)
     T_map_sensor = T_map_world @ ref.info.T_world_sensor
     origin = T_map_sensor[:3, 3]
     frames, times = [], ref.stamps.copy()  # reference clock = GNSS time: stamps are true times
@@ -134,7 +167,8 @@ def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, pro
              cfg.basemap.voxel_size, basemap.n_windows, n_moving, sum(len(c) for c in clusters), len(tracker.tracks),
              len(planes), len(fill), sum(v["total_ms"] for v in timings.summary().values()) / 1e3)
     return ReferenceModel(
-        T_map_world, T_map_sensor, frames, times, basemap, moving, clusters, tracker.tracks, planes, fill, timings
+        T_map_world, T_map_sensor, frames, times, basemap, moving, clusters, tracker.tracks, planes, fill, timings,
+        name=ref.name,
     )
 
 
@@ -154,8 +188,9 @@ def initialise_target(
         with timings.timer("locate.rig"):
             gnss_map = gnss_in_map(tgt.gnss, ref.T_map_world)
             rig = identify_rig(ref.tracks, gnss_map, cfg.locate)
+            others = [identify_rig(n.tracks, gnss_map, cfg.locate) for n in ref.neighbours]
         poses = np.stack([pose_from_gnss_ahrs(s, 0.0, gnss_map, tgt.ahrs, tgt.info.gnss_lever_arm) for s in tgt.stamps])
-        init = TargetInit(poses, "gnss_ahrs", rig=rig, timings=timings)
+        init = TargetInit(poses, "gnss_ahrs", rig=rig, timings=timings, neighbour_rigs=others)
     elif tgt.info.T_world_sensor is not None:
         init = TargetInit(np.tile(ref.T_map_world @ tgt.info.T_world_sensor, (K, 1, 1)), "given", timings=timings)
     else:
@@ -185,5 +220,5 @@ def initialise_target(
     how = {"gnss_ahrs": "GNSS and AHRS at the raw stamps", "given": "the fixed pose in scanner.json",
            "global_registration": f"global registration against the base map (fitness {init.fitness:.2f})"}
     log.info("target '%s': %d frames; initial poses from %s%s", tgt.name, K, how.get(init.method, init.method),
-             "" if init.rig is None else f"; its rig seen by the reference {len(init.rig.clusters)} times")
+             "" if not init.rig_sightings else f"; its rig seen by the references {len(init.rig_sightings)} times")
     return init

@@ -1,0 +1,60 @@
+"""Time matches against several references at once (a dataset with more than one reference scanner).
+
+Every reference model lives in one map frame (:func:`~lidar_fg.pipeline.run.build_reference_models`). Each
+scores a registered target frame with its own moving objects, only where it observes (its region) and only
+with the points its own static map does not explain; a reference that does not see the target's surroundings
+gives an uninformative curve. The frame's match is the most precise informative one (smallest sigma), so a
+target that drives from one reference's coverage into another's keeps one clock: its variables are the same,
+only the reference that times it changes. Frames no reference covers stay uninformative (``unverifiable``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from lidar_fg.guarantee.config import TimeConfig
+from lidar_fg.guarantee.likelihood import OffsetLikelihood
+from lidar_fg.guarantee.position import TargetPose
+from lidar_fg.guarantee.time_similarity import TimeSimilarity
+
+
+class MultiSimilarity:
+    """:class:`TimeSimilarity` over a model and its neighbours, with the interface the sync loops use."""
+
+    def __init__(self, ref, cfg: TimeConfig | None = None, rig_track_ids: list[list[int] | None] | None = None):
+        refs = ref.all_references
+        ids = list(rig_track_ids or []) + [None] * (len(refs) - len(rig_track_ids or []))
+        self.sims = [TimeSimilarity(r, cfg, i) for r, i in zip(refs, ids, strict=False)]
+        self.names = [r.name for r in refs]
+
+    @property
+    def persistence(self):
+        return self.sims[0].persistence
+
+    def observe(self, pose: TargetPose) -> None:
+        for s in self.sims:
+            s.observe(pose)
+
+    def forget_before(self, frame: int) -> None:
+        for s in self.sims:
+            s.forget_before(frame)
+
+    def curve(self, pose: TargetPose, variant: str = "continuous", window=None, frames=None,
+              placement=None) -> OffsetLikelihood:
+        """Each reference's curve (``frames``: indices of the first reference's sweeps, the others use all); the
+        most precise informative one, else the one with the most dynamic target points in its view."""
+        liks = [s.curve(pose, variant, window, frames if i == 0 else None, placement) for i, s in enumerate(self.sims)]
+        good = [i for i, lk in enumerate(liks) if lk.informative]
+        best = (min(good, key=lambda i: liks[i].sigma) if good
+                else max(range(len(liks)), key=lambda i: liks[i].n_target))
+        out = dataclasses.replace(liks[best], reference=self.names[best])
+        out.seconds = sum(lk.seconds for lk in liks)
+        return out
+
+
+def time_similarity(ref, cfg: TimeConfig | None = None, rig_track_ids=None, neighbour_rig_ids=None):
+    """A :class:`TimeSimilarity` for one reference, a :class:`MultiSimilarity` when ``ref`` has neighbours
+    (``neighbour_rig_ids``: per neighbour, its track ids of the target's rig)."""
+    if not getattr(ref, "neighbours", None):
+        return TimeSimilarity(ref, cfg, rig_track_ids)
+    return MultiSimilarity(ref, cfg, [rig_track_ids, *(neighbour_rig_ids or [])])
