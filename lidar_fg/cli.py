@@ -258,7 +258,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    from lidar_fg.integrity import DetectConfig, detect, write_detect_outputs
+    from lidar_fg.integrity import DetectConfig, detect
     from lidar_fg.io.dataset import load_dataset
 
     cfg = DetectConfig.load(args.config) if args.config else DetectConfig()
@@ -287,16 +287,28 @@ def cmd_detect(args: argparse.Namespace) -> int:
                 log.warning("calibration %s was fitted with another configuration of the tested statistics (%s%s): "
                             "its nulls may not hold for these", calibration.source, "; ".join(changed[:5]),
                             f"; and {len(changed) - 5} more" if len(changed) > 5 else "")
-        run = detect(ds, cfg, progress=not args.quiet, calibration=calibration)
-        paths = write_detect_outputs(args.out, run)
-        if args.mcap:
-            paths["mcap"] = _write_mcap(args.out, run.sync, run.rows)
-    s = run.summary()
-    print(f"{len(run.rows)} target frames at family-wise alpha {cfg.integrity.alpha}: {s['counts']}")
-    cal = run.calibration
-    print("  nulls: " + ("fitted on this sequence (self-calibration)" if cal.source == "self" else cal.source)
-          + (f"; fitted here: {', '.join(cal.self_fitted)}" if cal.self_fitted else ""))
-    print(f"  frames flagged by test: {s['frames_flagged_by_test']}")
+        names = args.target or [r.name for r in ds.targets]
+        if len(names) > 1 and args.report:
+            raise InputError("--report covers one target; add --target NAME (the targets: " + ", ".join(names) + ")")
+        runs = {}
+        if len(names) == 1:
+            runs[names[0]] = detect(ds.select(names[0]) if len(ds.targets) > 1 else ds, cfg, progress=not args.quiet,
+                                    calibration=calibration)
+        else:  # the reference model built once for every target, each target's stream synchronised, then judged
+            from lidar_fg.fleet import synchronise_targets
+
+            syncs = synchronise_targets(ds, mode=cfg.mode, cfg=cfg.sync, targets=names, progress=not args.quiet)
+            for n, srun in syncs.items():
+                runs[n] = detect(ds.select(n), cfg, progress=not args.quiet, sync_run=srun, calibration=calibration)
+        paths = _write_detect_targets(args.out, runs, args.mcap)
+    for n, run in runs.items():
+        s = run.summary()
+        print(f"{n + ': ' if len(runs) > 1 else ''}{len(run.rows)} target frames at family-wise alpha "
+              f"{cfg.integrity.alpha}: {s['counts']}")
+        cal = run.calibration
+        print("  nulls: " + ("fitted on this sequence (self-calibration)" if cal.source == "self" else cal.source)
+              + (f"; fitted here: {', '.join(cal.self_fitted)}" if cal.self_fitted else ""))
+        print(f"  frames flagged by test: {s['frames_flagged_by_test']}")
     for k, v in paths.items():
         print(f"  {k:14s} {v}")
     if args.report:
@@ -304,6 +316,33 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
         print(f"  {'report':14s} {write_report(args.out, args.dataset)}")
     return 0
+
+
+def _write_detect_targets(out: str, runs: dict, mcap: bool) -> dict[str, Path]:
+    """One detect run's outputs in OUT, or several targets' in OUT/<target>/ with OUT/summary.json over all."""
+    from lidar_fg.integrity import write_detect_outputs
+    from lidar_fg.io.outputs import write_summary
+    from lidar_fg.io.paths import mark_output
+
+    if len(runs) == 1:
+        run = next(iter(runs.values()))
+        paths = write_detect_outputs(out, run)
+        if mcap:
+            paths["mcap"] = _write_mcap(out, run.sync, run.rows)
+        return paths
+    run_id = mark_output(out, "detect", files=(), complete=False)
+    paths = {}
+    for n, run in runs.items():
+        write_detect_outputs(Path(out) / n, run)
+        if mcap:
+            _write_mcap(Path(out) / n, run.sync, run.rows)
+        paths[n] = Path(out) / n
+    summary = {"dataset": str(next(iter(runs.values())).sync.dataset.root), "targets": list(runs),
+               "per_target": {n: {"target_frames": len(r.rows), "counts": r.summary()["counts"]}
+                              for n, r in runs.items()}}
+    paths["summary"] = write_summary(Path(out) / "summary.json", summary)
+    mark_output(out, "detect", files=paths.values(), run_id=run_id)
+    return paths
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
@@ -524,6 +563,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "folder, or its calibration.json; default: fitted on this dataset (self-calibration)")
     s.add_argument("--report", action="store_true", help="also write OUT/report.html")
     s.add_argument("--mcap", action="store_true", help="also write OUT/results.mcap for Foxglove (docs/live.md)")
+    s.add_argument("--target", action="append", metavar="NAME",
+                   help="judge only this target (repeatable; default: every target, each into OUT/<target>/ when "
+                        "there are several)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     _bag_topic_arguments(s, on_the_fly=True)
     s.set_defaults(func=cmd_detect)

@@ -128,6 +128,7 @@ class SyncRun:
         per_frame = {k: v for k, v in self.timings.summary().items() if v["n"] >= len(self.rows) // 2}
         return {
             "dataset": str(self.dataset.root),
+            "target": self.dataset.target.name,
             "mode": self.mode,
             "method": self.method,
             "target_frames": len(self.rows),

@@ -103,12 +103,14 @@ class Dataset:
 
     def select(self, target: str | None = None, reference: str | None = None) -> Dataset:
         """A view with one target (``target``: its name; default the first) and the references (``reference``:
-        only that one). Frames stay on disk; the view's truth is ``truth/<target>/`` when the simulator wrote one
-        per target (several targets), else ``truth/``."""
+        only that one). Frames stay on disk; the view's truth is ``truth/<target>/`` (the simulator writes one per
+        target when there are several); ``truth/`` itself counts as the first target's only."""
         tgt = self._named(target, self.targets, "target") if target is not None else self.target
         refs = [self._named(reference, self.references, "reference")] if reference is not None else self.references
         per_target = self.root / "truth" / tgt.name
-        truth_root = per_target if (per_target / "frames.csv").is_file() else self.truth_root
+        # truth/ itself is the first target's; another target's truth is truth/<target>/ or none at all
+        first = tgt is self.target
+        truth_root = per_target if (per_target / "frames.csv").is_file() or not first else self.truth_root
         keep = {r.name for r in refs} | {tgt.name}
         recordings = {n: r for n, r in self.recordings.items() if n in keep}
         return Dataset(self.root, self.name, recordings, self.crs, self.meta, truth_root)

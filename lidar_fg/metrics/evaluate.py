@@ -33,11 +33,16 @@ def _stats(a: np.ndarray) -> dict[str, float]:
     }
 
 
-def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
-    """Metrics of one sync run against ground truth."""
+def evaluate_run(dataset: str | Path, out: str | Path, target: str | None = None) -> dict:
+    """Metrics of one sync run against ground truth; of every target's (``OUT/<target>/``, against
+    ``truth/<target>/``) when the run synchronised several (:func:`evaluate_targets`)."""
     ds = load_dataset(dataset)
-    truth = ds.require_truth("only simulated or attacked datasets can be evaluated")
     out = Path(out)
+    if target is None and len(ds.targets) > 1 and not (out / "sync.csv").is_file():
+        return evaluate_targets(ds, out)
+    if target is not None or len(ds.targets) > 1:
+        ds = ds.select(target)
+    truth = ds.require_truth("only simulated or attacked datasets can be evaluated")
     rows = read_sync_csv(out / "sync.csv")
     tf = truth.frames
     if "offset_true" not in tf:  # e.g. an attacked real recording: attack truth only
@@ -107,8 +112,36 @@ def evaluate_run(dataset: str | Path, out: str | Path) -> dict:
     return res
 
 
+def evaluate_targets(ds, out: Path) -> dict:
+    """:func:`evaluate_run` of each target's folder ``OUT/<target>/``; the median and worst target next to each other
+    (offset RMSE after convergence, ms) in ``OUT/eval.json``."""
+    missing = [r.name for r in ds.targets if not (out / r.name / "sync.csv").is_file()]
+    if len(missing) == len(ds.targets):
+        raise InputError(f"no sync.csv, nor one per target ({', '.join(missing)}): not a sync or detect output", out)
+    per = {r.name: evaluate_run(ds.root, out / r.name, r.name) for r in ds.targets if r.name not in missing}
+    rmse = {n: r["offset_ms_after_convergence"]["rmse"] for n, r in per.items() if "offset_ms_after_convergence" in r}
+    finite = {n: v for n, v in rmse.items() if np.isfinite(v)}
+    worst = max(finite, key=finite.get) if finite else None
+    res = {"dataset": str(ds.root), "out": str(out), "targets": per, "missing_targets": missing,
+           "offset_rmse_ms": {"median": float(np.median(list(finite.values()))) if finite else float("nan"),
+                              "worst": finite.get(worst, float("nan")), "worst_target": worst,
+                              "targets_without_converged_frames": sorted(set(rmse) - set(finite))},
+           "frames": int(sum(r["frames"] for r in per.values()))}
+    write_summary(out / "eval.json", res)
+    return res
+
+
 def format_eval(res: dict) -> str:
     """The text ``lidar-fg eval`` prints for the result of :func:`evaluate_run`."""
+    if "targets" in res:
+        o = res["offset_rmse_ms"]
+        lines = [f"{len(res['targets'])} targets, {res['frames']} frames; offset RMSE after convergence: median "
+                 f"{o['median']:.2f} ms, worst {o['worst']:.2f} ms ({o['worst_target']})"]
+        if res["missing_targets"]:
+            lines.append(f"  no output for: {', '.join(res['missing_targets'])}")
+        for name, r in res["targets"].items():
+            lines.append(f"[{name}]\n  " + format_eval(r).replace("\n", "\n  "))
+        return "\n".join(lines)
     text = (_format_sync(res) if res.get("sync_truth", True) else
             f"frames {res['frames']}: no clock-offset or pose truth (attack truth only), sync metrics skipped")
     if "integrity" in res:

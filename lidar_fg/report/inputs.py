@@ -155,7 +155,10 @@ def load_report_inputs(out: str | Path, dataset: str | Path | None = None) -> Re
 
     inp.dataset = _resolve_dataset(out, dataset, inp.summary, notes)
     if inp.dataset is not None:
-        inp.truth_attack, inp.offset_true = frame_truth(inp.dataset / "truth", n, notes)
+        target = inp.summary.get("target") if isinstance(inp.summary, dict) else None
+        per_target = inp.dataset / "truth" / target if isinstance(target, str) and target else None
+        truth_dir = per_target if per_target is not None and (per_target / "frames.csv").is_file() else None
+        inp.truth_attack, inp.offset_true = frame_truth(truth_dir or inp.dataset / "truth", n, notes)
     return inp
 
 
