@@ -14,6 +14,7 @@ from lidar_fg.bench import (  # noqa: F401  (each registers its benchmarks on im
     calibration_bench,
     estimation_bench,
     fault_bench,
+    fleet_bench,
     generality_bench,
     integrity_bench,
     integrity_real_bench,

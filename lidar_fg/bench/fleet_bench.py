@@ -1,0 +1,160 @@
+"""City scale: many targets and several references, serially and on Dask (``lidar-fg bench fleet.city``).
+
+One simulated ``city`` (several references, ten or more targets) on an evaluation seed: the reference models are
+built once (time, pickled size: what a Dask scatter sends to each worker), then every target is synchronised
+serially, on a LocalCluster of 1 and of 2 workers; the Dask results must equal the serial ones row for row. Per
+target: offset RMSE after convergence against truth, which references timed its frames and whether its clock held
+where the timing reference changed. The figures feed the capacity plan in bench.md (:func:`fleet_markdown`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+import time
+
+import numpy as np
+
+from lidar_fg.bench.registry import BenchContext, benchmark
+from lidar_fg.io.dataset import load_dataset
+from lidar_fg.metrics.evaluate import evaluate_run
+
+EVAL_SEED = 1001
+
+
+def _rows_equal(a, b) -> bool:
+    """Two runs' sync rows identical (NaN equal to NaN)."""
+    if len(a.rows) != len(b.rows):
+        return False
+    for ra, rb in zip(a.rows, b.rows, strict=True):
+        for x, y in zip(dataclasses.astuple(ra), dataclasses.astuple(rb), strict=True):
+            if isinstance(x, float) and isinstance(y, float):
+                if not (x == y or (np.isnan(x) and np.isnan(y))):
+                    return False
+            elif x != y:
+                return False
+    return True
+
+
+def _crossings(run, truth_offset: np.ndarray) -> dict:
+    """Which references timed the target's informative frames, and the offset error on both sides of each change
+    of timing reference (ms): a target that leaves one reference for another keeps its clock when these are alike."""
+    liks = run.sequence.likelihoods[run.cfg.variant] if run.sequence is not None else []
+    by = [lk.reference or "" for lk in liks]
+    informative = [bool(lk.informative) for lk in liks]
+    used = {}
+    for r, i in zip(by, informative, strict=True):
+        if i:
+            used[r] = used.get(r, 0) + 1
+    err = (np.array([row.offset for row in run.rows]) - truth_offset) * 1e3
+    changes = []
+    last = None
+    for k, (r, i) in enumerate(zip(by, informative, strict=True)):
+        if not i:
+            continue
+        if last is not None and r != last[1]:
+            changes.append({"frame": k, "from": last[1], "to": r, "error_before_ms": float(err[last[0]]),
+                            "error_after_ms": float(err[k])})
+        last = (k, r)
+    return {"matches_by_reference": used, "reference_changes": changes}
+
+
+def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
+    from lidar_fg.fleet import synchronise_targets
+    from lidar_fg.pipeline.run import build_reference_models
+    from lidar_fg.sim import simulate
+    from lidar_fg.sync import SyncConfig
+
+    with ctx.timer("simulate"):
+        root = simulate("city", out=ctx.tmp / "city", frames=frames, seed=seed, progress=False)
+    ds = load_dataset(root)
+    cfg = SyncConfig()
+    with ctx.timer("reference_models"):
+        ref = build_reference_models(ds.references, cfg.pipeline)
+    model_bytes = len(pickle.dumps(ref, protocol=pickle.HIGHEST_PROTOCOL))
+    frame_bytes = [p.stat().st_size for r in ds.targets for p in (r.where).iterdir()]
+    t0 = time.perf_counter()
+    serial = synchronise_targets(ds, cfg=cfg)
+    wall = {"serial": time.perf_counter() - t0}
+    identical = {}
+    for n in ((1,) if ctx.quick else (1, 2)):
+        t0 = time.perf_counter()
+        runs = synchronise_targets(ds, cfg=cfg, workers=n)
+        wall[f"dask_{n}"] = time.perf_counter() - t0
+        identical[f"dask_{n}"] = all(_rows_equal(serial[k], runs[k]) for k in serial)
+    per_target = {}
+    for name, run in serial.items():
+        ev = evaluate_run(root, _write(ctx, name, run), name)
+        truth = ds.select(name).truth().frames["offset_true"]
+        per_target[name] = {"frames": len(run.rows), "sync_s": run.info["sync_s"],
+                            "status_counts": run.summary()["status_counts"],
+                            "offset_rmse_ms": ev["offset_ms_after_convergence"]["rmse"],
+                            "offset_nees": ev["nees_offset_mean"],
+                            "position_rmse_m": ev["translation_m"]["rmse"], **_crossings(run, truth)}
+    rmse = np.array([p["offset_rmse_ms"] for p in per_target.values()], float)
+    n_frames = sum(p["frames"] for p in per_target.values())
+    per_frame_s = [p["sync_s"] / p["frames"] for p in per_target.values()]
+    return {
+        "seed": seed, "frames_per_target": frames, "references": len(ds.references), "targets": len(ds.targets),
+        "target_frames": n_frames, "wall_s": wall, "identical_to_serial": identical,
+        "throughput_frames_per_s": {k: n_frames / v for k, v in wall.items()},
+        "reference_model_s": float(np.median(ctx.samples["reference_models"])),
+        "reference_model_mb": model_bytes / 1e6,
+        "reference_model_mb_per_reference": model_bytes / 1e6 / len(ds.references),
+        "target_frame_file_kb_median": float(np.median(frame_bytes)) / 1e3,
+        "stream_s_per_frame": {"median": float(np.median(per_frame_s)), "max": float(np.max(per_frame_s))},
+        "offset_rmse_ms": {"median": float(np.nanmedian(rmse)) if np.isfinite(rmse).any() else None,
+                           "worst": float(np.nanmax(rmse)) if np.isfinite(rmse).any() else None,
+                           "targets_without_converged_frames": int(np.sum(~np.isfinite(rmse)))},
+        "per_target": per_target,
+    }
+
+
+def _write(ctx: BenchContext, name: str, run):
+    from lidar_fg.sync import write_outputs
+
+    out = ctx.tmp / "out" / name
+    write_outputs(out, run)
+    return out
+
+
+def fleet_markdown(results: dict) -> str:
+    e = results.get("benchmarks", {}).get("fleet.city", {}).get("metrics")
+    if not e or "wall_s" not in e:
+        return ""
+    lines = [f"City seed {e['seed']}: {e['references']} references, {e['targets']} targets x "
+             f"{e['frames_per_target']} frames ({e['target_frames']} target frames).", "",
+             "| run | wall s | target frames / s | identical to serial |", "|---|---|---|---|"]
+    for k, v in e["wall_s"].items():
+        lines.append(f"| {k} | {v:.1f} | {e['throughput_frames_per_s'][k]:.2f} | "
+                     f"{e['identical_to_serial'].get(k, '-')} |")
+    o = e["offset_rmse_ms"]
+    lines += ["", f"Offset RMSE after convergence over targets: median {o['median']} ms, worst {o['worst']} ms; "
+                  f"{o['targets_without_converged_frames']} targets with no converged frame.", "",
+              "| target | frames | status | offset RMSE ms | NEES | matches by reference | reference changes "
+              "(error before -> after, ms) |", "|---|---|---|---|---|---|---|"]
+    for name, p in e["per_target"].items():
+        ch = "; ".join(f"{c['from'] or '-'}->{c['to'] or '-'} @{c['frame']}: {c['error_before_ms']:.1f}->"
+                       f"{c['error_after_ms']:.1f}" for c in p["reference_changes"]) or "-"
+        lines.append(f"| {name} | {p['frames']} | {p['status_counts']} | {p['offset_rmse_ms']:.1f} | "
+                     f"{p['offset_nees']:.2f} | {p['matches_by_reference']} | {ch} |")
+    # capacity plan from the measured figures (a 10 Hz target, one stream per core)
+    s = e["stream_s_per_frame"]["median"]
+    refs, targets, hz = 50, 1000, 10.0
+    cores = targets * hz * s
+    lines += ["", "Capacity plan (from these figures; one single-threaded stream per core, offline cost per frame "
+              f"{s * 1e3:.0f} ms median on this machine): {targets} targets at {hz:g} Hz need "
+              f"{targets} x {hz:g} x {s:.3f} s = **{cores:.0f} cores** to keep up; each worker holds the reference "
+              f"models of the references its targets pass ({e['reference_model_mb_per_reference']:.0f} MB each for "
+              f"{e['frames_per_target'] / 10:.0f} s of reference sweeps; {refs} references: "
+              f"{refs * e['reference_model_mb_per_reference'] / 1e3:.1f} GB if one worker held them all). Per target "
+              f"frame a worker reads one frame file ({e['target_frame_file_kb_median']:.0f} kB median, from the "
+              "shared file system) and returns one row (~200 bytes); the models cross the network once per worker."]
+    return "\n".join(lines) + "\n"
+
+
+@benchmark("fleet.city", "every target of a simulated city (several references), serially and on Dask: identical "
+           "results, throughput against workers, per-stream cost, reference model size", report=fleet_markdown)
+def _(ctx: BenchContext) -> dict:
+    seed = ctx.seeds[0] if ctx.seeds else EVAL_SEED
+    return fleet_city(ctx, seed, ctx.frames or (10 if ctx.quick else 40))
