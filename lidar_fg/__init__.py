@@ -17,6 +17,9 @@ A complete run, on a small simulated recording (any dataset folder will do, ``do
     lidar_fg.write_detect_outputs("out_detect", checked)  # integrity.csv, tests.csv, calibration.json, ...
     lidar_fg.write_report("out_detect", dataset=path)     # out_detect/report.html
 
+Several targets (a fleet) and several references: :func:`synchronise_targets` (serially, or one Dask task per
+target with ``workers=N``) and :func:`write_fleet_outputs` (``OUT/<target>/``; ``docs/scale.md``).
+
 Live use, one frame at a time: :class:`LiveSession` (push a frame, get its estimate and verdict; a ROS 2 adapter
 over Zenoh in :mod:`lidar_fg.live.zenoh_ros2`, ``docs/live.md``); the estimator alone: :class:`OnlineSynchronizer`
 with :class:`FrameMeasurements` (``docs/estimation.md``). The command line (``lidar-fg --help``) is a thin layer
@@ -43,6 +46,8 @@ _LAZY = {
     "SyncConfig": "lidar_fg.sync",
     "synchronise": "lidar_fg.sync",
     "write_outputs": "lidar_fg.sync",
+    "synchronise_targets": "lidar_fg.fleet",
+    "write_fleet_outputs": "lidar_fg.fleet",
     "DetectConfig": "lidar_fg.integrity",
     "detect": "lidar_fg.integrity",
     "write_detect_outputs": "lidar_fg.integrity",

@@ -2,7 +2,7 @@
 
 Every reference model lives in one map frame (:func:`~lidar_fg.pipeline.run.build_reference_models`). Each
 scores a registered target frame with its own moving objects, only where it observes (its region) and only
-with the points its own static map does not explain; a reference that does not see the target's surroundings
+with the points no reference's static map explains; a reference that does not see the target's surroundings
 gives an uninformative curve. The frame's match is the most precise informative one (smallest sigma), so a
 target that drives from one reference's coverage into another's keeps one clock: its variables are the same,
 only the reference that times it changes. Frames no reference covers stay uninformative (``unverifiable``).
@@ -25,6 +25,8 @@ class MultiSimilarity:
         refs = ref.all_references
         ids = list(rig_track_ids or []) + [None] * (len(refs) - len(rig_track_ids or []))
         self.sims = [TimeSimilarity(r, cfg, i) for r, i in zip(refs, ids, strict=False)]
+        for s in self.sims:  # a target point any reference maps as static is static for all of them
+            s.other_maps = [r.basemap for r in refs if r is not s.ref]
         self.names = [r.name for r in refs]
 
     @property

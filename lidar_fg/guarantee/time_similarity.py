@@ -98,6 +98,7 @@ class TimeSimilarity:
         # _allowed and their sweep mid-times sorted by mid-time (built by frames_near)
         self._allowed_by_mid: tuple[np.ndarray, np.ndarray] | None = None
         self.ref_region = Region.from_points(ref.basemap.points, self.cfg.region_cell_m)
+        self.other_maps: list = []  # other references' base maps in the same map frame (guarantee.references)
         self.origin = ref.T_map_sensor[:3, 3]
         vel = self._track_velocities()
         self.dyn: list[_RefFrameDyn] = []
@@ -152,6 +153,9 @@ class TimeSimilarity:
         cfg = self.cfg
         P = pose.points_map
         m = ~self.ref.basemap.static_mask(P) & self.ref_region.contains(P)
+        for other in self.other_maps:  # with several references: static in any reference's map is not dynamic
+            mm = np.flatnonzero(m)
+            m[mm[other.static_mask(P[mm])]] = False
         g = self.ref.basemap.ground
         if g is not None and cfg.min_clearance_m > 0:
             h = g.height_at(P[m])
