@@ -42,7 +42,9 @@ class PreparedFrame:
     """A frame after preprocessing.
 
     ``points`` are in the output frame (``map`` for a reference, ``level`` for a target); ``index``
-    maps them back to the original frame's points (so per-point time and labels follow).
+    maps them back to the original frame's points (so per-point time and labels follow). A reference's
+    prepared frame keeps its kept points' times (``point_t``) and the frame's metadata, not its raw points:
+    the reference model holds every sweep, and the raw clouds were two thirds of its memory.
     """
 
     frame: Frame
@@ -50,9 +52,12 @@ class PreparedFrame:
     index: np.ndarray
     T_out_sensor: np.ndarray
     ground: GroundPlane | None = None
+    point_t: np.ndarray | None = None  # per kept point: time since the stamp (s); None: from ``frame``
 
     @property
     def t(self) -> np.ndarray | None:
+        if self.point_t is not None:
+            return self.point_t
         return None if self.frame.t is None else self.frame.t[self.index]
 
     def __len__(self) -> int:
@@ -176,7 +181,10 @@ def _select(frame: Frame, cfg: PreprocessConfig) -> np.ndarray:
 def preprocess_reference(frame: Frame, T_map_sensor: np.ndarray, cfg: PreprocessConfig) -> PreparedFrame:
     """Reference frame -> map frame with its surveyed pose; range restriction and voxelisation."""
     idx = _select(frame, cfg)
-    return PreparedFrame(frame, transform_points(T_map_sensor, frame.points[idx]), idx, T_map_sensor)
+    point_t = None if frame.t is None else frame.t[idx]
+    meta = Frame(np.zeros((0, 3)), frame.stamp_ns, frame.scanner, index=frame.index, source=frame.source,
+                 n_invalid=frame.n_invalid)  # the raw points are not kept (see PreparedFrame)
+    return PreparedFrame(meta, transform_points(T_map_sensor, frame.points[idx]), idx, T_map_sensor, point_t=point_t)
 
 
 def preprocess_target(frame: Frame, cfg: PreprocessConfig, level: bool = True) -> PreparedFrame:
