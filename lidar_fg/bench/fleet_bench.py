@@ -89,9 +89,12 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
         per_target[name] = {"frames": len(run.rows), "sync_s": run.info["sync_s"],
                             "status_counts": run.summary()["status_counts"],
                             "offset_rmse_ms": ev["offset_ms_after_convergence"]["rmse"],
+                            "offset_rmse_ms_all_frames": ev["offset_ms_all_frames"]["rmse"],
+                            "frames_to_converge": ev["frames_to_converge"],
                             "offset_nees": ev["nees_offset_mean"],
                             "position_rmse_m": ev["translation_m"]["rmse"], **_crossings(run, truth)}
     rmse = np.array([p["offset_rmse_ms"] for p in per_target.values()], float)
+    rmse_all = np.array([p["offset_rmse_ms_all_frames"] for p in per_target.values()], float)
     n_frames = sum(p["frames"] for p in per_target.values())
     per_frame_s = [p["sync_s"] / p["frames"] for p in per_target.values()]
     return {
@@ -106,6 +109,7 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
         "offset_rmse_ms": {"median": float(np.nanmedian(rmse)) if np.isfinite(rmse).any() else None,
                            "worst": float(np.nanmax(rmse)) if np.isfinite(rmse).any() else None,
                            "targets_without_converged_frames": int(np.sum(~np.isfinite(rmse)))},
+        "offset_rmse_ms_all_frames": {"median": float(np.nanmedian(rmse_all)), "worst": float(np.nanmax(rmse_all))},
         "per_target": per_target,
     }
 
@@ -129,15 +133,20 @@ def fleet_markdown(results: dict) -> str:
         lines.append(f"| {k} | {v:.1f} | {e['throughput_frames_per_s'][k]:.2f} | "
                      f"{e['identical_to_serial'].get(k, '-')} |")
     o = e["offset_rmse_ms"]
-    lines += ["", f"Offset RMSE after convergence over targets: median {o['median']} ms, worst {o['worst']} ms; "
-                  f"{o['targets_without_converged_frames']} targets with no converged frame.", "",
-              "| target | frames | status | offset RMSE ms | NEES | matches by reference | reference changes "
-              "(error before -> after, ms) |", "|---|---|---|---|---|---|---|"]
+    a = e["offset_rmse_ms_all_frames"]
+    lines += ["", f"Offset RMSE over targets, after convergence: median {o['median']:.2f} ms, "
+                  f"worst {o['worst']:.2f} ms "
+                  f"({o['targets_without_converged_frames']} targets never converged); all frames: median "
+                  f"{a['median']:.2f} ms, worst {a['worst']:.2f} ms.", "",
+              "| target | frames | status | converged after | offset RMSE ms (converged / all) | NEES | "
+              "matches by reference | reference changes (error before -> after, ms) |",
+              "|---|---|---|---|---|---|---|---|"]
     for name, p in e["per_target"].items():
         ch = "; ".join(f"{c['from'] or '-'}->{c['to'] or '-'} @{c['frame']}: {c['error_before_ms']:.1f}->"
                        f"{c['error_after_ms']:.1f}" for c in p["reference_changes"]) or "-"
-        lines.append(f"| {name} | {p['frames']} | {p['status_counts']} | {p['offset_rmse_ms']:.1f} | "
-                     f"{p['offset_nees']:.2f} | {p['matches_by_reference']} | {ch} |")
+        lines.append(f"| {name} | {p['frames']} | {p['status_counts']} | {p['frames_to_converge']} | "
+                     f"{p['offset_rmse_ms']:.1f} / {p['offset_rmse_ms_all_frames']:.1f} | {p['offset_nees']:.2f} | "
+                     f"{p['matches_by_reference']} | {ch} |")
     # capacity plan from the measured figures (a 10 Hz target, one stream per core)
     s = e["stream_s_per_frame"]["median"]
     refs, targets, hz = 50, 1000, 10.0

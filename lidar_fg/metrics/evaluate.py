@@ -119,14 +119,17 @@ def evaluate_targets(ds, out: Path) -> dict:
     if len(missing) == len(ds.targets):
         raise InputError(f"no sync.csv, nor one per target ({', '.join(missing)}): not a sync or detect output", out)
     per = {r.name: evaluate_run(ds.root, out / r.name, r.name) for r in ds.targets if r.name not in missing}
-    rmse = {n: r["offset_ms_after_convergence"]["rmse"] for n, r in per.items() if "offset_ms_after_convergence" in r}
-    finite = {n: v for n, v in rmse.items() if np.isfinite(v)}
-    worst = max(finite, key=finite.get) if finite else None
+    def spread(key: str) -> dict:
+        v = {n: r[key]["rmse"] for n, r in per.items() if key in r}
+        finite = {n: x for n, x in v.items() if np.isfinite(x)}
+        worst = max(finite, key=finite.get) if finite else None
+        return {"median": float(np.median(list(finite.values()))) if finite else float("nan"),
+                "worst": finite.get(worst, float("nan")), "worst_target": worst,
+                "targets_without_frames": sorted(set(v) - set(finite))}
+
     res = {"dataset": str(ds.root), "out": str(out), "targets": per, "missing_targets": missing,
-           "offset_rmse_ms": {"median": float(np.median(list(finite.values()))) if finite else float("nan"),
-                              "worst": finite.get(worst, float("nan")), "worst_target": worst,
-                              "targets_without_converged_frames": sorted(set(rmse) - set(finite))},
-           "frames": int(sum(r["frames"] for r in per.values()))}
+           "offset_rmse_ms": spread("offset_ms_after_convergence"), "offset_rmse_ms_all_frames":
+           spread("offset_ms_all_frames"), "frames": int(sum(r["frames"] for r in per.values()))}
     write_summary(out / "eval.json", res)
     return res
 
@@ -134,9 +137,13 @@ def evaluate_targets(ds, out: Path) -> dict:
 def format_eval(res: dict) -> str:
     """The text ``lidar-fg eval`` prints for the result of :func:`evaluate_run`."""
     if "targets" in res:
-        o = res["offset_rmse_ms"]
+        o, a = res["offset_rmse_ms"], res["offset_rmse_ms_all_frames"]
         lines = [f"{len(res['targets'])} targets, {res['frames']} frames; offset RMSE after convergence: median "
-                 f"{o['median']:.2f} ms, worst {o['worst']:.2f} ms ({o['worst_target']})"]
+                 f"{o['median']:.2f} ms, worst {o['worst']:.2f} ms ({o['worst_target']}); all frames: median "
+                 f"{a['median']:.2f} ms, worst {a['worst']:.2f} ms ({a['worst_target']})"]
+        if o["targets_without_frames"]:
+            lines.append(f"  never converged (offset error >= {CONVERGED_MS:g} ms at the last frame): "
+                         + ", ".join(o["targets_without_frames"]))
         if res["missing_targets"]:
             lines.append(f"  no output for: {', '.join(res['missing_targets'])}")
         for name, r in res["targets"].items():
