@@ -19,7 +19,7 @@ log = logging.getLogger("lidar_fg")
 #: the ScenarioConfig fields that ``randomised`` and ``--vary-sensors`` draw per seed (lidar_fg.sim.randomised)
 DRAWN_FIELDS = ("reference", "target", "clock", "gnss", "ahrs")
 #: the simulator's scenarios, for the help text (lidar_fg.sim.SCENARIOS; a test checks they agree)
-SCENARIO_NAMES = ("rooftop", "playground", "street", "randomised")
+SCENARIO_NAMES = ("rooftop", "playground", "street", "randomised", "city")
 OVERWRITE_HELP = "replace OUT when a previous run of this command wrote it (never another folder, never the source)"
 
 

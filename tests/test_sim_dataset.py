@@ -37,7 +37,7 @@ def _labels(root: Path, scanner: str, stamp_ns: int) -> np.ndarray:
 
 
 def test_scenario_names():
-    assert SCENARIOS == ("rooftop", "playground", "street", "randomised")
+    assert SCENARIOS == ("rooftop", "playground", "street", "randomised", "city")
 
 
 @pytest.mark.parametrize("name", ["rooftop", "playground", "street"])

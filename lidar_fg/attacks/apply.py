@@ -23,6 +23,7 @@ import numpy as np
 from lidar_fg.attacks.context import AttackContext, AttackPlan
 from lidar_fg.attacks.registry import KINDS
 from lidar_fg.attacks.spec import AttackSpec, check_attacks
+from lidar_fg.errors import InputError
 from lidar_fg.io.paths import MARKER, prepare_output
 
 log = logging.getLogger(__name__)
@@ -46,6 +47,9 @@ def _plan(spec: AttackSpec, ctx: AttackContext, stamps_ns: list[int], index: int
 
 
 def _plan_all(specs: list[AttackSpec], ctx: AttackContext) -> list[AttackPlan]:
+    if specs and (ctx.truth_dir / ctx.name / "frames.csv").is_file():
+        raise InputError(f"attacks need a single-target dataset: this one has truth per target (truth/{ctx.name}/, "
+                         "a simulated city), which an attack on the first target would leave stale", ctx.root)
     stamps = list(ctx.stamps_ns)
     n0 = ctx.n_existing_attacks()
     return [_plan(s, ctx, stamps, n0 + i) for i, s in enumerate(specs)]

@@ -406,7 +406,7 @@ def generality_markdown(results: dict) -> str:
             + "\n### Seeds that miss a target, and how\n\n" + failures_markdown(results))
 
 
-for _name in SCENARIOS:
+for _name in (n for n in SCENARIOS if n != "city"):  # city has many targets: the fleet benchmark (fleet.city)
     def _make(name: str):
         def body(ctx: BenchContext) -> dict:
             return run_generality(ctx, name)

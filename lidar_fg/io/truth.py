@@ -6,6 +6,8 @@ truth/attacks.json                        {"attacks": [...]} resolved attack spe
 truth/attack_frames.csv                   per target frame: attack kinds ('+'-joined or 'none'), points
                                           injected/removed, time shift (attack injectors, docs/attacks.md)
 truth/attack_labels/<scanner>/<stamp_ns>.npz, truth/labels/<scanner>/<stamp_ns>.npz, actors.npz, reference_frames.csv
+truth/<target>/frames.csv, reference_frames.csv, attacks.json, attack_frames.csv   each target's, when a simulated
+                                          dataset has several (labels, actors.npz, scene.json stay in truth/)
 ```
 Truth is never read by ``sync`` or ``detect``; ``eval``, ``report`` and the benchmarks score against it.
 """
@@ -149,6 +151,7 @@ class Truth:
     frames: dict[str, np.ndarray]
     attacks: list[dict] = field(default_factory=list)
     root: Path | None = None
+    shared: Path | None = None  # truth/ of a per-target view truth/<target>/: labels, actors.npz found there
 
     def __len__(self) -> int:
         return len(self.frames["frame"])
@@ -183,9 +186,13 @@ class Truth:
 
     def actors(self) -> dict[str, np.ndarray]:
         """Actor tracks: ``times`` (reference clock), ``ids``, ``kind``, ``positions`` (A, T, 3), ``yaw``,
-        ``visible``, ``sizes``, ``rig_id``."""
+        ``visible``, ``sizes``, ``rig_id``; with several targets also ``target_names`` and ``target_rig_ids``,
+        and in a target's view (truth/<target>/) ``rig_id`` is that target's rig."""
         with np.load(self._path("actors.npz")) as d:
-            return {k: d[k] for k in d.files}
+            out = {k: d[k] for k in d.files}
+        if "target_names" in out and self.root is not None and self.root.name in out["target_names"].tolist():
+            out["rig_id"] = out["target_rig_ids"][out["target_names"].tolist().index(self.root.name)]
+        return out
 
     def reference_frames(self) -> dict[str, np.ndarray]:
         return read_table(self._path("reference_frames.csv"), ["frame", "stamp", "t_true"])
@@ -194,21 +201,26 @@ class Truth:
         if self.root is None:
             raise InputError("truth has no folder to read from")
         p = self.root.joinpath(*parts)
+        if not p.exists() and self.shared is not None and self.shared.joinpath(*parts).exists():
+            return self.shared.joinpath(*parts)
         if not p.exists():
             raise InputError("missing ground-truth file", p)
         return p
 
 
 def read_truth(truth_dir: str | Path) -> Truth:
-    """``truth/``; a folder with only ``attack_frames.csv`` (an attacked real recording) gives its columns."""
+    """``truth/``; a folder with only ``attack_frames.csv`` (an attacked real recording) gives its columns. For one
+    target's ``truth/<target>/`` the labels and actor tracks are read from ``truth/`` (what every target shares)."""
     truth_dir = Path(truth_dir)
+    parent = truth_dir.parent
+    shared = parent if parent.name == "truth" and (parent / "actors.npz").is_file() else None
     if not (truth_dir / "frames.csv").is_file() and (truth_dir / "attack_frames.csv").is_file():
         cols = read_attack_frames(truth_dir / "attack_frames.csv")
     else:
         cols = read_table(truth_dir / "frames.csv", TRUTH_COLUMNS[:-1], text_columns=["attack"])
     attacks_path = truth_dir / "attacks.json"
     attacks = read_json(attacks_path).get("attacks", []) if attacks_path.is_file() else []
-    return Truth(cols, attacks, truth_dir)
+    return Truth(cols, attacks, truth_dir, shared)
 
 
 def frame_truth(truth_dir: Path, n_frames: int, notes: list[str]) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -95,6 +95,49 @@ class PathMotion:
 
 
 @dataclass
+class RouteMotion(PathMotion):
+    """Driving a route once (``mode`` "once"): at most ``speed`` (with a slow +-``speed_var`` wander along the
+    route), slowing for bends to keep the lateral acceleration within ``lateral_acc`` (m/s^2), speeding up at
+    ``accel`` and braking at ``decel`` (m/s^2). ``s0`` is the distance along the route at tau = 0; the actor
+    is visible while it is on the route."""
+
+    lateral_acc: float = 2.5
+    accel: float = 1.5
+    decel: float = 2.5
+    _t: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        s, h = self._s, self._heading
+        ds = np.maximum(np.diff(s), 1e-9)
+        curv = np.abs(np.diff(h)) / ds
+        curv = np.maximum(np.concatenate([curv[:1], curv]), np.concatenate([curv, curv[-1:]]))
+        wander = 1.0 + self.speed_var * np.sin(2 * np.pi * self.speed_freq * s / max(self.speed, 0.1) + self.phase)
+        v = np.minimum(self.speed * wander, np.sqrt(self.lateral_acc / np.maximum(curv, 1e-9)))
+        v = np.maximum(v, 0.5)
+        for i in range(1, len(v)):  # speeding up
+            v[i] = min(v[i], np.sqrt(v[i - 1] ** 2 + 2 * self.accel * ds[i - 1]))
+        for i in range(len(v) - 2, -1, -1):  # braking ahead of a bend
+            v[i] = min(v[i], np.sqrt(v[i + 1] ** 2 + 2 * self.decel * ds[i]))
+        self._t = np.concatenate([[0.0], np.cumsum(2 * ds / (v[1:] + v[:-1]))])
+
+    def time_at(self, s: np.ndarray | float) -> np.ndarray:
+        """Seconds from the route's start to distance ``s`` along it."""
+        return np.interp(s, self._s, self._t)
+
+    def distance_at(self, t: np.ndarray | float) -> np.ndarray:
+        """Distance along the route ``t`` seconds after its start."""
+        return np.interp(t, self._t, self._s)
+
+    def state(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        t = self.time_at(self.s0) + np.asarray(tau, dtype=np.float64)
+        s = self.distance_at(t)
+        visible = (t >= 0) & (t <= self._t[-1])
+        xy = np.stack([np.interp(s, self._s, self.xy[:, 0]), np.interp(s, self._s, self.xy[:, 1])], -1)
+        return xy, np.interp(s, self._s, self._heading), visible
+
+
+@dataclass
 class StaticMotion:
     """A fixed place and heading."""
 

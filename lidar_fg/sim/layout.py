@@ -4,14 +4,28 @@ things clear of paths, and placement of common furniture, mounts and walking pat
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from lidar_fg.sim import meshes as mk
-from lidar_fg.sim.actors import Actor, Pedestrian, poses_from_ypr, smooth_loop, smooth_polyline
+from lidar_fg.sim.actors import Actor, Car, Pedestrian, poses_from_ypr, smooth_loop, smooth_polyline
 from lidar_fg.sim.meshes import Mesh
 from lidar_fg.sim.scene import Ground, StaticScene
+
+
+@dataclass
+class TargetSpec:
+    """One more mobile target of a scenario with several: its scanner ``name``, the ``rig`` actor carrying it
+    (the target never sees it), its pose ``target_pose(tau) -> (N, 4, 4)`` (local frame), the rig's ``speed``
+    (m/s) and ``kind`` ("car" | "walker"). It carries GNSS + AHRS when ``has_nav``."""
+
+    name: str
+    rig: Actor
+    target_pose: Callable[[np.ndarray], np.ndarray]
+    speed: float
+    kind: str
+    has_nav: bool = True
 
 
 @dataclass
@@ -22,6 +36,10 @@ class Scenario:
     ``has_nav``: the target carries GNSS + AHRS (None: when it is mobile); ``T_local_target_initial``: a rough
     initial pose written as the target's ``T_world_sensor`` (None: none written); ``draws``: what a randomised
     builder drew, recorded in truth/scene.json.
+
+    Several scanners (``city``): the first reference (scanner ``reference``) and the first target (scanner
+    ``target_name``, of ``target_kind``) stay in the fields above; ``extra_references`` holds the others as
+    (name, T_local_reference) and ``extra_targets`` the other targets (all mobile).
     """
 
     name: str
@@ -35,10 +53,19 @@ class Scenario:
     has_nav: bool | None = None
     T_local_target_initial: np.ndarray | None = None
     draws: dict | None = None
+    target_name: str = "target"
+    target_kind: str | None = None
+    extra_references: list[tuple[str, np.ndarray]] = field(default_factory=list)
+    extra_targets: list[TargetSpec] = field(default_factory=list)
 
     @property
     def target_is_mobile(self) -> bool:
         return self.target_pose is not None
+
+    @property
+    def several(self) -> bool:
+        """More than one reference or target."""
+        return bool(self.extra_references or self.extra_targets)
 
     def T_local_target(self, tau: np.ndarray) -> np.ndarray:
         tau = np.atleast_1d(np.asarray(tau, dtype=np.float64))
@@ -220,3 +247,103 @@ def tripod_legs(xy, z: float, h: float) -> list[Mesh]:
         leg.vertices[:, :2] += np.outer(1 - leg.vertices[:, 2] / (h - 0.1), [0.45 * np.cos(aa), 0.45 * np.sin(aa)])
         legs.append(leg.translated([*xy, z]))
     return legs
+
+
+def person_rig(rng: np.random.Generator, motion, ground: Ground, ids: IdCounter,
+               pitch_deg: tuple[float, float] = (5.0, 15.0)) -> tuple[Pedestrian, Callable, np.ndarray, float]:
+    """A person walking ``motion`` with a target held in front of the chest, pitched down by a draw from
+    ``pitch_deg``, with gait sway: (the rig actor, T_local_sensor(tau), T_body_mount, pitch in deg)."""
+    probe = Pedestrian(0, motion, ground, np.random.default_rng(rng.integers(1 << 31)), "walk")
+    pitch = float(rng.uniform(*pitch_deg))
+    T_body_mount, extra = handheld_mount(rng, probe, pitch)
+    rig = Pedestrian(ids(), motion, ground, np.random.default_rng(rng.integers(1 << 31)), "walk",
+                     height=float(probe.size[2]), extra_body=extra, kind="rig_person")
+    sway = hand_sway(rng, rig.f_stride)
+
+    def pose(tau: np.ndarray) -> np.ndarray:
+        return rig.part_poses(tau)[0][0] @ T_body_mount @ sway(tau)
+
+    return rig, pose, T_body_mount, pitch
+
+
+def roof_rig(rng: np.random.Generator, motion, ground: Ground, ids: IdCounter,
+             pitch_deg: tuple[float, float] = (2.0, 6.0)) -> tuple[Car, Callable, np.ndarray, float]:
+    """A car driving ``motion`` with a target on a roof rack, pitched down by a draw from ``pitch_deg``:
+    (the rig actor, T_local_sensor(tau), T_car_mount, pitch in deg)."""
+    rig_rng = np.random.default_rng(rng.integers(1 << 31))
+    size = (float(rig_rng.uniform(4.3, 4.8)), 1.8, float(rig_rng.uniform(1.45, 1.6)))
+    pitch = float(rng.uniform(*pitch_deg))
+    T_car_mount = poses_from_ypr(np.array([[0.25 * size[0], 0.0, size[2] + 0.22]]), 0.0, np.radians(pitch))[0]
+    rack = Mesh.concat([mk.box((1.2, 1.3, 0.06), (0.1 * size[0], 0, size[2] + 0.05), 0, 0.3),
+                        mk.box((0.09, 0.1, 0.08), (0, 0, 0), 0, 0.3).transformed(T_car_mount),
+                        mk.cylinder(0.075, 0.03, (0, 0, 0.29), 10, 0.6).transformed(T_car_mount)])
+    rig = Car(ids(), motion, ground, rig_rng, extra_body=rack, kind="rig_vehicle", size=size)
+
+    def pose(tau: np.ndarray) -> np.ndarray:
+        return rig.base_pose(tau)[0] @ T_car_mount
+
+    return rig, pose, T_car_mount, pitch
+
+
+def _on_axis(axis: str, u, n) -> tuple:
+    """(x, y) of the point ``u`` along and ``n`` across a line along local ``axis`` ("x" or "y")."""
+    return (u, n) if axis == "x" else (n, u)
+
+
+def building_row(rng: np.random.Generator, ground: Ground, parts: list[Mesh], u0: float, u1: float, edge: float,
+                 side: int, axis: str = "x", depth: tuple[float, float] = (10.0, 20.0),
+                 height: tuple[float, float] = (6.0, 30.0), clip: bool = False) -> int:
+    """A row of buildings along local ``axis`` from ``u0`` (the last one may reach past ``u1`` unless ``clip``),
+    their facades 0-3 m behind the line ``edge`` on its ``side`` (+1 / -1 across the axis), 10-35 m wide with
+    gaps now and then, with balconies, pillars and signs on the facade; returns how many were placed."""
+    u, n = u0, 0
+    while u < u1:
+        bw = rng.uniform(10, 35)
+        gap = rng.uniform(0, 10) if rng.random() < 0.4 else 0.0
+        setback = rng.uniform(0, 3)
+        bd, bh = rng.uniform(*depth), rng.uniform(*height)
+        if clip:
+            bw = min(bw, u1 - u)
+            if bw < 4.0:
+                break
+        cu = u + bw / 2
+        cn = edge + side * (setback + bd / 2)
+        z0 = float(ground.z_at(*_on_axis(axis, cu, edge)))
+        parts.append(mk.box(_on_axis(axis, bw, bd) + (bh + 1,), (*_on_axis(axis, cu, cn), z0 + bh / 2 - 0.5), 0,
+                            float(rng.uniform(0.2, 0.5))))
+        n += 1
+        for _ in range(int(rng.integers(0, 6))):  # balconies, pillars, signs
+            fu = cu + rng.uniform(-bw / 2 + 1, bw / 2 - 1)
+            fz = z0 + rng.uniform(0.5, bh - 1)
+            sw, sd, sh = rng.uniform(1, 4), rng.uniform(0.3, 1.2), rng.uniform(0.1, 1.0)
+            parts.append(mk.box(_on_axis(axis, sw, sd) + (sh,), (*_on_axis(axis, fu, edge + side * setback), fz), 0,
+                                float(rng.uniform(0.2, 0.7))))
+        u += bw + gap
+    return n
+
+
+def sidewalk_furniture(rng: np.random.Generator, ground: Ground, lay: Layout, parts: list[Mesh], u0: float,
+                       u1: float, n_pole: float, n_tree: float, axis: str = "x",
+                       lamp_yaw: float | None = None) -> None:
+    """Street lights every 25-35 m on the line ``n_pole`` and trees every 8-15 m (six in ten places) on the line
+    ``n_tree`` (across a line along local ``axis``), from ``u0`` to ``u1``, reserved in ``lay``. ``lamp_yaw``
+    turns the lamp arms (None: along +x)."""
+    u = u0 + rng.uniform(0, 10)
+    while u < u1:
+        xy = _on_axis(axis, u, n_pole)
+        pole = mk.pole((*xy, float(ground.z_at(*xy))), float(rng.uniform(6, 8)), 0.1, True)
+        if lamp_yaw is not None:
+            T = np.eye(4)
+            T[:3, :3] = mk.rot_z(lamp_yaw)
+            T[:3, 3] = np.array([*xy, 0.0]) - mk.rot_z(lamp_yaw) @ np.array([*xy, 0.0])
+            pole = pole.transformed(T)
+        parts.append(pole)
+        lay.circles.append((np.array(xy), 0.4))
+        u += rng.uniform(25, 35)
+    u = u0 + rng.uniform(0, 8)
+    while u < u1:
+        if rng.random() < 0.6:
+            xy = _on_axis(axis, u, n_tree)
+            parts.append(mk.tree((*xy, float(ground.z_at(*xy))), rng, float(rng.uniform(5, 9))))
+            lay.circles.append((np.array(xy), 0.8))
+        u += rng.uniform(8, 15)

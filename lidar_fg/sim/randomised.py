@@ -44,12 +44,12 @@ from lidar_fg.sim.layout import (
     Scenario,
     VectorisedLayout,
     draw_count,
-    hand_sway,
-    handheld_mount,
     look_at_yaw,
+    person_rig,
     place_benches,
     place_poles,
     place_trees,
+    roof_rig,
     tripod_legs,
     walker_path,
 )
@@ -503,8 +503,13 @@ def _loop_round(rng: np.random.Generator, focus: np.ndarray, ref_xy: np.ndarray,
     return smooth_loop(rng, c, r, wobble=0.08)
 
 
+def _pitch_range(model: str, lo_hi: tuple[float, float]) -> tuple[float, float]:
+    """The pitch range (deg) of a target on a moving rig: ``lo_hi`` when forward-looking, +-2 deg when spinning."""
+    return lo_hi if model not in SPINNING_MODELS else (-2.0, 2.0)
+
+
 def _forward_pitch(rng: np.random.Generator, model: str, lo_hi: tuple[float, float]) -> float:
-    return float(rng.uniform(*lo_hi)) if model not in SPINNING_MODELS else float(rng.uniform(-2, 2))
+    return float(rng.uniform(*_pitch_range(model, lo_hi)))
 
 
 def _handheld_rig(rc: RandomisedConfig, rng: np.random.Generator, model: str, loop: np.ndarray, ground: Ground,
@@ -512,16 +517,7 @@ def _handheld_rig(rc: RandomisedConfig, rng: np.random.Generator, model: str, lo
     """A person walking the loop with the target held in front of the chest (as in ``rooftop``)."""
     speed = _u(rng, rc.handheld_speed)
     motion = PathMotion(loop, speed, float(rng.uniform(0, 100)), "loop", 0.06, 0.15, float(rng.uniform(0, 6)))
-    probe = Pedestrian(0, motion, ground, np.random.default_rng(rng.integers(1 << 31)), "walk")
-    pitch = _forward_pitch(rng, model, (5.0, 15.0))
-    T_body_mount, extra = handheld_mount(rng, probe, pitch)
-    rig = Pedestrian(ids(), motion, ground, np.random.default_rng(rng.integers(1 << 31)), "walk",
-                     height=float(probe.size[2]), extra_body=extra, kind="rig_person")
-    sway = hand_sway(rng, rig.f_stride)
-
-    def pose(tau: np.ndarray) -> np.ndarray:
-        return rig.part_poses(tau)[0][0] @ T_body_mount @ sway(tau)
-
+    rig, pose, T_body_mount, pitch = person_rig(rng, motion, ground, ids, _pitch_range(model, (5.0, 15.0)))
     return Rig(rig, pose, speed, float(T_body_mount[2, 3]), pitch)
 
 
@@ -557,18 +553,7 @@ def _car_rig(rc: RandomisedConfig, rng: np.random.Generator, model: str, path: n
     speed = _u(rng, rc.car_rig_speed)
     s0 = (ref_x - speed * duration / 2 + rng.uniform(-10, 10)) - path[0, 0]
     motion = PathMotion(path, speed, float(s0), "once", 0.04, 0.07, float(rng.uniform(0, 6)))
-    rig_rng = np.random.default_rng(rng.integers(1 << 31))
-    size = (float(rig_rng.uniform(4.3, 4.8)), 1.8, float(rig_rng.uniform(1.45, 1.6)))
-    pitch = _forward_pitch(rng, model, (2.0, 6.0))
-    T_car_mount = poses_from_ypr(np.array([[0.25 * size[0], 0.0, size[2] + 0.22]]), 0.0, np.radians(pitch))[0]
-    rack = Mesh.concat([mk.box((1.2, 1.3, 0.06), (0.1 * size[0], 0, size[2] + 0.05), 0, 0.3),
-                        mk.box((0.09, 0.1, 0.08), (0, 0, 0), 0, 0.3).transformed(T_car_mount),
-                        mk.cylinder(0.075, 0.03, (0, 0, 0.29), 10, 0.6).transformed(T_car_mount)])
-    rig = Car(ids(), motion, ground, rig_rng, extra_body=rack, kind="rig_vehicle", size=size)
-
-    def pose(tau: np.ndarray) -> np.ndarray:
-        return rig.base_pose(tau)[0] @ T_car_mount
-
+    rig, pose, T_car_mount, pitch = roof_rig(rng, motion, ground, ids, _pitch_range(model, (2.0, 6.0)))
     return Rig(rig, pose, speed, float(T_car_mount[2, 3]), pitch)
 
 

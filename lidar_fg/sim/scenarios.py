@@ -1,11 +1,12 @@
-"""Scenario configs and procedural layouts: ``rooftop``, ``playground``, ``street`` and ``randomised``.
+"""Scenario configs and procedural layouts: ``rooftop``, ``playground``, ``street``, ``randomised`` and ``city``.
 
 Each builder draws a layout from the seed in the LOCAL metric frame (origin near the scene centre,
 z up, z = 0 near the ground) and returns a :class:`Scenario`: the static scene, the actors, the rig that
 carries the target (if mobile), and the scanner mounts. Walking paths are drawn first and the static
 furniture keeps clear of them, so people walk around benches and trees, not through them. The three
 hand-built builders are here; ``randomised`` (everything drawn from wide ranges) is in
-:mod:`lidar_fg.sim.randomised`, and the parts they share in :mod:`lidar_fg.sim.layout`.
+:mod:`lidar_fg.sim.randomised`, ``city`` (a street grid with several references and many targets) in
+:mod:`lidar_fg.sim.city`, and the parts they share in :mod:`lidar_fg.sim.layout`.
 """
 
 from __future__ import annotations
@@ -28,18 +29,21 @@ from lidar_fg.sim.actors import (
     smooth_loop,
     trampoline_mesh,
 )
+from lidar_fg.sim.city import CityConfig, build_city
 from lidar_fg.sim.clocks import ClockConfig
 from lidar_fg.sim.layout import (
     IdCounter,
     Layout,
     Scenario,
+    building_row,
     draw_count,
-    hand_sway,
-    handheld_mount,
     look_at_yaw,
+    person_rig,
     place_benches,
     place_poles,
     place_trees,
+    roof_rig,
+    sidewalk_furniture,
     tripod_legs,
     walker_path,
 )
@@ -49,7 +53,7 @@ from lidar_fg.sim.randomised import RandomisedConfig, build_randomised, draw_sen
 from lidar_fg.sim.scanners import ScannerConfig, default_scanner
 from lidar_fg.sim.scene import Ground, StaticScene, smooth_noise
 
-SCENARIOS = ("rooftop", "playground", "street", "randomised")
+SCENARIOS = ("rooftop", "playground", "street", "randomised", "city")
 
 
 @dataclass
@@ -81,7 +85,10 @@ class ScenarioConfig(Config):
 
     ``randomised`` holds the ranges of the ``randomised`` scenario (None for the others, and then left out of
     :meth:`to_dict`); for it, :func:`draw_config` replaces ``reference``, ``target``, ``clock``, ``gnss``
-    and ``ahrs`` by what the seed draws, which is what dataset.json records.
+    and ``ahrs`` by what the seed draws, which is what dataset.json records. ``city`` holds the grid and the
+    scanner counts of the ``city`` scenario (None for the others, and then left out of :meth:`to_dict`); its
+    references all use ``reference``, its targets ``target``, each target with a clock of its own drawn
+    from ``clock``.
     """
 
     scenario: str = "rooftop"
@@ -102,6 +109,7 @@ class ScenarioConfig(Config):
     frame_format: str = "npz"
     write_intensity: bool = True
     randomised: RandomisedConfig | None = None
+    city: CityConfig | None = None
     vary_sensors: bool = False  # hand-built layouts with this seed's scanners, clock and nav sigmas drawn as
     # ``randomised`` draws them (from ``randomised`` or its defaults); the layout stays the seed's own
 
@@ -111,6 +119,8 @@ class ScenarioConfig(Config):
         d = super().to_dict()
         if self.randomised is None:  # the hand-built scenarios write what they always wrote
             del d["randomised"]
+        if self.city is None:
+            del d["city"]
         if not self.vary_sensors:
             del d["vary_sensors"]
         return d
@@ -132,6 +142,11 @@ def default_config(scenario: str) -> ScenarioConfig:
                                 trees=(8, 16), benches=(0, 2), poles=(6, 12), rig_speed=(5.0, 10.0)))
     if scenario == "randomised":
         return ScenarioConfig(scenario="randomised", randomised=RandomisedConfig())
+    if scenario == "city":
+        return ScenarioConfig(
+            scenario="city", reference=default_scanner("vlp32c"), target=default_scanner("avia"), city=CityConfig(),
+            layout=LayoutConfig(walkers=(8, 14), standing=(2, 5), sitting=(0, 3), cars=(5, 10), parked_cars=(8, 16),
+                                trees=(3, 6), benches=(2, 4), poles=(2, 4), rig_speed=(5.0, 10.0)))
     raise ConfigError(f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})")
 
 
@@ -238,15 +253,8 @@ def build_rooftop(cfg: ScenarioConfig, rng: np.random.Generator, duration: float
     actors: list[Actor] = []
     speed = float(rng.uniform(*L.rig_speed))
     rig_motion = PathMotion(rig_loop, speed, float(rng.uniform(0, 100)), "loop", 0.06, 0.15, float(rng.uniform(0, 6)))
-    probe = Pedestrian(0, rig_motion, deck, np.random.default_rng(rng.integers(1 << 31)), "walk")
-    T_body_mount, extra = handheld_mount(rng, probe, float(rng.uniform(5, 15)))
-    rig = Pedestrian(ids(), rig_motion, deck, np.random.default_rng(rng.integers(1 << 31)), "walk",
-                     height=float(probe.size[2]), extra_body=extra, kind="rig_person")
+    rig, target_pose, _, _ = person_rig(rng, rig_motion, deck, ids)
     actors.append(rig)
-    sway = hand_sway(rng, rig.f_stride)
-
-    def target_pose(tau: np.ndarray) -> np.ndarray:
-        return rig.part_poses(tau)[0][0] @ T_body_mount @ sway(tau)
 
     _add_walkers_on(rng, walk_paths, deck, ids, actors)
     _add_people(rng, lay, deck, ids, L, inner_lo, inner_hi, actors, seats)
@@ -407,38 +415,13 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
     # buildings along both sides
     for side in (-1, 1):
         edge = (y_r0 - walk_w) if side < 0 else (y_r1 + walk_w)
-        x = -half_len - 20
-        while x < half_len + 20:
-            bw = rng.uniform(10, 35)
-            gap = rng.uniform(0, 10) if rng.random() < 0.4 else 0.0
-            setback = rng.uniform(0, 3)
-            bd, bh = rng.uniform(10, 20), rng.uniform(6, 30)
-            cx = x + bw / 2
-            cy = edge + side * (setback + bd / 2)
-            z0 = float(ground.z_at(cx, edge))
-            parts.append(mk.box((bw, bd, bh + 1), (cx, cy, z0 + bh / 2 - 0.5), 0, float(rng.uniform(0.2, 0.5))))
-            for _ in range(int(rng.integers(0, 6))):  # balconies, pillars, signs
-                fx = cx + rng.uniform(-bw / 2 + 1, bw / 2 - 1)
-                fz = z0 + rng.uniform(0.5, bh - 1)
-                parts.append(mk.box((rng.uniform(1, 4), rng.uniform(0.3, 1.2), rng.uniform(0.1, 1.0)),
-                                   (fx, edge + side * setback, fz), 0, float(rng.uniform(0.2, 0.7))))
-            x += bw + gap
+        building_row(rng, ground, parts, -half_len - 20, half_len + 20, edge, side)
     lay = Layout(rng)
     # sidewalk furniture: poles, trees at regular-ish spacing, with gaps
     for side in (-1, 1):
         ycurb = (y_r0 - 0.6) if side < 0 else (y_r1 + 0.6)
         ytree = (y_r0 - 1.6) if side < 0 else (y_r1 + 1.6)
-        x = -half_len + rng.uniform(0, 10)
-        while x < half_len:
-            parts.append(mk.pole((x, ycurb, float(ground.z_at(x, ycurb))), float(rng.uniform(6, 8)), 0.1, True))
-            lay.circles.append((np.array([x, ycurb]), 0.4))
-            x += rng.uniform(25, 35)
-        x = -half_len + rng.uniform(0, 8)
-        while x < half_len:
-            if rng.random() < 0.6:
-                parts.append(mk.tree((x, ytree, float(ground.z_at(x, ytree))), rng, float(rng.uniform(5, 9))))
-                lay.circles.append((np.array([x, ytree]), 0.8))
-            x += rng.uniform(8, 15)
+        sidewalk_furniture(rng, ground, lay, parts, -half_len, half_len, ycurb, ytree)
     # reference on a roadside pole
     side = rng.choice([-1, 1])
     ref_xy = np.array([rng.uniform(-20, 20), (y_r0 - 0.8) if side < 0 else (y_r1 + 0.8)])
@@ -455,18 +438,8 @@ def build_street(cfg: ScenarioConfig, rng: np.random.Generator, duration: float)
     wob = 0.15 * np.sin(2 * np.pi * xl / rng.uniform(60, 120) + rng.uniform(0, 6))
     rig_path = np.column_stack([xl, -lane / 2 + wob])
     rig_motion = PathMotion(rig_path, speed, 20.0, "once", 0.04, 0.07, float(rng.uniform(0, 6)))
-    rig_rng = np.random.default_rng(rng.integers(1 << 31))
-    size = (float(rig_rng.uniform(4.3, 4.8)), 1.8, float(rig_rng.uniform(1.45, 1.6)))
-    T_car_mount = poses_from_ypr(np.array([[0.25 * size[0], 0.0, size[2] + 0.22]]), 0.0,
-                                 np.radians(rng.uniform(2, 6)))[0]
-    rack = Mesh.concat([mk.box((1.2, 1.3, 0.06), (0.1 * size[0], 0, size[2] + 0.05), 0, 0.3),
-                        mk.box((0.09, 0.1, 0.08), (0, 0, 0), 0, 0.3).transformed(T_car_mount),
-                        mk.cylinder(0.075, 0.03, (0, 0, 0.29), 10, 0.6).transformed(T_car_mount)])
-    rig = Car(ids(), rig_motion, ground, rig_rng, extra_body=rack, kind="rig_vehicle", size=size)
+    rig, target_pose, _, _ = roof_rig(rng, rig_motion, ground, ids)
     actors.append(rig)
-
-    def target_pose(tau: np.ndarray) -> np.ndarray:
-        return rig.base_pose(tau)[0] @ T_car_mount
 
     # other cars: same lane as a platoon (same speed), the other lane towards -x
     n_cars = draw_count(rng, L.cars)
@@ -513,8 +486,12 @@ def _build_randomised(cfg: ScenarioConfig, rng: np.random.Generator, duration: f
     return build_randomised(rc, cfg.reference, cfg.target, rng, duration)
 
 
+def _build_city(cfg: ScenarioConfig, rng: np.random.Generator, duration: float) -> Scenario:
+    return build_city(cfg.city if cfg.city is not None else CityConfig(), cfg.layout, rng, duration)
+
+
 BUILDERS = {"rooftop": build_rooftop, "playground": build_playground, "street": build_street,
-            "randomised": _build_randomised}
+            "randomised": _build_randomised, "city": _build_city}
 
 
 def build_scenario(cfg: ScenarioConfig, rng: np.random.Generator, duration: float) -> Scenario:
