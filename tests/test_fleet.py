@@ -1,0 +1,128 @@
+"""Several targets and several references (lidar_fg.fleet, guarantee.references): a small simulated city,
+synchronised serially and on a two-worker Dask LocalCluster with identical results; per-target outputs and eval."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from lidar_fg.errors import InputError
+from lidar_fg.io.dataset import load_dataset
+from lidar_fg.sim import simulate
+from lidar_fg.sim.scenarios import default_config
+
+pytestmark = pytest.mark.xdist_group("fleet")
+
+FRAMES = 8
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory):
+    cfg = default_config("city")
+    cfg = cfg.replace(city=cfg.city.replace(references=2, car_targets=2, walker_targets=1))
+    return simulate("city", tmp_path_factory.mktemp("city") / "ds", frames=FRAMES, seed=1003, config=cfg,
+                    progress=False)
+
+
+@pytest.fixture(scope="module")
+def serial(city):
+    from lidar_fg.fleet import synchronise_targets
+
+    return synchronise_targets(load_dataset(city), mode="offline")
+
+
+def _rows(run) -> list[tuple]:
+    return [dataclasses.astuple(r) for r in run.rows]
+
+
+def _same(a: list[tuple], b: list[tuple]) -> bool:
+    return len(a) == len(b) and all(
+        all((x == y) or (isinstance(x, float) and np.isnan(x) and np.isnan(y)) for x, y in zip(ra, rb, strict=True))
+        for ra, rb in zip(a, b, strict=True))
+
+
+def test_every_target_gets_one_row_per_frame_against_its_own_truth(city, serial):
+    ds = load_dataset(city)
+    assert len(ds.references) == 2 and list(serial) == [r.name for r in ds.targets] and len(serial) == 3
+    for name, run in serial.items():
+        truth = ds.select(name).truth().frames
+        assert [r.frame for r in run.rows] == list(range(len(ds.select(name).target)))
+        assert np.allclose([r.stamp for r in run.rows], truth["stamp"])
+        # the shared reference model: both references' static maps, the rig looked for in each
+        assert run.info["reference_model_s"] > 0 and run.summary()["target"] == name
+
+
+def test_the_frames_are_timed_by_the_references_and_the_clock_is_close_to_truth(city, serial):
+    ds = load_dataset(city)
+    used = set()
+    for name, run in serial.items():
+        liks = run.sequence.likelihoods[run.cfg.variant]
+        used |= {lk.reference for lk in liks if lk.informative}
+        err = np.array([r.offset for r in run.rows]) - ds.select(name).truth().frames["offset_true"]
+        ok = np.array([r.status == "ok" for r in run.rows])
+        if ok.any():  # what is reported ok must be near the truth (its sigma says how near)
+            sig = np.array([r.offset_sigma for r in run.rows])[ok]
+            assert np.all(np.abs(err[ok]) <= 5 * sig + 0.01), name
+    assert used <= {r.name for r in ds.references} and used, used
+
+
+def test_dask_two_workers_give_the_serial_results(city, serial):
+    from lidar_fg.fleet import synchronise_targets
+
+    runs = synchronise_targets(load_dataset(city), mode="offline", workers=2)
+    assert list(runs) == list(serial)
+    for name in serial:
+        assert _same(_rows(runs[name]), _rows(serial[name])), name
+        assert runs[name].reference is None and runs[name].sequence is None  # stayed on the worker
+
+
+def test_outputs_per_target_and_eval_over_all(city, serial, tmp_path):
+    from lidar_fg.fleet import write_fleet_outputs
+    from lidar_fg.metrics.evaluate import evaluate_run, format_eval
+
+    out = tmp_path / "out"
+    paths = write_fleet_outputs(out, serial)
+    for name in serial:
+        assert (out / name / "sync.csv").is_file() and paths[name] == out / name
+    s = json.loads((out / "summary.json").read_text())
+    assert s["targets"] == list(serial) and s["target_frames"] == sum(len(r.rows) for r in serial.values())
+    res = evaluate_run(city, out)
+    assert set(res["targets"]) == set(serial) and not res["missing_targets"]
+    spread = res["offset_rmse_ms_all_frames"]
+    assert spread["worst"] >= spread["median"] and spread["worst_target"] in serial
+    assert "worst" in format_eval(res) and (out / "eval.json").is_file()
+
+
+def test_a_target_selection_names_unknown_targets(city):
+    from lidar_fg.fleet import synchronise_targets
+
+    ds = load_dataset(city)
+    with pytest.raises(InputError, match="no target scanner named 'nope'"):
+        synchronise_targets(ds, targets=["nope"])
+    with pytest.raises(InputError, match="not both"):
+        synchronise_targets(ds, workers=1, scheduler="tcp://127.0.0.1:1")
+
+
+def test_truth_of_another_target_is_never_the_first_targets(tmp_path):
+    """A dataset with two targets and only truth/frames.csv: the second target has no truth (not the first's)."""
+    from conftest import make_frame
+
+    from lidar_fg.io.dataset import DatasetWriter
+    from lidar_fg.types import ScannerInfo
+
+    root = tmp_path / "ds"
+    with DatasetWriter(root, name="two") as w:
+        w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
+        for name in ("a", "b"):
+            w.add_scanner(ScannerInfo(name, "target"))
+            w.write_frame(name, make_frame(50, stamp_ns=10**9, seed=1))
+        w.write_frame("ref", make_frame(50, stamp_ns=10**9, seed=2))
+        w.write_truth([{"frame": 0, "stamp": 1.0, "t_true": 1.0, "offset_true": 0.0, "x": 0, "y": 0, "z": 0, "qx": 0,
+                        "qy": 0, "qz": 0, "qw": 1, "attack": "none"}])
+    ds = load_dataset(root)
+    assert ds.select("a").truth() is not None and ds.select("b").truth() is None
+    with pytest.raises(InputError, match="no truth"):
+        ds.select("b").require_truth("test")
