@@ -19,6 +19,8 @@ import logging
 import time
 from pathlib import Path
 
+import numpy as np
+
 from lidar_fg.errors import InputError
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import write_summary
@@ -26,6 +28,7 @@ from lidar_fg.io.paths import check_name, check_output, mark_output
 from lidar_fg.pipeline.run import ReferenceModel, build_reference_models
 from lidar_fg.progress import progress as progress_bar
 from lidar_fg.sync import SyncConfig, SyncRun, synchronise, write_outputs
+from lidar_fg.timing import Timings
 
 log = logging.getLogger(__name__)
 
@@ -42,14 +45,69 @@ def _sync_target(ds: Dataset, name: str, mode: str, method: str, cfg: SyncConfig
     return run
 
 
+def _sync_chunk(ds: Dataset, name: str, start: int, stop: int, mode: str, method: str, cfg: SyncConfig,
+                ref: ReferenceModel) -> SyncRun:
+    """One time chunk (frames ``start`` .. ``stop - 1``) of one target, as a recording of its own."""
+    view = ds.select(name)
+    view.recordings = {**view.recordings, name: view.target.subset(start, stop)}
+    return _sync_target(view, name, mode, method, cfg, ref, keep_details=False)
+
+
+def chunk_spans(n: int, frames: int, overlap: int) -> list[tuple[int, int]]:
+    """``[start, stop)`` of chunks of ``frames`` frames overlapping by ``overlap`` covering ``0 .. n - 1`` (one
+    chunk when ``frames`` is 0 or covers it all; the last chunk ends at ``n``)."""
+    if frames <= 0 or n <= frames:
+        return [(0, n)]
+    step = frames - overlap
+    starts = list(range(0, n - frames, step)) + [n - frames]
+    return [(a, a + frames) for a in dict.fromkeys(starts)]
+
+
+def stitch_chunks(ds: Dataset, name: str, chunks: list[tuple[int, int, SyncRun]]) -> SyncRun:
+    """One run of a whole target from its overlapping chunks: each frame's row, estimate and covariance from the
+    chunk in which it lies farthest from an end (the smoother's estimates are weakest at a chunk's ends)."""
+    view = ds.select(name)
+    n = len(view.target)
+    best = np.full(n, -1)
+    margin = np.full(n, -1)
+    for c, (a, b, _) in enumerate(chunks):
+        k = np.arange(a, b)
+        m = np.minimum(k - a, b - 1 - k)
+        better = m > margin[k]
+        best[k[better]], margin[k[better]] = c, m[better]
+    if np.any(best < 0):
+        raise RuntimeError(f"internal error: chunks {[(a, b) for a, b, _ in chunks]} do not cover {n} frames")
+    rows, estimates, cov = [], [], []
+    timings = Timings()
+    for k in range(n):
+        a, _, run = chunks[best[k]]
+        i = k - a
+        rows.append(dataclasses.replace(run.rows[i], frame=k))
+        if run.estimates:
+            estimates.append(dataclasses.replace(run.estimates[i], frame=k))
+        cov.append(run.pose_covariance[i])
+    for _, _, run in chunks:
+        timings.merge(run.timings)
+    first = chunks[0][2]
+    info = {"chunks": [[a, b] for a, b, _ in chunks], "sync_s": sum(r.info.get("sync_s", 0.0) for *_, r in chunks),
+            "chunk_info": [{k: v for k, v in r.info.items() if k != "inputs"} for *_, r in chunks],
+            "inputs": first.info.get("inputs")}
+    return SyncRun(view, first.mode, first.method, first.cfg, rows, first.origin_world, timings, np.stack(cov), info,
+                   estimates if len(estimates) == n else [])
+
+
 def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", cfg: SyncConfig | None = None,
                         targets: list[str] | None = None, workers: int | None = None, scheduler: str | None = None,
-                        progress: bool = False) -> dict[str, SyncRun]:
+                        progress: bool = False, chunk_frames: int = 0, chunk_overlap: int = 50) -> dict[str, SyncRun]:
     """:func:`~lidar_fg.sync.synchronise` for every target of ``ds`` (``targets``: only these), in dataset order.
 
     ``workers`` N starts a local Dask cluster of N single-threaded worker processes for the run; ``scheduler``
     (an address) uses an existing cluster instead. Neither: serially in this process. The runs of Dask tasks
-    carry no ``reference`` / ``sequence`` / ``target_init`` (they stay on the workers)."""
+    carry no ``reference`` / ``sequence`` / ``target_init`` (they stay on the workers).
+
+    ``chunk_frames`` (offline only): a longer target recording is smoothed in chunks of that many frames
+    overlapping by ``chunk_overlap``, one task each, stitched by :func:`stitch_chunks` (chunked runs carry no
+    ``sequence`` either, serially too, so that both give the same rows)."""
     cfg = cfg or SyncConfig()
     names = [r.name for r in ds.targets] if targets is None else list(targets)
     if not names:
@@ -60,27 +118,42 @@ def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", 
         raise InputError("give --workers or --scheduler, not both")
     if workers is not None and workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
+    if chunk_frames:
+        if mode != "offline":
+            raise InputError("time chunks are for offline runs (an online run is one causal stream)")
+        if chunk_frames < 2 * chunk_overlap + 1 or chunk_overlap < 0:
+            raise InputError(f"chunk_frames ({chunk_frames}) must exceed twice the overlap ({chunk_overlap})")
     t0 = time.perf_counter()
     ref = build_reference_models(ds.references, cfg.pipeline, progress=progress)
     t_ref = time.perf_counter() - t0
     log.info("reference model: %d frames, %d map points, built in %.1f s; %d targets", len(ref.frames),
              len(ref.map_points), t_ref, len(names))
+    spans = {n: chunk_spans(len(ds.select(n).target), chunk_frames, chunk_overlap) for n in names}
+    tasks = [(n, a, b) for n in names for a, b in spans[n]] if chunk_frames else [(n, None, None) for n in names]
     if workers is None and scheduler is None:
-        runs = {}
-        for i, n in enumerate(names):
-            if progress and len(names) > 1:
-                log.info("target %d of %d: %s", i + 1, len(names), n)
-            runs[n] = _sync_target(ds, n, mode, method, cfg, ref, keep_details=True, progress=progress)
+        done = {}
+        for i, (n, a, b) in enumerate(tasks):
+            if progress and len(tasks) > 1:
+                log.info("task %d of %d: %s%s", i + 1, len(tasks), n, "" if a is None else f" frames {a}..{b - 1}")
+            done[(n, a, b)] = (_sync_target(ds, n, mode, method, cfg, ref, keep_details=True, progress=progress)
+                               if a is None else _sync_chunk(ds, n, a, b, mode, method, cfg, ref))
     else:
-        runs = _on_dask(ds, names, mode, method, cfg, ref, workers, scheduler, progress)
+        done = _on_dask(ds, tasks, mode, method, cfg, ref, workers, scheduler, progress)
+    runs = {}
+    for n in names:
+        if not chunk_frames:
+            runs[n] = done[(n, None, None)]
+        else:
+            runs[n] = stitch_chunks(ds, n, [(a, b, done[(n, a, b)]) for a, b in spans[n]])
     for run in runs.values():
         run.info["reference_model_s"] = t_ref  # built once, shared by all targets
         run.timings.add("stages_a_c.reference", t_ref)
     return runs
 
 
-def _on_dask(ds, names, mode, method, cfg, ref, workers, scheduler, progress) -> dict[str, SyncRun]:
-    """One task per target on a Dask cluster (a LocalCluster of ``workers`` processes, or ``scheduler``)."""
+def _on_dask(ds, tasks, mode, method, cfg, ref, workers, scheduler, progress) -> dict[tuple, SyncRun]:
+    """One task per target (or per target chunk) on a Dask cluster (a LocalCluster of ``workers`` processes, or
+    ``scheduler``); results by task."""
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError as e:  # a core dependency; an install without it is broken
@@ -91,17 +164,22 @@ def _on_dask(ds, names, mode, method, cfg, ref, workers, scheduler, progress) ->
     try:
         with Client(cluster if cluster is not None else scheduler) as client:
             n_workers = len(client.scheduler_info()["workers"])
-            log.info("dask: %d workers at %s; %d target streams", n_workers, client.scheduler.address, len(names))
+            log.info("dask: %d workers at %s; %d tasks", n_workers, client.scheduler.address, len(tasks))
             ref_f = client.scatter(ref, broadcast=True)  # the reference model crosses the network once per worker
-            futures = {client.submit(_sync_target, ds, n, mode, method, cfg, ref_f, False, key=f"sync-{n}",
-                                     pure=False): n for n in names}
-            runs: dict[str, SyncRun] = {}
-            for fut in progress_bar(as_completed(futures), len(futures), "sync (targets, dask)", progress):
-                runs[futures[fut]] = fut.result()  # a task's error is raised here, naming its target's files
+            futures = {}
+            for n, a, b in tasks:
+                key = f"sync-{n}" if a is None else f"sync-{n}-{a}-{b}"
+                fut = (client.submit(_sync_target, ds, n, mode, method, cfg, ref_f, False, key=key, pure=False)
+                       if a is None else
+                       client.submit(_sync_chunk, ds, n, a, b, mode, method, cfg, ref_f, key=key, pure=False))
+                futures[fut] = (n, a, b)
+            done: dict[tuple, SyncRun] = {}
+            for fut in progress_bar(as_completed(futures), len(futures), "sync (dask tasks)", progress):
+                done[futures[fut]] = fut.result()  # a task's error is raised here, naming its target's files
     finally:
         if cluster is not None:
             cluster.close()
-    return {n: runs[n] for n in names}
+    return done
 
 
 def fleet_summary(runs: dict[str, SyncRun]) -> dict:

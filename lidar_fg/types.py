@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -276,6 +277,10 @@ def check_increasing_stamps(stamps_ns: Sequence[int], names: Sequence[str], wher
             )
 
 
+def _shifted_load(loader: Callable[[int], Frame], start: int, i: int) -> Frame:
+    return loader(start + i)
+
+
 class Recording:
     """The frames of one scanner, yielded lazily in stamp order.
 
@@ -342,6 +347,13 @@ class Recording:
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
             yield self[i]
+
+    def subset(self, start: int, stop: int) -> Recording:
+        """Frames ``start`` .. ``stop - 1`` as a recording of their own (indices from 0; navigation shared)."""
+        if not 0 <= start < stop <= len(self):
+            raise IndexError(f"recording '{self.name}' has {len(self)} frames, asked for {start}..{stop - 1}")
+        return Recording(self.info, self.stamps_ns[start:stop], partial(_shifted_load, self._loader, start),
+                         self.names[start:stop], self.gnss, self.ahrs, self.where)
 
     def __repr__(self) -> str:
         span = f", {self.stamps[0]:.3f}..{self.stamps[-1]:.3f} s" if len(self) else ""

@@ -79,6 +79,23 @@ def test_dask_two_workers_give_the_serial_results(city, serial):
         assert runs[name].reference is None and runs[name].sequence is None  # stayed on the worker
 
 
+def test_time_chunks_stitch_every_frame_once_serially_and_on_dask(city):
+    from lidar_fg.fleet import chunk_spans, synchronise_targets
+
+    assert chunk_spans(8, 5, 2) == [(0, 5), (3, 8)] and chunk_spans(8, 0, 2) == [(0, 8)]
+    assert chunk_spans(20, 8, 3) == [(0, 8), (5, 13), (10, 18), (12, 20)]
+    ds = load_dataset(city)
+    name = ds.targets[0].name
+    serial = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2)[name]
+    dask = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2, workers=2)[name]
+    assert [r.frame for r in serial.rows] == list(range(len(ds.select(name).target)))
+    assert serial.info["chunks"] == [[0, 5], [3, 8]] and _same(_rows(serial), _rows(dask))
+    truth = ds.select(name).truth().frames
+    assert np.allclose([r.stamp for r in serial.rows], truth["stamp"])  # each row at its own frame
+    with pytest.raises(InputError, match="offline"):
+        synchronise_targets(ds, mode="online", chunk_frames=5, chunk_overlap=2)
+
+
 def test_outputs_per_target_and_eval_over_all(city, serial, tmp_path):
     from lidar_fg.fleet import write_fleet_outputs
     from lidar_fg.metrics.evaluate import evaluate_run, format_eval
