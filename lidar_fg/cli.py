@@ -259,7 +259,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_detect(args: argparse.Namespace) -> int:
-    from lidar_fg.integrity import DetectConfig, detect
+    from lidar_fg.integrity import DetectConfig, detect, write_detect_outputs
     from lidar_fg.io.dataset import load_dataset
 
     cfg = DetectConfig.load(args.config) if args.config else DetectConfig()
@@ -279,36 +279,43 @@ def cmd_detect(args: argparse.Namespace) -> int:
     with output_lock(args.out, "detect"):
         args.dataset = _dataset_argument(args)  # a bag is imported first, under the run's lock
         ds = load_dataset(args.dataset)
+        names = list(dict.fromkeys(args.target)) if args.target else [r.name for r in ds.targets]
+        if len(names) > 1 and args.report:
+            raise InputError("--report covers one target; add --target NAME (the targets: " + ", ".join(names) + ")")
         if calibration is not None:
-            for m in rig_mismatch(fitted_on, rig_of(ds)):
-                log.warning("calibration %s was fitted on another rig (%s): its nulls may not hold here",
-                            calibration.source, m)
+            for n in names:
+                for m in rig_mismatch(fitted_on, rig_of(ds.select(n))):
+                    log.warning("calibration %s was fitted on another rig (%s of target '%s'): its nulls may not hold "
+                                "here", calibration.source, m, n)
             changed = config_mismatch(fitted_on, cfg.to_dict())
             if changed:
                 log.warning("calibration %s was fitted with another configuration of the tested statistics (%s%s): "
                             "its nulls may not hold for these", calibration.source, "; ".join(changed[:5]),
                             f"; and {len(changed) - 5} more" if len(changed) > 5 else "")
-        names = args.target or [r.name for r in ds.targets]
-        if len(names) > 1 and args.report:
-            raise InputError("--report covers one target; add --target NAME (the targets: " + ", ".join(names) + ")")
-        runs = {}
+        if len(ds.references) > 1:
+            log.warning("%d references: the spatial integrity tests (free space, missing returns, reference gaps) use "
+                        "the first one, '%s', only (docs/scale.md)", len(ds.references), ds.references[0].name)
         if len(names) == 1:
-            runs[names[0]] = detect(ds.select(names[0]) if len(ds.targets) > 1 else ds, cfg, progress=not args.quiet,
-                                    calibration=calibration)
-        else:  # the reference model built once for every target, each target's stream synchronised, then judged
-            from lidar_fg.fleet import synchronise_targets
+            run = detect(ds.select(names[0]) if len(ds.targets) > 1 else ds, cfg, progress=not args.quiet,
+                         calibration=calibration)
+            paths = write_detect_outputs(args.out, run)
+            if args.mcap:
+                paths["mcap"] = _write_mcap(args.out, run.sync, run.rows)
+            summaries = {names[0]: {"target_frames": len(run.rows), **run.summary()}}
+        else:  # one target at a time on one reference model, each into OUT/<target>/
+            from lidar_fg.fleet import detect_targets
 
-            syncs = synchronise_targets(ds, mode=cfg.mode, cfg=cfg.sync, targets=names, progress=not args.quiet)
-            for n, srun in syncs.items():
-                runs[n] = detect(ds.select(n), cfg, progress=not args.quiet, sync_run=srun, calibration=calibration)
-        paths = _write_detect_targets(args.out, runs, args.mcap)
-    for n, run in runs.items():
-        s = run.summary()
-        print(f"{n + ': ' if len(runs) > 1 else ''}{len(run.rows)} target frames at family-wise alpha "
+            summaries = detect_targets(ds, args.out, cfg, names, calibration, progress=not args.quiet,
+                                       after_write=(lambda where, r: _write_mcap(where, r.sync, r.rows)) if args.mcap
+                                       else None)
+            paths = {n: Path(args.out) / n for n in names} | {"summary": Path(args.out) / "summary.json"}
+    for n, s in summaries.items():
+        print(f"{n + ': ' if len(summaries) > 1 else ''}{s['target_frames']} target frames at family-wise alpha "
               f"{cfg.integrity.alpha}: {s['counts']}")
-        cal = run.calibration
-        print("  nulls: " + ("fitted on this sequence (self-calibration)" if cal.source == "self" else cal.source)
-              + (f"; fitted here: {', '.join(cal.self_fitted)}" if cal.self_fitted else ""))
+        cal = s.get("calibration", {})
+        print("  nulls: " + ("fitted on this sequence (self-calibration)" if cal.get("source") == "self"
+                             else str(cal.get("source")))
+              + (f"; fitted here: {', '.join(cal['self_fitted'])}" if cal.get("self_fitted") else ""))
         print(f"  frames flagged by test: {s['frames_flagged_by_test']}")
     for k, v in paths.items():
         print(f"  {k:14s} {v}")
@@ -317,33 +324,6 @@ def cmd_detect(args: argparse.Namespace) -> int:
 
         print(f"  {'report':14s} {write_report(args.out, args.dataset)}")
     return 0
-
-
-def _write_detect_targets(out: str, runs: dict, mcap: bool) -> dict[str, Path]:
-    """One detect run's outputs in OUT, or several targets' in OUT/<target>/ with OUT/summary.json over all."""
-    from lidar_fg.integrity import write_detect_outputs
-    from lidar_fg.io.outputs import write_summary
-    from lidar_fg.io.paths import mark_output
-
-    if len(runs) == 1:
-        run = next(iter(runs.values()))
-        paths = write_detect_outputs(out, run)
-        if mcap:
-            paths["mcap"] = _write_mcap(out, run.sync, run.rows)
-        return paths
-    run_id = mark_output(out, "detect", files=(), complete=False)
-    paths = {}
-    for n, run in runs.items():
-        write_detect_outputs(Path(out) / n, run)
-        if mcap:
-            _write_mcap(Path(out) / n, run.sync, run.rows)
-        paths[n] = Path(out) / n
-    summary = {"dataset": str(next(iter(runs.values())).sync.dataset.root), "targets": list(runs),
-               "per_target": {n: {"target_frames": len(r.rows), "counts": r.summary()["counts"]}
-                              for n, r in runs.items()}}
-    paths["summary"] = write_summary(Path(out) / "summary.json", summary)
-    mark_output(out, "detect", files=paths.values(), run_id=run_id)
-    return paths
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:

@@ -17,20 +17,30 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from lidar_fg.errors import InputError
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import write_summary
-from lidar_fg.io.paths import check_name, check_output, mark_output
+from lidar_fg.io.paths import LOCK, MARKER, check_name, check_output, mark_output
 from lidar_fg.pipeline.run import ReferenceModel, build_reference_models
 from lidar_fg.progress import progress as progress_bar
-from lidar_fg.sync import SyncConfig, SyncRun, synchronise, write_outputs
+from lidar_fg.sync import SyncConfig, SyncRun, check_inputs, synchronise, write_outputs
 from lidar_fg.timing import Timings
 
+if TYPE_CHECKING:
+    from lidar_fg.integrity import DetectConfig, IntegrityRun
+    from lidar_fg.integrity.calibration import Calibration
+
 log = logging.getLogger(__name__)
+
+
+#: names a target may not have: the files and folders a fleet run writes at the top of OUT
+RESERVED_NAMES = frozenset({"summary.json", "eval.json", "config.json", "report.html", "figures", MARKER, LOCK})
 
 
 def _sync_target(ds: Dataset, name: str, mode: str, method: str, cfg: SyncConfig, ref: ReferenceModel,
@@ -77,7 +87,7 @@ def stitch_chunks(ds: Dataset, name: str, chunks: list[tuple[int, int, SyncRun]]
         best[k[better]], margin[k[better]] = c, m[better]
     if np.any(best < 0):
         raise RuntimeError(f"internal error: chunks {[(a, b) for a, b, _ in chunks]} do not cover {n} frames")
-    rows, estimates, cov = [], [], []
+    rows, estimates, cov, time_ref = [], [], [], []
     timings = Timings()
     for k in range(n):
         a, _, run = chunks[best[k]]
@@ -86,19 +96,28 @@ def stitch_chunks(ds: Dataset, name: str, chunks: list[tuple[int, int, SyncRun]]
         if run.estimates:
             estimates.append(dataclasses.replace(run.estimates[i], frame=k))
         cov.append(run.pose_covariance[i])
+        time_ref.append(run.time_reference[i] if run.time_reference else "")
+    by_ref: dict[str, int] = {}
+    for e, r in zip(estimates, time_ref, strict=False):
+        if r and e.used.get("time_match"):
+            by_ref[r] = by_ref.get(r, 0) + 1
     for _, _, run in chunks:
         timings.merge(run.timings)
     first = chunks[0][2]
-    info = {"chunks": [[a, b] for a, b, _ in chunks], "sync_s": sum(r.info.get("sync_s", 0.0) for *_, r in chunks),
-            "chunk_info": [{k: v for k, v in r.info.items() if k != "inputs"} for *_, r in chunks],
-            "inputs": first.info.get("inputs")}
+    runs = [r for *_, r in chunks]
+    info = {"inputs": check_inputs(view), "chunks": [[a, b] for a, b, _ in chunks],
+            "sync_s": sum(r.info.get("sync_s", 0.0) for r in runs), "matches_by_reference": by_ref,
+            "ntp_steps_detected": sum(r.info.get("ntp_steps_detected") or 0 for r in runs),
+            "chunk_info": [{k: v for k, v in r.info.items() if k != "inputs"} for r in runs]}
     return SyncRun(view, first.mode, first.method, first.cfg, rows, first.origin_world, timings, np.stack(cov), info,
-                   estimates if len(estimates) == n else [])
+                   estimates if len(estimates) == n else [], time_reference=time_ref)
 
 
 def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", cfg: SyncConfig | None = None,
                         targets: list[str] | None = None, workers: int | None = None, scheduler: str | None = None,
-                        progress: bool = False, chunk_frames: int = 0, chunk_overlap: int = 50) -> dict[str, SyncRun]:
+                        progress: bool = False, chunk_frames: int = 0, chunk_overlap: int | None = None,
+                        keep_details: bool = False,
+                        reference_model: ReferenceModel | None = None) -> dict[str, SyncRun]:
     """:func:`~lidar_fg.sync.synchronise` for every target of ``ds`` (``targets``: only these), in dataset order.
 
     ``workers`` N starts a local Dask cluster of N single-threaded worker processes for the run; ``scheduler``
@@ -106,26 +125,34 @@ def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", 
     carry no ``reference`` / ``sequence`` / ``target_init`` (they stay on the workers).
 
     ``chunk_frames`` (offline only): a longer target recording is smoothed in chunks of that many frames
-    overlapping by ``chunk_overlap``, one task each, stitched by :func:`stitch_chunks` (chunked runs carry no
-    ``sequence`` either, serially too, so that both give the same rows)."""
+    overlapping by ``chunk_overlap`` (default a quarter of a chunk), one task each, stitched by
+    :func:`stitch_chunks`. ``keep_details``: serial runs keep ``reference`` / ``sequence`` / ``target_init`` (stage
+    d's per-frame data, for ``--mcap`` or the integrity tests; memory grows with every target kept); never for
+    Dask tasks or chunks. ``reference_model``: stages a-c built before (:func:`build_reference_models`)."""
     cfg = cfg or SyncConfig()
-    names = [r.name for r in ds.targets] if targets is None else list(targets)
+    names = [r.name for r in ds.targets] if targets is None else list(dict.fromkeys(targets))
     if not names:
         raise InputError("dataset has no target scanner", ds.root / "dataset.json")
-    for n in names:
-        ds.select(n)  # an unknown name fails here, before the reference model is built
+    for n in names:  # unknown names, reserved names and bad inputs fail here, before the reference model is built
+        view = ds.select(n)
+        if len(ds.targets) > 1 and n in RESERVED_NAMES:
+            raise InputError(f"target '{n}' is the name of a file a run with several targets writes at the top of "
+                             "OUT; rename its scanner folder", ds.root / "dataset.json")
+        check_inputs(view)
     if workers is not None and scheduler is not None:
         raise InputError("give --workers or --scheduler, not both")
     if workers is not None and workers < 1:
         raise InputError(f"workers must be >= 1, got {workers}")
+    if chunk_overlap is None:
+        chunk_overlap = chunk_frames // 4
     if chunk_frames:
         if mode != "offline":
             raise InputError("time chunks are for offline runs (an online run is one causal stream)")
         if chunk_frames < 2 * chunk_overlap + 1 or chunk_overlap < 0:
             raise InputError(f"chunk_frames ({chunk_frames}) must exceed twice the overlap ({chunk_overlap})")
     t0 = time.perf_counter()
-    ref = build_reference_models(ds.references, cfg.pipeline, progress=progress)
-    t_ref = time.perf_counter() - t0
+    ref = reference_model or build_reference_models(ds.references, cfg.pipeline, progress=progress)
+    t_ref = time.perf_counter() - t0 if reference_model is None else float("nan")
     log.info("reference model: %d frames, %d map points, built in %.1f s; %d targets", len(ref.frames),
              len(ref.map_points), t_ref, len(names))
     spans = {n: chunk_spans(len(ds.select(n).target), chunk_frames, chunk_overlap) for n in names}
@@ -135,7 +162,7 @@ def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", 
         for i, (n, a, b) in enumerate(tasks):
             if progress and len(tasks) > 1:
                 log.info("task %d of %d: %s%s", i + 1, len(tasks), n, "" if a is None else f" frames {a}..{b - 1}")
-            done[(n, a, b)] = (_sync_target(ds, n, mode, method, cfg, ref, keep_details=True, progress=progress)
+            done[(n, a, b)] = (_sync_target(ds, n, mode, method, cfg, ref, keep_details, progress=progress)
                                if a is None else _sync_chunk(ds, n, a, b, mode, method, cfg, ref))
     else:
         done = _on_dask(ds, tasks, mode, method, cfg, ref, workers, scheduler, progress)
@@ -151,7 +178,9 @@ def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", 
     return runs
 
 
-def _on_dask(ds, tasks, mode, method, cfg, ref, workers, scheduler, progress) -> dict[tuple, SyncRun]:
+def _on_dask(ds: Dataset, tasks: list[tuple[str, int | None, int | None]], mode: str, method: str, cfg: SyncConfig,
+             ref: ReferenceModel, workers: int | None, scheduler: str | None,
+             progress: bool) -> dict[tuple, SyncRun]:
     """One task per target (or per target chunk) on a Dask cluster (a LocalCluster of ``workers`` processes, or
     ``scheduler``); results by task."""
     try:
@@ -167,11 +196,11 @@ def _on_dask(ds, tasks, mode, method, cfg, ref, workers, scheduler, progress) ->
             log.info("dask: %d workers at %s; %d tasks", n_workers, client.scheduler.address, len(tasks))
             ref_f = client.scatter(ref, broadcast=True)  # the reference model crosses the network once per worker
             futures = {}
-            for n, a, b in tasks:
-                key = f"sync-{n}" if a is None else f"sync-{n}-{a}-{b}"
-                fut = (client.submit(_sync_target, ds, n, mode, method, cfg, ref_f, False, key=key, pure=False)
+            for n, a, b in tasks:  # random keys (pure=False): runs sharing a scheduler never share results
+                view = ds.select(n)  # only this target's recording travels with its task
+                fut = (client.submit(_sync_target, view, n, mode, method, cfg, ref_f, False, pure=False)
                        if a is None else
-                       client.submit(_sync_chunk, ds, n, a, b, mode, method, cfg, ref_f, key=key, pure=False))
+                       client.submit(_sync_chunk, view, n, a, b, mode, method, cfg, ref_f, pure=False))
                 futures[fut] = (n, a, b)
             done: dict[tuple, SyncRun] = {}
             for fut in progress_bar(as_completed(futures), len(futures), "sync (dask tasks)", progress):
@@ -216,3 +245,36 @@ def write_fleet_outputs(out: str | Path, runs: dict[str, SyncRun], command: str 
     paths["summary"] = write_summary(out / "summary.json", fleet_summary(runs))
     mark_output(out, command, files=paths.values(), run_id=run_id)
     return paths
+
+
+def detect_targets(ds: Dataset, out: str | Path, cfg: DetectConfig, targets: list[str] | None = None,
+                   calibration: Calibration | None = None, progress: bool = False,
+                   after_write: Callable[[Path, IntegrityRun], object] | None = None) -> dict[str, dict]:
+    """Integrity tests on several targets, one at a time on one reference model: each target is synchronised,
+    judged and written to ``OUT/<target>/`` (:func:`~lidar_fg.integrity.write_detect_outputs`; then
+    ``after_write(folder, run)``) before the next starts, so memory holds one target's stage d; ``OUT/summary.json``
+    over all. Returns each target's detect summary."""
+    from lidar_fg.integrity import detect, write_detect_outputs
+
+    names = [r.name for r in ds.targets] if targets is None else list(dict.fromkeys(targets))
+    for n in names:
+        if n in RESERVED_NAMES:
+            raise InputError(f"target '{n}' is the name of a file a run with several targets writes at the top of "
+                             "OUT; rename its scanner folder", ds.root / "dataset.json")
+        check_inputs(ds.select(n))
+    out = check_output(out, "detect", sources=(ds.root,), must_be_empty=False)
+    out.mkdir(parents=True, exist_ok=True)
+    ref = build_reference_models(ds.references, cfg.sync.pipeline, progress=progress)
+    run_id = mark_output(out, "detect", files=(), complete=False)
+    summaries: dict[str, dict] = {}
+    for n in names:
+        view = ds.select(n)
+        srun = synchronise(view, mode=cfg.mode, method="fg", cfg=cfg.sync, progress=progress, reference_model=ref)
+        run = detect(view, cfg, progress=progress, sync_run=srun, calibration=calibration)
+        write_detect_outputs(out / n, run)
+        if after_write is not None:
+            after_write(out / n, run)
+        summaries[n] = {"target_frames": len(run.rows), **run.summary()}
+    write_summary(out / "summary.json", {"dataset": str(ds.root), "targets": names, "per_target": summaries})
+    mark_output(out, "detect", files=[out / "summary.json", *(out / n for n in names)], run_id=run_id)
+    return summaries

@@ -122,6 +122,8 @@ class SyncRun:
     reference: ReferenceModel | None = field(default=None, repr=False)  # stages a-c on the reference
     sequence: SequenceResult | None = field(default=None, repr=False)  # stage d per frame (fg method)
     target_init: TargetInit | None = field(default=None, repr=False)  # initial poses, rig sightings
+    time_reference: list[str] = field(default_factory=list, repr=False)  # per frame: the reference whose sweeps
+    # gave its informative time match ("" for none; guarantee.references with several references)
 
     def summary(self) -> dict:
         status = [r.status for r in self.rows]
@@ -478,9 +480,10 @@ def synchronise(
     ds: Dataset, mode: str = "offline", method: str = "fg", cfg: SyncConfig | None = None, progress: bool = False,
     target: str | None = None, reference_model: ReferenceModel | None = None,
 ) -> SyncRun:
-    """Synchronise one target (``target``: its name; default the dataset's first) against the dataset's (first)
-    reference; one row per target frame. ``reference_model``: stages a-c on that reference, built before (by
-    :func:`~lidar_fg.pipeline.run.build_reference_model` with ``cfg.pipeline``) and shared by several targets
+    """Synchronise one target (``target``: its name; default the dataset's first) against the dataset's
+    references (several: in the first one's map frame, ``docs/scale.md``); one row per target frame.
+    ``reference_model``: stages a-c on them, built before (by
+    :func:`~lidar_fg.pipeline.run.build_reference_models` with ``cfg.pipeline``) and shared by several targets
     (:mod:`lidar_fg.fleet` runs every target of a dataset)."""
     if mode not in MODES:
         raise InputError(f"mode must be one of {MODES}, got {mode!r}")
@@ -488,6 +491,9 @@ def synchronise(
         raise InputError(f"method must be one of {METHODS}, got {method!r}")
     if method == "paper" and mode == "online":
         raise InputError("the paper's method is a batch assignment; use --mode offline with --method paper")
+    if method == "paper" and len(ds.references) > 1:
+        log.warning("the paper's method uses the first reference only ('%s'); the others are ignored",
+                    ds.references[0].name)
     cfg = cfg or SyncConfig()
     timings = Timings()
     if target is None and len(ds.targets) > 1:
@@ -511,6 +517,13 @@ def synchronise(
     origin_world = invert(ref.T_map_world)[:3, 3]
     sim = extra.pop("similarity", [float("nan")] * len(estimates))
     seq = extra.pop("sequence", None)
+    liks = seq.likelihoods.get(cfg.variant if method == "fg" else "paper", []) if seq is not None else []
+    time_ref = [(lk.reference or ref.name) if lk.informative else "" for lk in liks] or [""] * len(estimates)
+    by_ref: dict[str, int] = {}
+    for e, r in zip(estimates, time_ref, strict=True):
+        if r and e.used.get("time_match"):
+            by_ref[r] = by_ref.get(r, 0) + 1
+    extra["matches_by_reference"] = by_ref  # accepted time matches per reference
     rows = [
         e.to_sync_row(origin_world, ref.times, s)
         for e, s in zip(estimates, sim, strict=True)
@@ -531,13 +544,14 @@ def synchronise(
              mode, method, len(rows), {s: status.count(s) for s in dict.fromkeys(status)},
              sum(bool(u.get("time_match")) for u in used), sum(int(u.get("rig", 0)) for u in used),
              extra.get("ntp_steps_detected", "-"), f"{extra['match_scale']:.2f}" if "match_scale" in extra else "-")
-    return SyncRun(ds, mode, method, cfg, rows, origin_world, timings, cov, info, estimates, ref, seq, init)
+    return SyncRun(ds, mode, method, cfg, rows, origin_world, timings, cov, info, estimates, ref, seq, init, time_ref)
 
 
 def write_outputs(out: str | Path, run: SyncRun, command: str | None = "sync") -> dict[str, Path]:
     """``sync.csv``, ``trajectory.tum``, ``summary.json``, ``config.json`` and ``estimates.npz`` (per-frame
-    6x6 pose covariances in the map frame, [rot, trans], for NEES). The folder's marker lists them as this
-    run's outputs (``command`` None: the caller writes more and marks the folder itself)."""
+    6x6 pose covariances in the map frame, [rot, trans], for NEES, and the reference that timed each frame). The
+    folder's marker lists them as this run's outputs (``command`` None: the caller writes more and marks the
+    folder itself)."""
     out = check_output(out, "sync", sources=(run.dataset.root,), must_be_empty=False)
     out.mkdir(parents=True, exist_ok=True)
     run_id = mark_output(out, command, files=(), complete=False) if command else None
@@ -546,7 +560,8 @@ def write_outputs(out: str | Path, run: SyncRun, command: str | None = "sync") -
         "trajectory": write_trajectory_tum(out / "trajectory.tum", run.rows),
         "config": run.cfg.save(out / "config.json"),
     }
-    save_npz(out / "estimates.npz", pose_covariance=run.pose_covariance)
+    save_npz(out / "estimates.npz", pose_covariance=run.pose_covariance,
+             time_reference=np.array(run.time_reference or [""] * len(run.rows), dtype=str))
     paths["estimates"] = out / "estimates.npz"
     paths["summary"] = write_summary(out / "summary.json", run.summary())
     if command:

@@ -59,8 +59,10 @@ def test_the_frames_are_timed_by_the_references_and_the_clock_is_close_to_truth(
     ds = load_dataset(city)
     used = set()
     for name, run in serial.items():
-        liks = run.sequence.likelihoods[run.cfg.variant]
-        used |= {lk.reference for lk in liks if lk.informative}
+        assert len(run.time_reference) == len(run.rows)
+        used |= {r for r in run.time_reference if r}
+        accepted = run.info["matches_by_reference"]  # accepted matches <= informative ones, per reference
+        assert all(0 < v <= run.time_reference.count(r) for r, v in accepted.items())
         err = np.array([r.offset for r in run.rows]) - ds.select(name).truth().frames["offset_true"]
         ok = np.array([r.status == "ok" for r in run.rows])
         if ok.any():  # what is reported ok must be near the truth (its sigma says how near)
@@ -113,6 +115,54 @@ def test_outputs_per_target_and_eval_over_all(city, serial, tmp_path):
     assert "worst" in format_eval(res) and (out / "eval.json").is_file()
 
 
+def test_eval_of_one_target_run_scores_that_target(city, serial, tmp_path):
+    """`sync --target walker_01` writes the flat layout; eval takes the target from its summary.json."""
+    from lidar_fg.metrics.evaluate import evaluate_run
+    from lidar_fg.sync import write_outputs
+
+    name = list(serial)[-1]
+    write_outputs(tmp_path / "one", serial[name])
+    res = evaluate_run(city, tmp_path / "one")
+    per = evaluate_run(city, tmp_path / "one", name)
+    assert res["target"] == name and res["offset_ms_all_frames"] == per["offset_ms_all_frames"]
+
+
+def test_bad_fleets_fail_before_any_work(city, tmp_path):
+    import shutil
+
+    from lidar_fg.fleet import synchronise_targets
+
+    bad = tmp_path / "bad"
+    shutil.copytree(city, bad, ignore=shutil.ignore_patterns("*.npz", "truth"))
+    with pytest.raises(InputError, match="reference scanner 'reference' has no frames"):
+        synchronise_targets(load_dataset(bad))
+
+
+def _one_frame_dataset(root, targets: tuple[str, ...], truth_rows=()) -> None:
+    """A reference and ``targets`` with one small frame each (and ``truth_rows`` in truth/frames.csv)."""
+    from conftest import make_frame
+
+    from lidar_fg.io.dataset import DatasetWriter
+    from lidar_fg.types import ScannerInfo
+
+    with DatasetWriter(root, name="tiny") as w:
+        w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
+        for name in targets:
+            w.add_scanner(ScannerInfo(name, "target"))
+            w.write_frame(name, make_frame(50, stamp_ns=10**9, seed=1))
+        w.write_frame("ref", make_frame(50, stamp_ns=10**9, seed=2))
+        if truth_rows:
+            w.write_truth(truth_rows)
+
+
+def test_a_target_named_like_an_output_file_is_refused(tmp_path):
+    from lidar_fg.fleet import synchronise_targets
+
+    _one_frame_dataset(tmp_path / "ds", ("a", "summary.json"))
+    with pytest.raises(InputError, match="'summary.json' is the name of a file"):
+        synchronise_targets(load_dataset(tmp_path / "ds"))
+
+
 def test_a_target_selection_names_unknown_targets(city):
     from lidar_fg.fleet import synchronise_targets
 
@@ -125,20 +175,9 @@ def test_a_target_selection_names_unknown_targets(city):
 
 def test_truth_of_another_target_is_never_the_first_targets(tmp_path):
     """A dataset with two targets and only truth/frames.csv: the second target has no truth (not the first's)."""
-    from conftest import make_frame
-
-    from lidar_fg.io.dataset import DatasetWriter
-    from lidar_fg.types import ScannerInfo
-
     root = tmp_path / "ds"
-    with DatasetWriter(root, name="two") as w:
-        w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
-        for name in ("a", "b"):
-            w.add_scanner(ScannerInfo(name, "target"))
-            w.write_frame(name, make_frame(50, stamp_ns=10**9, seed=1))
-        w.write_frame("ref", make_frame(50, stamp_ns=10**9, seed=2))
-        w.write_truth([{"frame": 0, "stamp": 1.0, "t_true": 1.0, "offset_true": 0.0, "x": 0, "y": 0, "z": 0, "qx": 0,
-                        "qy": 0, "qz": 0, "qw": 1, "attack": "none"}])
+    _one_frame_dataset(root, ("a", "b"), [{"frame": 0, "stamp": 1.0, "t_true": 1.0, "offset_true": 0.0, "x": 0,
+                                           "y": 0, "z": 0, "qx": 0, "qy": 0, "qz": 0, "qw": 1, "attack": "none"}])
     ds = load_dataset(root)
     assert ds.select("a").truth() is not None and ds.select("b").truth() is None
     with pytest.raises(InputError, match="no truth"):

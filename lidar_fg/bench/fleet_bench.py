@@ -37,30 +37,23 @@ def _rows_equal(a, b) -> bool:
 
 
 def _crossings(run, truth_offset: np.ndarray) -> dict:
-    """Which references timed the target's informative frames, and the offset error on both sides of each change
-    of timing reference (ms): a target that leaves one reference for another keeps its clock when these are alike."""
-    liks = run.sequence.likelihoods[run.cfg.variant] if run.sequence is not None else []
-    by = [lk.reference or "" for lk in liks]
-    informative = [bool(lk.informative) for lk in liks]
-    used = {}
-    for r, i in zip(by, informative, strict=True):
-        if i:
-            used[r] = used.get(r, 0) + 1
+    """Which references timed the target's frames (accepted matches), and the offset error on both sides of each
+    change of timing reference (ms): a target that leaves one reference for another keeps its clock when these
+    are alike."""
     err = (np.array([row.offset for row in run.rows]) - truth_offset) * 1e3
-    changes = []
-    last = None
-    for k, (r, i) in enumerate(zip(by, informative, strict=True)):
-        if not i:
+    changes, last = [], None
+    for k, r in enumerate(run.time_reference):
+        if not r:
             continue
         if last is not None and r != last[1]:
             changes.append({"frame": k, "from": last[1], "to": r, "error_before_ms": float(err[last[0]]),
                             "error_after_ms": float(err[k])})
         last = (k, r)
-    return {"matches_by_reference": used, "reference_changes": changes}
+    return {"matches_by_reference": run.info.get("matches_by_reference", {}), "reference_changes": changes}
 
 
 def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
-    from lidar_fg.fleet import synchronise_targets
+    from lidar_fg.fleet import synchronise_targets, write_fleet_outputs
     from lidar_fg.pipeline.run import build_reference_models
     from lidar_fg.sim import simulate
     from lidar_fg.sync import SyncConfig
@@ -82,21 +75,22 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
         runs = synchronise_targets(ds, cfg=cfg, workers=n)
         wall[f"dask_{n}"] = time.perf_counter() - t0
         identical[f"dask_{n}"] = all(_rows_equal(serial[k], runs[k]) for k in serial)
+    out = ctx.tmp / "out"
+    write_fleet_outputs(out, serial)
+    ev = evaluate_run(root, out)
     per_target = {}
     for name, run in serial.items():
-        ev = evaluate_run(root, _write(ctx, name, run), name)
+        e = ev["targets"][name]
         truth = ds.select(name).truth().frames["offset_true"]
         per_target[name] = {"frames": len(run.rows), "sync_s": run.info["sync_s"],
                             "status_counts": run.summary()["status_counts"],
-                            "offset_rmse_ms": ev["offset_ms_after_convergence"]["rmse"],
-                            "offset_rmse_ms_all_frames": ev["offset_ms_all_frames"]["rmse"],
-                            "frames_to_converge": ev["frames_to_converge"],
-                            "offset_nees": ev["nees_offset_mean"],
-                            "position_rmse_m": ev["translation_m"]["rmse"], **_crossings(run, truth)}
-    rmse = np.array([p["offset_rmse_ms"] for p in per_target.values()], float)
-    rmse_all = np.array([p["offset_rmse_ms_all_frames"] for p in per_target.values()], float)
+                            "offset_rmse_ms": e["offset_ms_after_convergence"]["rmse"],
+                            "offset_rmse_ms_all_frames": e["offset_ms_all_frames"]["rmse"],
+                            "frames_to_converge": e["frames_to_converge"], "offset_nees": e["nees_offset_mean"],
+                            "position_rmse_m": e["translation_m"]["rmse"], **_crossings(run, truth)}
     n_frames = sum(p["frames"] for p in per_target.values())
     per_frame_s = [p["sync_s"] / p["frames"] for p in per_target.values()]
+    n_sweeps = sum(len(r) for r in ds.references)
     return {
         "seed": seed, "frames_per_target": frames, "references": len(ds.references), "targets": len(ds.targets),
         "target_frames": n_frames, "wall_s": wall, "identical_to_serial": identical,
@@ -106,20 +100,10 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
         "reference_model_mb_per_reference": model_bytes / 1e6 / len(ds.references),
         "target_frame_file_kb_median": float(np.median(frame_bytes)) / 1e3,
         "stream_s_per_frame": {"median": float(np.median(per_frame_s)), "max": float(np.max(per_frame_s))},
-        "offset_rmse_ms": {"median": float(np.nanmedian(rmse)) if np.isfinite(rmse).any() else None,
-                           "worst": float(np.nanmax(rmse)) if np.isfinite(rmse).any() else None,
-                           "targets_without_converged_frames": int(np.sum(~np.isfinite(rmse)))},
-        "offset_rmse_ms_all_frames": {"median": float(np.nanmedian(rmse_all)), "worst": float(np.nanmax(rmse_all))},
+        "reference_model_mb_per_sweep": model_bytes / 1e6 / n_sweeps,
+        "offset_rmse_ms": ev["offset_rmse_ms"], "offset_rmse_ms_all_frames": ev["offset_rmse_ms_all_frames"],
         "per_target": per_target,
     }
-
-
-def _write(ctx: BenchContext, name: str, run):
-    from lidar_fg.sync import write_outputs
-
-    out = ctx.tmp / "out" / name
-    write_outputs(out, run)
-    return out
 
 
 def fleet_markdown(results: dict) -> str:
@@ -132,33 +116,33 @@ def fleet_markdown(results: dict) -> str:
     for k, v in e["wall_s"].items():
         lines.append(f"| {k} | {v:.1f} | {e['throughput_frames_per_s'][k]:.2f} | "
                      f"{e['identical_to_serial'].get(k, '-')} |")
-    o = e["offset_rmse_ms"]
-    a = e["offset_rmse_ms_all_frames"]
+    o, a = e["offset_rmse_ms"], e["offset_rmse_ms_all_frames"]
     lines += ["", f"Offset RMSE over targets, after convergence: median {o['median']:.2f} ms, "
-                  f"worst {o['worst']:.2f} ms "
-                  f"({o['targets_without_converged_frames']} targets never converged); all frames: median "
-                  f"{a['median']:.2f} ms, worst {a['worst']:.2f} ms.", "",
+                  f"worst {o['worst']:.2f} ms ({o['worst_target']}; never converged: "
+                  f"{', '.join(o['targets_without_frames']) or 'none'}); all frames: median {a['median']:.2f} ms, "
+                  f"worst {a['worst']:.2f} ms ({a['worst_target']}).", "",
               "| target | frames | status | converged after | offset RMSE ms (converged / all) | NEES | "
-              "matches by reference | reference changes (error before -> after, ms) |",
+              "accepted matches by reference | reference changes (error before -> after, ms) |",
               "|---|---|---|---|---|---|---|---|"]
     for name, p in e["per_target"].items():
-        ch = "; ".join(f"{c['from'] or '-'}->{c['to'] or '-'} @{c['frame']}: {c['error_before_ms']:.1f}->"
-                       f"{c['error_after_ms']:.1f}" for c in p["reference_changes"]) or "-"
+        ch = "; ".join(f"{c['from']}->{c['to']} @{c['frame']}: {c['error_before_ms']:.1f}->{c['error_after_ms']:.1f}"
+                       for c in p["reference_changes"]) or "-"
         lines.append(f"| {name} | {p['frames']} | {p['status_counts']} | {p['frames_to_converge']} | "
                      f"{p['offset_rmse_ms']:.1f} / {p['offset_rmse_ms_all_frames']:.1f} | {p['offset_nees']:.2f} | "
                      f"{p['matches_by_reference']} | {ch} |")
-    # capacity plan from the measured figures (a 10 Hz target, one stream per core)
+    # capacity plan from the measured figures (a 10 Hz target, one single-threaded stream per core)
     s = e["stream_s_per_frame"]["median"]
-    refs, targets, hz = 50, 1000, 10.0
-    cores = targets * hz * s
-    lines += ["", "Capacity plan (from these figures; one single-threaded stream per core, offline cost per frame "
-              f"{s * 1e3:.0f} ms median on this machine): {targets} targets at {hz:g} Hz need "
-              f"{targets} x {hz:g} x {s:.3f} s = **{cores:.0f} cores** to keep up; each worker holds the reference "
-              f"models of the references its targets pass ({e['reference_model_mb_per_reference']:.0f} MB each for "
-              f"{e['frames_per_target'] / 10:.0f} s of reference sweeps; {refs} references: "
-              f"{refs * e['reference_model_mb_per_reference'] / 1e3:.1f} GB if one worker held them all). Per target "
-              f"frame a worker reads one frame file ({e['target_frame_file_kb_median']:.0f} kB median, from the "
-              "shared file system) and returns one row (~200 bytes); the models cross the network once per worker."]
+    refs, targets, hz, hour = 50, 1000, 10.0, 3600.0
+    mb_hour = e["reference_model_mb_per_sweep"] * hz * hour
+    lines += ["", "Capacity plan (from these figures; one single-threaded stream per core): offline cost per target "
+              f"frame {s * 1e3:.0f} ms median on this machine, so {targets} targets at {hz:g} Hz need {targets} x "
+              f"{hz:g} x {s:.3f} s = **{targets * hz * s:.0f} cores** to keep up. A reference model costs "
+              f"{e['reference_model_mb_per_sweep']:.2f} MB per reference sweep, **{mb_hour / 1e3:.0f} GB per "
+              f"reference-hour**: the model of a whole hour does not fit a worker ({refs} references: "
+              f"{refs * mb_hour / 1e6:.1f} TB); it has to be built and held per time window (issue 16: not done), and "
+              "a worker needs only the references its targets pass. Per target frame a worker reads one frame file "
+              f"({e['target_frame_file_kb_median']:.0f} kB median, npz, from the shared file system) and returns one "
+              "row (~200 bytes); the models cross the network once per worker (scatter)."]
     return "\n".join(lines) + "\n"
 
 

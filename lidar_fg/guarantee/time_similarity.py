@@ -26,7 +26,7 @@ from lidar_fg.guarantee.deskew import push_back
 from lidar_fg.guarantee.likelihood import OffsetLikelihood, summarise
 from lidar_fg.guarantee.position import Placement, TargetPose
 from lidar_fg.guarantee.time_refine import TimeRefinement, normals, refine_offset
-from lidar_fg.pipeline.basemap import voxel_keys
+from lidar_fg.pipeline.basemap import BaseMap, voxel_keys
 from lidar_fg.pipeline.clean import Region
 from lidar_fg.pipeline.motion import euclidean_clusters
 from lidar_fg.pipeline.run import ReferenceModel
@@ -98,7 +98,7 @@ class TimeSimilarity:
         # _allowed and their sweep mid-times sorted by mid-time (built by frames_near)
         self._allowed_by_mid: tuple[np.ndarray, np.ndarray] | None = None
         self.ref_region = Region.from_points(ref.basemap.points, self.cfg.region_cell_m)
-        self.other_maps: list = []  # other references' base maps in the same map frame (guarantee.references)
+        self.other_maps: list[BaseMap] = []  # other references' base maps in this map frame (guarantee.references)
         self.origin = ref.T_map_sensor[:3, 3]
         vel = self._track_velocities()
         self.dyn: list[_RefFrameDyn] = []

@@ -66,11 +66,7 @@ class LiveSession:
                  progress: bool = False):
         self.ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
         self.cfg = cfg or DetectConfig(mode="online")
-        targets = [r for r in self.ds.targets if target is None or r.name == target]
-        if not targets:
-            raise InputError(f"no target scanner {target!r} (targets: {[r.name for r in self.ds.targets]})",
-                             self.ds.root)
-        self.target = targets[0]
+        self.target = self.ds.select(target).target  # an unknown name: InputError listing the targets
         if not len(self.ds.reference):
             raise InputError(f"reference scanner '{self.ds.reference.name}' has no frames", self.ds.reference.where)
         self.calibration = (load_calibration(calibration)[0] if isinstance(calibration, (str, Path))

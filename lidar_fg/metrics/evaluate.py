@@ -7,6 +7,7 @@ translation and rotation RMSE, NEES of offset and pose.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +15,9 @@ import numpy as np
 from lidar_fg.errors import InputError
 from lidar_fg.geometry import T_from_columns, T_from_xyz_quat, invert, rotation_angle_deg
 from lidar_fg.guarantee.sequence import nearest_frame
-from lidar_fg.io.dataset import load_dataset
+from lidar_fg.io.dataset import Dataset, load_dataset
 from lidar_fg.io.outputs import read_sync_csv, write_summary
+from lidar_fg.io.paths import check_same_run
 from lidar_fg.metrics.integrity import evaluate_integrity, format_integrity
 
 CONVERGED_MS = 10.0  # a frame is converged when its offset error stays below this from then on
@@ -38,8 +40,10 @@ def evaluate_run(dataset: str | Path, out: str | Path, target: str | None = None
     ``truth/<target>/``) when the run synchronised several (:func:`evaluate_targets`)."""
     ds = load_dataset(dataset)
     out = Path(out)
-    if target is None and len(ds.targets) > 1 and not (out / "sync.csv").is_file():
-        return evaluate_targets(ds, out)
+    if target is None and len(ds.targets) > 1:
+        if not (out / "sync.csv").is_file():
+            return evaluate_targets(ds, out)
+        target = _run_target(out)  # `sync --target NAME` of a dataset with several: the flat layout
     if target is not None or len(ds.targets) > 1:
         ds = ds.select(target)
     truth = ds.require_truth("only simulated or attacked datasets can be evaluated")
@@ -50,7 +54,7 @@ def evaluate_run(dataset: str | Path, out: str | Path, target: str | None = None
             raise InputError("the truth holds no clock offsets or poses (truth/frames.csv with offset_true), only "
                              "attack truth, and the output has no integrity.csv: nothing to score", ds.root / "truth")
         res = {"dataset": str(ds.root), "out": str(out), "frames": len(rows["frame"]), "sync_truth": False,
-               "integrity": evaluate_integrity(ds.root, out)}
+               "integrity": evaluate_integrity(ds, out)}
         write_summary(out / "eval.json", res)
         return res
     n = len(tf["frame"])
@@ -94,6 +98,7 @@ def evaluate_run(dataset: str | Path, out: str | Path, target: str | None = None
     res = {
         "dataset": str(ds.root),
         "out": str(out),
+        "target": ds.target.name,
         "frames": n,
         "frames_to_converge": converge,
         "offset_ms_after_convergence": {k: v * (1e3 if k != "n" else 1) for k, v in _stats(err[conv]).items()},
@@ -107,18 +112,36 @@ def evaluate_run(dataset: str | Path, out: str | Path, target: str | None = None
         "nees_pose_per_dof_mean": float(np.nanmean(nees_pose)) if np.isfinite(nees_pose).any() else float("nan"),
     }
     if (out / "integrity.csv").is_file():  # a detect run: the integrity metrics too
-        res["integrity"] = evaluate_integrity(ds.root, out)
+        res["integrity"] = evaluate_integrity(ds, out)
     write_summary(out / "eval.json", res)
     return res
 
 
-def evaluate_targets(ds, out: Path) -> dict:
-    """:func:`evaluate_run` of each target's folder ``OUT/<target>/``; the median and worst target next to each other
-    (offset RMSE after convergence, ms) in ``OUT/eval.json``."""
-    missing = [r.name for r in ds.targets if not (out / r.name / "sync.csv").is_file()]
-    if len(missing) == len(ds.targets):
-        raise InputError(f"no sync.csv, nor one per target ({', '.join(missing)}): not a sync or detect output", out)
-    per = {r.name: evaluate_run(ds.root, out / r.name, r.name) for r in ds.targets if r.name not in missing}
+def _run_target(out: Path) -> str | None:
+    """The target a sync / detect output folder was written for (its summary.json), or None."""
+    try:
+        target = json.loads((out / "summary.json").read_text()).get("target")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return target if isinstance(target, str) else None
+
+
+def evaluate_targets(ds: Dataset, out: Path) -> dict:
+    """:func:`evaluate_run` of each target's folder ``OUT/<target>/`` that the last run in ``OUT`` wrote (its
+    summary.json); the median and worst target next to each other (offset RMSE, ms) in ``OUT/eval.json``."""
+    marker = check_same_run(out, ["summary.json"])
+    try:
+        names = json.loads((out / "summary.json").read_text())["targets"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise InputError("no sync.csv, and no summary.json listing the targets of a run with several: not a sync "
+                         "or detect output", out) from None
+    if marker is not None:  # the run's manifest lists the target folders it wrote
+        names = [n for n in names if n in marker["files"]]
+    missing = [n for n in names if not (out / n / "sync.csv").is_file()]
+    per = {n: evaluate_run(ds.root, out / n, n) for n in names if n not in missing}
+    if not per:
+        raise InputError(f"none of the run's targets ({', '.join(names)}) has a sync.csv", out)
+
     def spread(key: str) -> dict:
         v = {n: r[key]["rmse"] for n, r in per.items() if key in r}
         finite = {n: x for n, x in v.items() if np.isfinite(x)}

@@ -23,7 +23,7 @@ import numpy as np
 
 from lidar_fg.errors import InputError
 from lidar_fg.geometry import T_from_xyz_quat, invert, rotation_angle_deg, transform_points
-from lidar_fg.io.dataset import load_dataset
+from lidar_fg.io.dataset import Dataset, load_dataset
 from lidar_fg.io.outputs import VERDICTS, TestSeries, read_integrity_csv, read_suspects, read_sync_csv
 from lidar_fg.io.truth import attack_kinds
 from lidar_fg.metrics.rates import (
@@ -51,9 +51,10 @@ def _label(a: dict) -> str:
     return f"{a['kind']}[{a['start']}:{a['end']}]" + (f"({extra})" if extra else "")
 
 
-def evaluate_integrity(dataset: str | Path, out: str | Path, alpha: float = 0.01) -> dict:
-    """Integrity metrics of ``OUT`` (a detect run) against ``DATASET/truth``."""
-    ds = load_dataset(dataset)
+def evaluate_integrity(dataset: str | Path | Dataset, out: str | Path, alpha: float = 0.01) -> dict:
+    """Integrity metrics of ``OUT`` (a detect run) against ``DATASET/truth`` (a :class:`Dataset` view of one
+    target of several: against ``truth/<target>/``, :meth:`Dataset.select`)."""
+    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     truth = ds.require_truth("integrity metrics need attack truth")
     out = Path(out)
     rows = read_integrity_csv(out / "integrity.csv")

@@ -1,7 +1,7 @@
 """Paper stages a-c over a dataset: the reference model (base map, moving objects, tracks, cleaned map)
 and the target's initial poses.
 
-    ref = build_reference_model(dataset.reference, cfg)          # a. + b. + c. on the reference side
+    ref = build_reference_models(dataset.references, cfg)        # a. + b. + c. on the reference side(s)
     init = initialise_target(ref, dataset.target, cfg)           # a. + b. (rig, initial pose) on the target side
 """
 

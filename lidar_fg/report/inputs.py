@@ -15,6 +15,7 @@ import numpy as np
 
 from lidar_fg.errors import InputError
 from lidar_fg.integrity.config import TESTS
+from lidar_fg.io.dataset import load_dataset
 from lidar_fg.io.outputs import (
     TestSeries,
     read_integrity_csv,
@@ -155,11 +156,18 @@ def load_report_inputs(out: str | Path, dataset: str | Path | None = None) -> Re
 
     inp.dataset = _resolve_dataset(out, dataset, inp.summary, notes)
     if inp.dataset is not None:
-        target = inp.summary.get("target") if isinstance(inp.summary, dict) else None
-        per_target = inp.dataset / "truth" / target if isinstance(target, str) and target else None
-        truth_dir = per_target if per_target is not None and (per_target / "frames.csv").is_file() else None
-        inp.truth_attack, inp.offset_true = frame_truth(truth_dir or inp.dataset / "truth", n, notes)
+        inp.truth_attack, inp.offset_true = frame_truth(_truth_dir(inp.dataset, inp.summary.get("target")), n, notes)
     return inp
+
+
+def _truth_dir(dataset: Path, target: object) -> Path:
+    """The truth of the run's target (``truth/<target>/`` of a dataset with several, :meth:`Dataset.select`)."""
+    if isinstance(target, str) and target:
+        try:
+            return load_dataset(dataset).select(target).truth_dir
+        except InputError:  # the dataset moved or changed: its own truth/ folder, as before
+            pass
+    return dataset / "truth"
 
 
 def compute_metrics(inp: ReportInputs) -> dict:
