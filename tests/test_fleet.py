@@ -115,6 +115,26 @@ def test_outputs_per_target_and_eval_over_all(city, serial, tmp_path):
     assert "worst" in format_eval(res) and (out / "eval.json").is_file()
 
 
+def test_detect_judges_each_target_into_its_folder_and_eval_scores_each(city, tmp_path):
+    from lidar_fg.fleet import detect_targets
+    from lidar_fg.integrity import DetectConfig
+    from lidar_fg.metrics.evaluate import evaluate_run
+
+    ds = load_dataset(city)
+    names = [r.name for r in ds.targets][:2]
+    out = tmp_path / "det"
+    summaries = detect_targets(ds, out, DetectConfig(), names + names[:1])  # a name given twice runs once
+    assert list(summaries) == names
+    for n in names:
+        assert summaries[n]["target_frames"] == len(ds.select(n).target)
+        assert (out / n / "integrity.csv").is_file() and (out / n / "sync.csv").is_file()
+    res = evaluate_run(city, out)
+    assert set(res["targets"]) == set(names)
+    for n in names:  # each target's verdicts scored against its own truth (no attacks: every frame clean)
+        integ = res["targets"][n]["integrity"]
+        assert integ["clean_frames"] + summaries[n]["counts"]["unverifiable"] == len(ds.select(n).target), integ
+
+
 def test_eval_of_one_target_run_scores_that_target(city, serial, tmp_path):
     """`sync --target walker_01` writes the flat layout; eval takes the target from its summary.json."""
     from lidar_fg.metrics.evaluate import evaluate_run
