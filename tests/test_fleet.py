@@ -28,6 +28,15 @@ def city(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def cluster():
+    """One two-worker LocalCluster for the module's Dask runs (``scheduler=``; ``workers=N`` makes its own)."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as c:
+        yield c.scheduler_address
+
+
+@pytest.fixture(scope="module")
 def serial(city):
     from lidar_fg.fleet import synchronise_targets
 
@@ -71,17 +80,17 @@ def test_the_frames_are_timed_by_the_references_and_the_clock_is_close_to_truth(
     assert used <= {r.name for r in ds.references} and used, used
 
 
-def test_dask_two_workers_give_the_serial_results(city, serial):
+def test_dask_two_workers_give_the_serial_results(city, serial, cluster):
     from lidar_fg.fleet import synchronise_targets
 
-    runs = synchronise_targets(load_dataset(city), mode="offline", workers=2)
+    runs = synchronise_targets(load_dataset(city), mode="offline", scheduler=cluster)
     assert list(runs) == list(serial)
     for name in serial:
         assert _same(_rows(runs[name]), _rows(serial[name])), name
         assert runs[name].reference is None and runs[name].sequence is None  # stayed on the worker
 
 
-def test_time_chunks_stitch_every_frame_once_serially_and_on_dask(city):
+def test_time_chunks_stitch_every_frame_once_serially_and_on_dask(city, cluster):
     from lidar_fg.fleet import chunk_spans, synchronise_targets
 
     assert chunk_spans(8, 5, 2) == [(0, 5), (3, 8)] and chunk_spans(8, 0, 2) == [(0, 8)]
@@ -89,7 +98,7 @@ def test_time_chunks_stitch_every_frame_once_serially_and_on_dask(city):
     ds = load_dataset(city)
     name = ds.targets[0].name
     serial = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2)[name]
-    dask = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2, workers=2)[name]
+    dask = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2, scheduler=cluster)[name]
     assert [r.frame for r in serial.rows] == list(range(len(ds.select(name).target)))
     assert serial.info["chunks"] == [[0, 5], [3, 8]] and _same(_rows(serial), _rows(dask))
     truth = ds.select(name).truth().frames
