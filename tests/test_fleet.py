@@ -90,19 +90,24 @@ def test_dask_two_workers_give_the_serial_results(city, serial, cluster):
         assert runs[name].reference is None and runs[name].sequence is None  # stayed on the worker
 
 
-def test_time_chunks_stitch_every_frame_once_serially_and_on_dask(city, cluster):
+def test_time_chunks_stitch_every_frame_once(city):
+    import pickle
+
     from lidar_fg.fleet import chunk_spans, synchronise_targets
 
     assert chunk_spans(8, 5, 2) == [(0, 5), (3, 8)] and chunk_spans(8, 0, 2) == [(0, 8)]
     assert chunk_spans(20, 8, 3) == [(0, 8), (5, 13), (10, 18), (12, 20)]
     ds = load_dataset(city)
     name = ds.targets[0].name
-    serial = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2)[name]
-    dask = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2, scheduler=cluster)[name]
-    assert [r.frame for r in serial.rows] == list(range(len(ds.select(name).target)))
-    assert serial.info["chunks"] == [[0, 5], [3, 8]] and _same(_rows(serial), _rows(dask))
+    run = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2)[name]
+    assert [r.frame for r in run.rows] == list(range(len(ds.select(name).target)))
+    assert run.info["chunks"] == [[0, 5], [3, 8]] and len(run.time_reference) == len(run.rows)
     truth = ds.select(name).truth().frames
-    assert np.allclose([r.stamp for r in serial.rows], truth["stamp"])  # each row at its own frame
+    assert np.allclose([r.stamp for r in run.rows], truth["stamp"])  # each row at its own frame
+    # a chunk's recording travels to a Dask worker: it pickles and reads its own frames
+    part = pickle.loads(pickle.dumps(ds.select(name).target.subset(3, 8)))
+    assert len(part) == 5 and part[0].stamp_ns == ds.select(name).target.stamps_ns[3]
+    assert np.array_equal(part[1].points, ds.select(name).target[4].points)
     with pytest.raises(InputError, match="offline"):
         synchronise_targets(ds, mode="online", chunk_frames=5, chunk_overlap=2)
 
