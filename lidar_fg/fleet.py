@@ -152,9 +152,9 @@ def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", 
             raise InputError(f"chunk_frames ({chunk_frames}) must exceed twice the overlap ({chunk_overlap})")
     t0 = time.perf_counter()
     ref = reference_model or build_reference_models(ds.references, cfg.pipeline, progress=progress)
-    t_ref = time.perf_counter() - t0 if reference_model is None else float("nan")
-    log.info("reference model: %d frames, %d map points, built in %.1f s; %d targets", len(ref.frames),
-             len(ref.map_points), t_ref, len(names))
+    t_ref = time.perf_counter() - t0 if reference_model is None else None  # None: built before, by the caller
+    log.info("reference model: %d references, %d map points%s; %d targets", len(ref.all_references),
+             len(ref.map_points), "" if t_ref is None else f", built in {t_ref:.1f} s", len(names))
     spans = {n: chunk_spans(len(ds.select(n).target), chunk_frames, chunk_overlap) for n in names}
     tasks = [(n, a, b) for n in names for a, b in spans[n]] if chunk_frames else [(n, None, None) for n in names]
     if workers is None and scheduler is None:
@@ -174,7 +174,8 @@ def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", 
             runs[n] = stitch_chunks(ds, n, [(a, b, done[(n, a, b)]) for a, b in spans[n]])
     for run in runs.values():
         run.info["reference_model_s"] = t_ref  # built once, shared by all targets
-        run.timings.add("stages_a_c.reference", t_ref)
+        if t_ref is not None:
+            run.timings.add("stages_a_c.reference", t_ref)
     return runs
 
 
@@ -249,14 +250,19 @@ def write_fleet_outputs(out: str | Path, runs: dict[str, SyncRun], command: str 
 
 def detect_targets(ds: Dataset, out: str | Path, cfg: DetectConfig, targets: list[str] | None = None,
                    calibration: Calibration | None = None, progress: bool = False,
-                   after_write: Callable[[Path, IntegrityRun], object] | None = None) -> dict[str, dict]:
+                   after_write: Callable[[Path, IntegrityRun], object] | None = None,
+                   sync_runs: dict[str, SyncRun] | None = None) -> dict[str, dict]:
     """Integrity tests on several targets, one at a time on one reference model: each target is synchronised,
     judged and written to ``OUT/<target>/`` (:func:`~lidar_fg.integrity.write_detect_outputs`; then
     ``after_write(folder, run)``) before the next starts, so memory holds one target's stage d; ``OUT/summary.json``
-    over all. Returns each target's detect summary."""
+    over all. ``sync_runs``: factor-graph runs of these targets made before with ``keep_details`` (with the same
+    ``cfg.sync`` and mode), judged instead of synchronising again. Returns each target's detect summary."""
     from lidar_fg.integrity import detect, write_detect_outputs
 
     names = [r.name for r in ds.targets] if targets is None else list(dict.fromkeys(targets))
+    given = sync_runs or {}
+    if any(given[n].sequence is None for n in names if n in given):
+        raise InputError("detect needs sync runs with their stage-d data: synchronise_targets(keep_details=True)")
     for n in names:
         if n in RESERVED_NAMES:
             raise InputError(f"target '{n}' is the name of a file a run with several targets writes at the top of "
@@ -264,12 +270,14 @@ def detect_targets(ds: Dataset, out: str | Path, cfg: DetectConfig, targets: lis
         check_inputs(ds.select(n))
     out = check_output(out, "detect", sources=(ds.root,), must_be_empty=False)
     out.mkdir(parents=True, exist_ok=True)
-    ref = build_reference_models(ds.references, cfg.sync.pipeline, progress=progress)
+    ref = (next(iter(given.values())).reference if given else None) or build_reference_models(
+        ds.references, cfg.sync.pipeline, progress=progress)
     run_id = mark_output(out, "detect", files=(), complete=False)
     summaries: dict[str, dict] = {}
     for n in names:
         view = ds.select(n)
-        srun = synchronise(view, mode=cfg.mode, method="fg", cfg=cfg.sync, progress=progress, reference_model=ref)
+        srun = given.get(n) or synchronise(view, mode=cfg.mode, method="fg", cfg=cfg.sync, progress=progress,
+                                           reference_model=ref)
         run = detect(view, cfg, progress=progress, sync_run=srun, calibration=calibration)
         write_detect_outputs(out / n, run)
         if after_write is not None:

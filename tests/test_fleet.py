@@ -40,7 +40,7 @@ def cluster():
 def serial(city):
     from lidar_fg.fleet import synchronise_targets
 
-    return synchronise_targets(load_dataset(city), mode="offline")
+    return synchronise_targets(load_dataset(city), mode="offline", keep_details=True)
 
 
 def _rows(run) -> list[tuple]:
@@ -83,14 +83,17 @@ def test_the_frames_are_timed_by_the_references_and_the_clock_is_close_to_truth(
 def test_dask_two_workers_give_the_serial_results(city, serial, cluster):
     from lidar_fg.fleet import synchronise_targets
 
-    runs = synchronise_targets(load_dataset(city), mode="offline", scheduler=cluster)
-    assert list(runs) == list(serial)
-    for name in serial:
+    names = list(serial)[1:]  # two targets: one round on the two workers
+    model = serial[names[0]].reference  # the serial run's stages a-c, scattered as they are
+    runs = synchronise_targets(load_dataset(city), mode="offline", scheduler=cluster, targets=names,
+                               reference_model=model)
+    assert list(runs) == names
+    for name in names:
         assert _same(_rows(runs[name]), _rows(serial[name])), name
         assert runs[name].reference is None and runs[name].sequence is None  # stayed on the worker
 
 
-def test_time_chunks_stitch_every_frame_once(city):
+def test_time_chunks_stitch_every_frame_once(city, serial):
     import pickle
 
     from lidar_fg.fleet import chunk_spans, synchronise_targets
@@ -99,7 +102,8 @@ def test_time_chunks_stitch_every_frame_once(city):
     assert chunk_spans(20, 8, 3) == [(0, 8), (5, 13), (10, 18), (12, 20)]
     ds = load_dataset(city)
     name = ds.targets[0].name
-    run = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2)[name]
+    run = synchronise_targets(ds, targets=[name], chunk_frames=5, chunk_overlap=2,
+                              reference_model=serial[name].reference)[name]
     assert [r.frame for r in run.rows] == list(range(len(ds.select(name).target)))
     assert run.info["chunks"] == [[0, 5], [3, 8]] and len(run.time_reference) == len(run.rows)
     truth = ds.select(name).truth().frames
@@ -129,7 +133,7 @@ def test_outputs_per_target_and_eval_over_all(city, serial, tmp_path):
     assert "worst" in format_eval(res) and (out / "eval.json").is_file()
 
 
-def test_detect_judges_each_target_into_its_folder_and_eval_scores_each(city, tmp_path):
+def test_detect_judges_each_target_into_its_folder_and_eval_scores_each(city, serial, tmp_path):
     from lidar_fg.fleet import detect_targets
     from lidar_fg.integrity import DetectConfig
     from lidar_fg.metrics.evaluate import evaluate_run
@@ -137,7 +141,8 @@ def test_detect_judges_each_target_into_its_folder_and_eval_scores_each(city, tm
     ds = load_dataset(city)
     names = [r.name for r in ds.targets][:2]
     out = tmp_path / "det"
-    summaries = detect_targets(ds, out, DetectConfig(), names + names[:1])  # a name given twice runs once
+    # the fixture's runs (default SyncConfig, offline: as DetectConfig's) judged; a name given twice runs once
+    summaries = detect_targets(ds, out, DetectConfig(), names + names[:1], sync_runs=serial)
     assert list(summaries) == names
     for n in names:
         assert summaries[n]["target_frames"] == len(ds.select(n).target)
