@@ -41,7 +41,19 @@ def frame() -> Frame:
 SPREAD_MODULES = ("test_doc_snippets",)
 
 
+#: the longest modules (minutes of fixtures), handed to the workers first: a long group that starts last leaves the
+#: other worker idle at the end (the suite took 300-460 s with the same tests in file order); the doc snippets,
+#: spread one by one, fill the end
+LONG_MODULES = ("test_fleet", "test_sync", "test_integrity", "test_notebooks", "test_integrity_real", "test_live",
+                "test_sim_city", "test_generality")
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        module = getattr(getattr(item, "module", None), "__name__", "").rsplit(".", 1)[-1]
+        return LONG_MODULES.index(module) if module in LONG_MODULES else len(LONG_MODULES)
+
+    items.sort(key=rank)  # stable: file order within a module and among the others
     for item in items:
         module = getattr(getattr(item, "module", None), "__name__", "")
         if module.rsplit(".", 1)[-1] not in SPREAD_MODULES:
