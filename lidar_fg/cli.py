@@ -235,7 +235,7 @@ def cmd_sync(args: argparse.Namespace) -> int:
         runs = synchronise_targets(load_dataset(dataset), mode=args.mode, method=args.method, cfg=cfg,
                                    targets=args.target, workers=args.workers, scheduler=args.scheduler,
                                    progress=not args.quiet, chunk_frames=args.chunk_frames,
-                                   chunk_overlap=args.chunk_overlap)
+                                   chunk_overlap=args.chunk_overlap, keep_details=args.mcap)  # mcap: the clouds
         paths = write_fleet_outputs(args.out, runs)
         if args.mcap:
             for name, run in runs.items():
@@ -532,8 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--chunk-frames", type=int, default=0, metavar="N",
                    help="offline: smooth each target in chunks of N frames (one task each), stitched "
                         "(default 0: the whole recording at once)")
-    s.add_argument("--chunk-overlap", type=int, default=50, metavar="M", help="frames shared by neighbouring chunks "
-                   "(default 50); each frame is taken from the chunk where it lies farthest from an end")
+    s.add_argument("--chunk-overlap", type=int, metavar="M", help="frames shared by neighbouring chunks (default a "
+                   "quarter of a chunk); each frame is taken from the chunk where it lies farthest from an end")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     _bag_topic_arguments(s, on_the_fly=True)
     s.set_defaults(func=cmd_sync)

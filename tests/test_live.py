@@ -169,7 +169,10 @@ def test_sync_and_detect_write_mcap(case, tmp_path):
     with open(out / "results.mcap", "rb") as f:
         reader = make_reader(f)
         results = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/lidar_fg/target/result"])]
+    with open(out / "results.mcap", "rb") as f:
+        clouds = list(make_reader(f).iter_messages(topics=["/lidar_fg/target/points"]))
     rows = read_sync_csv(out / "sync.csv")
+    assert len(clouds) == len(rows["frame"])  # the frames' points as registered, one cloud per frame
     assert [r["sync"]["frame"] for r in results] == list(rows["frame"])
     assert [r["sync"]["offset"] for r in results] == pytest.approx(list(rows["offset"]), abs=1e-12)
     assert all(r["integrity"] is None for r in results)
