@@ -52,6 +52,14 @@ def _crossings(run, truth_offset: np.ndarray) -> dict:
     return {"matches_by_reference": run.info.get("matches_by_reference", {}), "reference_changes": changes}
 
 
+def _beyond_3_sigma(run, truth_offset: np.ndarray) -> int:
+    """Frames reported ``ok`` whose offset error exceeds three of their sigmas (confidently wrong)."""
+    err = np.array([r.offset for r in run.rows]) - truth_offset
+    sig = np.array([r.offset_sigma for r in run.rows])
+    ok = np.array([r.status == "ok" for r in run.rows])
+    return int(np.sum(ok & (np.abs(err) > 3 * sig)))
+
+
 def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
     from lidar_fg.fleet import synchronise_targets, write_fleet_outputs
     from lidar_fg.pipeline.run import build_reference_models
@@ -78,6 +86,19 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
     out = ctx.tmp / "out"
     write_fleet_outputs(out, serial)
     ev = evaluate_run(root, out)
+    online = None
+    if "online" in (ctx.modes or ("offline", "online")):  # the online stream of every target, serially, on the model
+        t0 = time.perf_counter()
+        runs = synchronise_targets(ds, mode="online", cfg=cfg, reference_model=ref)
+        wall["serial_online"] = time.perf_counter() - t0
+        write_fleet_outputs(ctx.tmp / "out_online", runs)
+        ev_on = evaluate_run(root, ctx.tmp / "out_online")
+        online = {"offset_rmse_ms": ev_on["offset_rmse_ms"],
+                  "offset_rmse_ms_all_frames": ev_on["offset_rmse_ms_all_frames"],
+                  "ok_frames": sum(r.status == "ok" for run in runs.values() for r in run.rows),
+                  "ok_frames_beyond_3_sigma": sum(_beyond_3_sigma(run, ds.select(n).truth().frames["offset_true"])
+                                                  for n, run in runs.items()),
+                  "frames_to_converge": {n: e["frames_to_converge"] for n, e in ev_on["targets"].items()}}
     per_target = {}
     for name, run in serial.items():
         e = ev["targets"][name]
@@ -102,6 +123,10 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
         "stream_s_per_frame": {"median": float(np.median(per_frame_s)), "max": float(np.max(per_frame_s))},
         "reference_model_mb_per_sweep": model_bytes / 1e6 / n_sweeps,
         "offset_rmse_ms": ev["offset_rmse_ms"], "offset_rmse_ms_all_frames": ev["offset_rmse_ms_all_frames"],
+        "ok_frames": sum(r.status == "ok" for run in serial.values() for r in run.rows),
+        "ok_frames_beyond_3_sigma": sum(_beyond_3_sigma(run, ds.select(n).truth().frames["offset_true"])
+                                        for n, run in serial.items()),
+        "online": online,
         "per_target": per_target,
     }
 
@@ -130,6 +155,18 @@ def fleet_markdown(results: dict) -> str:
         lines.append(f"| {name} | {p['frames']} | {p['status_counts']} | {p['frames_to_converge']} | "
                      f"{p['offset_rmse_ms']:.1f} / {p['offset_rmse_ms_all_frames']:.1f} | {p['offset_nees']:.2f} | "
                      f"{p['matches_by_reference']} | {ch} |")
+    lines += ["", f"Frames reported ok with an offset error beyond 3 sigma: {e['ok_frames_beyond_3_sigma']} of "
+                  f"{e['ok_frames']} (offline)."]
+    on = e.get("online")
+    if on:
+        oo, oa = on["offset_rmse_ms"], on["offset_rmse_ms_all_frames"]
+        lines += ["", f"Online (every target's stream serially, {e['wall_s']['serial_online']:.1f} s): offset RMSE "
+                      f"after convergence median {oo['median']:.2f} ms, worst {oo['worst']:.2f} ms "
+                      f"({oo['worst_target']}; never converged: {', '.join(oo['targets_without_frames']) or 'none'}); "
+                      f"all frames median {oa['median']:.2f} ms, worst {oa['worst']:.2f} ms ({oa['worst_target']}); "
+                      "frames to converge "
+                      f"{on['frames_to_converge']}; ok frames beyond 3 sigma {on['ok_frames_beyond_3_sigma']} of "
+                      f"{on['ok_frames']}."]
     # capacity plan from the measured figures (a 10 Hz target, one single-threaded stream per core)
     s = e["stream_s_per_frame"]["median"]
     refs, targets, hz, hour = 50, 1000, 10.0, 3600.0
