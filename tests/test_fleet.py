@@ -221,3 +221,30 @@ def test_truth_of_another_target_is_never_the_first_targets(tmp_path):
     assert ds.select("a").truth() is not None and ds.select("b").truth() is None
     with pytest.raises(InputError, match="no truth"):
         ds.select("b").require_truth("test")
+
+
+def test_the_frame_is_timed_by_the_reference_seeing_most_and_not_when_references_contradict():
+    """MultiSimilarity's rule on given curves: most dynamic points wins (not the sharpest); a contradiction beyond
+    three combined sigmas leaves the frame without a time match."""
+    from types import SimpleNamespace
+
+    from lidar_fg.guarantee.likelihood import OffsetLikelihood
+    from lidar_fg.guarantee.references import MultiSimilarity
+
+    def lik(offset, sigma, n_target, informative=True):
+        return OffsetLikelihood(0, 1.0, "continuous", np.zeros(1), np.zeros(1), offset=offset, sigma=sigma,
+                                informative=informative, n_target=n_target)
+
+    def multi(*liks):
+        m = MultiSimilarity.__new__(MultiSimilarity)
+        m.sims = [SimpleNamespace(curve=lambda *a, lk=lk: lk) for lk in liks]
+        m.names = [f"ref{i}" for i in range(len(liks))]
+        return m
+
+    pose = SimpleNamespace()
+    out = multi(lik(0.100, 0.001, 40), lik(0.102, 0.005, 90)).curve(pose)
+    assert out.reference == "ref1" and out.informative and out.offset == 0.102  # more points, wider sigma: it wins
+    out = multi(lik(0.100, 0.002, 40), lik(0.150, 0.005, 90)).curve(pose)  # 50 ms apart, sigmas 2 and 5 ms
+    assert not out.informative and out.multimodal and out.second_offset == 0.100
+    out = multi(lik(0.100, 0.002, 40, informative=False), lik(float("nan"), float("nan"), 0, False)).curve(pose)
+    assert not out.informative and out.reference == "ref0"  # none informative: the one seeing most, for its reason
