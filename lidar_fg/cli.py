@@ -279,7 +279,9 @@ def cmd_detect(args: argparse.Namespace) -> int:
     with output_lock(args.out, "detect"):
         args.dataset = _dataset_argument(args)  # a bag is imported first, under the run's lock
         ds = load_dataset(args.dataset)
-        names = list(dict.fromkeys(args.target)) if args.target else [r.name for r in ds.targets]
+        from lidar_fg.fleet import target_names
+
+        names = target_names(ds, args.target)
         if len(names) > 1 and args.report:
             raise InputError("--report covers one target; add --target NAME (the targets: " + ", ".join(names) + ")")
         if calibration is not None:
@@ -296,8 +298,7 @@ def cmd_detect(args: argparse.Namespace) -> int:
             log.warning("%d references: the spatial integrity tests (free space, missing returns, reference gaps) use "
                         "the first one, '%s', only (docs/scale.md)", len(ds.references), ds.references[0].name)
         if len(names) == 1:
-            run = detect(ds.select(names[0]) if len(ds.targets) > 1 else ds, cfg, progress=not args.quiet,
-                         calibration=calibration)
+            run = detect(ds.select(names[0]), cfg, progress=not args.quiet, calibration=calibration)
             paths = write_detect_outputs(args.out, run)
             if args.mcap:
                 paths["mcap"] = _write_mcap(args.out, run.sync, run.rows)

@@ -29,7 +29,7 @@ from lidar_fg.io.outputs import write_summary
 from lidar_fg.io.paths import LOCK, MARKER, check_name, check_output, mark_output
 from lidar_fg.pipeline.run import ReferenceModel, build_reference_models
 from lidar_fg.progress import progress as progress_bar
-from lidar_fg.sync import SyncConfig, SyncRun, check_inputs, synchronise, write_outputs
+from lidar_fg.sync import SyncConfig, SyncRun, check_inputs, matches_by_reference, synchronise, write_outputs
 from lidar_fg.timing import Timings
 
 if TYPE_CHECKING:
@@ -41,6 +41,24 @@ log = logging.getLogger(__name__)
 
 #: names a target may not have: the files and folders a fleet run writes at the top of OUT
 RESERVED_NAMES = frozenset({"summary.json", "eval.json", "config.json", "report.html", "figures", MARKER, LOCK})
+
+
+def target_names(ds: Dataset, targets: list[str] | None = None) -> list[str]:
+    """The targets a run covers: ``targets`` in the order given, each once, or every target of ``ds``."""
+    return [r.name for r in ds.targets] if targets is None else list(dict.fromkeys(targets))
+
+
+def check_targets(ds: Dataset, names: list[str]) -> None:
+    """Before any heavy work: every name a target of ``ds`` with usable inputs (:func:`check_inputs`), and, when
+    the run writes several target folders, none named like a file it writes at the top of OUT."""
+    if not names:
+        raise InputError("dataset has no target scanner", ds.root / "dataset.json")
+    for n in names:
+        view = ds.select(n)  # an unknown name: InputError listing the targets
+        if len(names) > 1 and n in RESERVED_NAMES:
+            raise InputError(f"target '{n}' is the name of a file a run with several targets writes at the top of "
+                             "OUT; rename its scanner folder", ds.root / "dataset.json")
+        check_inputs(view)
 
 
 def _sync_target(ds: Dataset, name: str, mode: str, method: str, cfg: SyncConfig, ref: ReferenceModel,
@@ -97,10 +115,7 @@ def stitch_chunks(ds: Dataset, name: str, chunks: list[tuple[int, int, SyncRun]]
             estimates.append(dataclasses.replace(run.estimates[i], frame=k))
         cov.append(run.pose_covariance[i])
         time_ref.append(run.time_reference[i] if run.time_reference else "")
-    by_ref: dict[str, int] = {}
-    for e, r in zip(estimates, time_ref, strict=False):
-        if r and e.used.get("time_match"):
-            by_ref[r] = by_ref.get(r, 0) + 1
+    by_ref = matches_by_reference(estimates, time_ref) if len(estimates) == n else {}
     for _, _, run in chunks:
         timings.merge(run.timings)
     first = chunks[0][2]
@@ -130,15 +145,8 @@ def synchronise_targets(ds: Dataset, mode: str = "offline", method: str = "fg", 
     d's per-frame data, for ``--mcap`` or the integrity tests; memory grows with every target kept); never for
     Dask tasks or chunks. ``reference_model``: stages a-c built before (:func:`build_reference_models`)."""
     cfg = cfg or SyncConfig()
-    names = [r.name for r in ds.targets] if targets is None else list(dict.fromkeys(targets))
-    if not names:
-        raise InputError("dataset has no target scanner", ds.root / "dataset.json")
-    for n in names:  # unknown names, reserved names and bad inputs fail here, before the reference model is built
-        view = ds.select(n)
-        if len(ds.targets) > 1 and n in RESERVED_NAMES:
-            raise InputError(f"target '{n}' is the name of a file a run with several targets writes at the top of "
-                             "OUT; rename its scanner folder", ds.root / "dataset.json")
-        check_inputs(view)
+    names = target_names(ds, targets)
+    check_targets(ds, names)  # before the reference model is built
     if workers is not None and scheduler is not None:
         raise InputError("give --workers or --scheduler, not both")
     if workers is not None and workers < 1:
@@ -259,15 +267,11 @@ def detect_targets(ds: Dataset, out: str | Path, cfg: DetectConfig, targets: lis
     ``cfg.sync`` and mode), judged instead of synchronising again. Returns each target's detect summary."""
     from lidar_fg.integrity import detect, write_detect_outputs
 
-    names = [r.name for r in ds.targets] if targets is None else list(dict.fromkeys(targets))
+    names = target_names(ds, targets)
     given = sync_runs or {}
     if any(given[n].sequence is None for n in names if n in given):
         raise InputError("detect needs sync runs with their stage-d data: synchronise_targets(keep_details=True)")
-    for n in names:
-        if n in RESERVED_NAMES:
-            raise InputError(f"target '{n}' is the name of a file a run with several targets writes at the top of "
-                             "OUT; rename its scanner folder", ds.root / "dataset.json")
-        check_inputs(ds.select(n))
+    check_targets(ds, names)
     out = check_output(out, "detect", sources=(ds.root,), must_be_empty=False)
     out.mkdir(parents=True, exist_ok=True)
     ref = (next(iter(given.values())).reference if given else None) or build_reference_models(

@@ -475,6 +475,15 @@ def _paper(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool
     return out, {"similarity": [lk.contrast for lk in seq.likelihoods["paper"]]}
 
 
+def matches_by_reference(estimates: list[FrameEstimate], time_reference: list[str]) -> dict[str, int]:
+    """Accepted time matches per reference that gave them (``SyncRun.time_reference``)."""
+    counts: dict[str, int] = {}
+    for e, r in zip(estimates, time_reference, strict=True):
+        if r and e.used.get("time_match"):
+            counts[r] = counts.get(r, 0) + 1
+    return counts
+
+
 # ------------------------------------------------------------------------------------------------ driver
 def synchronise(
     ds: Dataset, mode: str = "offline", method: str = "fg", cfg: SyncConfig | None = None, progress: bool = False,
@@ -519,11 +528,7 @@ def synchronise(
     seq = extra.pop("sequence", None)
     liks = seq.likelihoods.get(cfg.variant if method == "fg" else "paper", []) if seq is not None else []
     time_ref = [(lk.reference or ref.name) if lk.informative else "" for lk in liks] or [""] * len(estimates)
-    by_ref: dict[str, int] = {}
-    for e, r in zip(estimates, time_ref, strict=True):
-        if r and e.used.get("time_match"):
-            by_ref[r] = by_ref.get(r, 0) + 1
-    extra["matches_by_reference"] = by_ref  # accepted time matches per reference
+    extra["matches_by_reference"] = matches_by_reference(estimates, time_ref)
     rows = [
         e.to_sync_row(origin_world, ref.times, s)
         for e, s in zip(estimates, sim, strict=True)
