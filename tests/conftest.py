@@ -2,7 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+# `pytest -n N` runs N worker processes, one per core: each worker's numerical libraries (OpenMP in Open3D and
+# small_gicp, OpenBLAS) use one thread, not one per core each (2 workers x 2 threads on 2 cores ran the suite
+# about 15 % slower). Set before numpy is imported; a value the caller set stays.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
 import numpy as np
 import pytest

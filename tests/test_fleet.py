@@ -154,6 +154,43 @@ def test_detect_judges_each_target_into_its_folder_and_eval_scores_each(city, se
         assert integ["clean_frames"] + summaries[n]["counts"]["unverifiable"] == len(ds.select(n).target), integ
 
 
+def test_each_frame_is_judged_by_the_reference_that_sees_most_of_it(serial):
+    from lidar_fg.geometry import transform_points
+    from lidar_fg.integrity.config import IntegrityConfig
+    from lidar_fg.integrity.spatial import (
+        ReferenceViews,
+        covering_evidence,
+        frame_evidence,
+        reference_judges,
+        registration_residuals,
+    )
+
+    cfg = IntegrityConfig()
+    judged_by = set()
+    for run in serial.values():
+        models = run.reference.all_references
+        judges = reference_judges([ReferenceViews(m, cfg) for m in models], run.target_init)
+        for est, pose in zip(run.estimates, run.sequence.poses, strict=True):
+            if not np.isfinite(est.t_est):
+                continue
+            T = est.T_map_sensor
+            pts, (rp, rm2) = transform_points(T, pose.points_sensor), registration_residuals(pose)
+            best = covering_evidence(est.frame, pts, T[:3, 3], est.t_est, judges, cfg, rp, rm2)
+            alone = [frame_evidence(est.frame, pts, T[:3, 3], est.t_est, v.ref, v, cfg, rp, rm2, rig,
+                                    static_models=[m for m in models if m is not v.ref]) for v, rig in judges]
+            if not best.ok:
+                assert not any(e.ok for e in alone)
+                continue
+            judged_by.add(best.reference)
+            # coverage by ray visibility: no reference alone verifies or supports more of the frame
+            assert best.n_verifiable + best.n_supported == max(e.n_verifiable + e.n_supported for e in alone if e.ok)
+            # every reference's static map explains static points, whichever reference judges
+            v, rig = next(j for j in judges if j[0].ref.name == best.reference)
+            own = frame_evidence(est.frame, pts, T[:3, 3], est.t_est, v.ref, v, cfg, rp, rm2, rig)
+            assert best.n_static >= own.n_static
+    assert judged_by == {m.name for m in models}, judged_by  # both references of the city judge some frames
+
+
 def test_eval_of_one_target_run_scores_that_target(city, serial, tmp_path):
     """`sync --target walker_01` writes the flat layout; eval takes the target from its summary.json."""
     from lidar_fg.metrics.evaluate import evaluate_run

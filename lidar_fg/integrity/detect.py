@@ -17,6 +17,7 @@ ran; ``unverifiable`` otherwise (no pose or time, nothing the reference can chec
 from __future__ import annotations
 
 import logging
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -27,7 +28,13 @@ from lidar_fg.errors import ConfigError, InputError
 from lidar_fg.geometry import transform_points
 from lidar_fg.integrity.calibration import Calibration, fitted_on, save_calibration
 from lidar_fg.integrity.config import TESTS, DetectConfig, IntegrityConfig
-from lidar_fg.integrity.spatial import FrameEvidence, ReferenceViews, frame_evidence, registration_residuals
+from lidar_fg.integrity.spatial import (
+    FrameEvidence,
+    ReferenceViews,
+    covering_evidence,
+    reference_judges,
+    registration_residuals,
+)
 from lidar_fg.integrity.stats import (
     BetaBinomialNull,
     ChiSquareNull,
@@ -81,6 +88,7 @@ class IntegrityRun:
             "tests": list(self.cfg.integrity.tests),
             "counts": {v: verdicts.count(v) for v in ("clean", "spoofed", "unverifiable")},
             "frames_flagged_by_test": flagged,
+            "frames_judged_by_reference": dict(Counter(e.reference for e in self.evidence if e.ok)),
             "calibration": self.calibration.to_dict(),
             "timings_ms": self.timings.summary(),
             "n_suspects": len(self.suspects),
@@ -92,16 +100,15 @@ def gather_evidence(run: SyncRun, cfg: IntegrityConfig, progress: bool = False) 
     """Spatial evidence of every target frame at its estimated pose and time (one entry per frame)."""
     if run.reference is None or run.sequence is None:
         raise ConfigError("integrity tests need a factor-graph sync run (method 'fg'): it keeps stage d's output")
-    ref, seq = run.reference, run.sequence
-    views = ReferenceViews(ref, cfg)
-    rig_tracks = set(run.target_init.rig.track_ids) if run.target_init and run.target_init.rig else set()
+    seq = run.sequence
+    judges = reference_judges([ReferenceViews(m, cfg) for m in run.reference.all_references], run.target_init)
     out = []
     for est, pose in progress_bar(zip(run.estimates, seq.poses, strict=True), len(seq.poses), "integrity", progress):
         try:
             T = est.T_map_sensor
             pts = transform_points(T, pose.points_sensor)
             rp, rm2 = registration_residuals(pose)
-            ev = frame_evidence(est.frame, pts, T[:3, 3], est.t_est, ref, views, cfg, rp, rm2, rig_tracks)
+            ev = covering_evidence(est.frame, pts, T[:3, 3], est.t_est, judges, cfg, rp, rm2)
         except (ValueError, np.linalg.LinAlgError, MemoryError) as e:  # a frame never stops the stream
             log.warning("frame %d: integrity evidence failed: %s", est.frame, e)
             ev = FrameEvidence(est.frame, problem=f"evidence failed: {e}")
@@ -352,7 +359,7 @@ def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
     paths["suspects"] = write_suspects(out / "suspects.json", run.suspects)
     ref = run.sync.reference
     if ref is not None:
-        pts = ref.basemap.points
+        pts = np.vstack([m.basemap.points for m in ref.all_references])
         if len(pts) > 200_000:
             pts = pts[np.random.default_rng(0).choice(len(pts), 200_000, replace=False)]
         save_npz(out / "reference_map.npz", points=pts + run.sync.origin_world)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import itertools
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,7 +36,7 @@ from scipy.spatial import cKDTree
 from lidar_fg.geometry import transform_points
 from lidar_fg.integrity.config import IntegrityConfig
 from lidar_fg.pipeline.motion import euclidean_clusters
-from lidar_fg.pipeline.run import ReferenceModel
+from lidar_fg.pipeline.run import ReferenceModel, TargetInit
 
 
 @dataclass
@@ -154,6 +155,7 @@ class FrameEvidence:
     ref_frame: int = -1
     ok: bool = False
     problem: str = ""
+    reference: str = ""  # the reference whose rays and moving objects judged the frame
 
 
 def _bbox(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -171,14 +173,16 @@ def frame_evidence(
     residual_points_map: np.ndarray | None = None,
     residual_m2: np.ndarray | None = None,
     rig_tracks: set[int] | None = None,
+    static_models: Sequence[ReferenceModel] = (),
 ) -> FrameEvidence:
     """Evidence of target frame ``k`` whose points are ``points_map`` seen from ``origin_map`` at time ``t``.
 
     ``residual_points_map``/``residual_m2``: the registration's (downsampled) points and their unscaled
     whitened squared residuals (NaN: no correspondence). ``rig_tracks``: reference tracks of the target's
-    own rig (not tested for missing returns: the target does not see itself).
+    own rig (not tested for missing returns: the target does not see itself). ``static_models``: other
+    references whose base maps also explain static points (a wall only they see is no injected object).
     """
-    ev = FrameEvidence(k, n_points=len(points_map))
+    ev = FrameEvidence(k, n_points=len(points_map), reference=ref.name)
     if not np.isfinite(t) or len(points_map) == 0 or not np.all(np.isfinite(origin_map)):
         ev.problem = "no pose, time or points"
         return ev
@@ -188,7 +192,14 @@ def frame_evidence(
         ev.problem = f"no reference sweep within {gap:.2f} s of the frame's time (a gap in the reference)"
         return ev
     window = views.window(t)
-    static = ref.basemap.static_mask(points_map) | near_ground(points_map, cfg.min_height_m)
+
+    def static_mask(P: np.ndarray) -> np.ndarray:
+        s = ref.basemap.static_mask(P)
+        for m in static_models:
+            s |= m.basemap.static_mask(P)
+        return s
+
+    static = static_mask(points_map) | near_ground(points_map, cfg.min_height_m)
 
     def supported(P: np.ndarray) -> np.ndarray:
         s = np.zeros(len(P), bool)
@@ -213,7 +224,7 @@ def frame_evidence(
 
     # global: whitened registration residuals of points the reference does not explain as moving now
     if residual_points_map is not None and residual_m2 is not None and len(residual_m2):
-        keep = ~supported(residual_points_map) | ref.basemap.static_mask(residual_points_map)
+        keep = ~supported(residual_points_map) | static_mask(residual_points_map)
         ev.residual_m2 = residual_m2[keep]
 
     # free space: clusters of unexplained target points
@@ -234,6 +245,42 @@ def frame_evidence(
     ev.objects = _missing_returns(points_map, origin_map, ref, ev.ref_frame, cfg, rig_tracks or set())
     ev.ok = True
     return ev
+
+
+def reference_judges(views: Sequence[ReferenceViews], init: TargetInit | None) -> list[tuple[ReferenceViews, set[int]]]:
+    """Per reference (``views``: the model and its neighbours, in order): its views and the tracks in which it
+    saw the target's own rig (``init``: the target's initialisation, with the rig as each reference saw it)."""
+    rigs = [init.rig, *init.neighbour_rigs] if init is not None else []
+    return [(v, set(rigs[i].track_ids) if i < len(rigs) and rigs[i] is not None else set())
+            for i, v in enumerate(views)]
+
+
+def covering_evidence(
+    k: int,
+    points_map: np.ndarray,
+    origin_map: np.ndarray,
+    t: float,
+    judges: Sequence[tuple[ReferenceViews, set[int]]],
+    cfg: IntegrityConfig,
+    residual_points_map: np.ndarray | None = None,
+    residual_m2: np.ndarray | None = None,
+) -> FrameEvidence:
+    """:func:`frame_evidence` of frame ``k`` against each reference of ``judges`` (:func:`reference_judges`),
+    every reference's base map explaining static points; the evidence of the reference that sees the most of
+    the frame (verifiable plus supported points: coverage by ray visibility) is kept, the first listed on a
+    tie. One reference: its evidence."""
+    models = [v.ref for v, _ in judges]
+    best = None
+    for i, (views, rig) in enumerate(judges):
+        ev = frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2,
+                            rig, static_models=models[:i] + models[i + 1:])
+        if best is None or (ev.ok and (not best.ok or _coverage(ev) > _coverage(best))):
+            best = ev
+    return best
+
+
+def _coverage(ev: FrameEvidence) -> int:
+    return ev.n_verifiable + ev.n_supported
 
 
 def near_ground(points: np.ndarray, height: float, cell: float = 1.0) -> np.ndarray:

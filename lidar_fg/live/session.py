@@ -31,7 +31,13 @@ from lidar_fg.geometry import invert, transform_points
 from lidar_fg.integrity import DetectConfig, load_calibration
 from lidar_fg.integrity.calibration import Calibration
 from lidar_fg.integrity.detect import decide
-from lidar_fg.integrity.spatial import FrameEvidence, ReferenceViews, frame_evidence, registration_residuals
+from lidar_fg.integrity.spatial import (
+    FrameEvidence,
+    ReferenceViews,
+    covering_evidence,
+    reference_judges,
+    registration_residuals,
+)
 from lidar_fg.io.dataset import Dataset, load_dataset
 from lidar_fg.io.outputs import IntegrityRow, SyncRow, write_integrity_csv, write_sync_csv, write_trajectory_tum
 from lidar_fg.io.paths import mark_output
@@ -77,7 +83,7 @@ class LiveSession:
         self.ref = build_reference_models(self.ds.references, self.sync_cfg.pipeline, progress=progress)
         self.origin_world = invert(self.ref.T_map_world)[:3, 3]
         self.nav = navigation(self.ds, self.ref.T_map_world, self.target)
-        self.views = ReferenceViews(self.ref, self.cfg.integrity)
+        self.views = [ReferenceViews(m, self.cfg.integrity) for m in self.ref.all_references]
         self.stream: OnlineStream | None = None  # built at the first frame (its initial pose)
         self.n = 0
 
@@ -116,12 +122,11 @@ class LiveSession:
         if self.calibration is None:
             return IntegrityRow(est.frame)
         icfg = self.cfg.integrity
-        rig = self.stream.init.rig
         try:
             T = est.T_map_sensor
             rp, rm2 = registration_residuals(pose)
-            ev = frame_evidence(est.frame, transform_points(T, pose.points_sensor), T[:3, 3], est.t_est, self.ref,
-                                self.views, icfg, rp, rm2, set(rig.track_ids) if rig else set())
+            ev = covering_evidence(est.frame, transform_points(T, pose.points_sensor), T[:3, 3], est.t_est,
+                                   reference_judges(self.views, self.stream.init), icfg, rp, rm2)
         except Exception as e:  # (the verdict says unverifiable, the stream goes on)
             log.warning("frame %d: integrity evidence failed: %s", est.frame, e)
             ev = FrameEvidence(est.frame, problem=f"evidence failed: {e}")
