@@ -182,8 +182,11 @@ def test_each_frame_is_judged_by_the_reference_that_sees_most_of_it(serial):
                 assert not any(e.ok for e in alone)
                 continue
             judged_by.add(best.reference)
-            # coverage by ray visibility: no reference alone verifies or supports more of the frame
-            assert best.n_verifiable + best.n_supported == max(e.n_verifiable + e.n_supported for e in alone if e.ok)
+            # coverage by ray visibility: no reference alone supports or verifies more of the frame than the judge
+            cover = {e.reference: e.n_verifiable + e.n_supported for e in alone if e.ok}
+            assert cover[best.reference] == max(cover.values()), (best.reference, cover)
+            assert (best.n_verifiable, best.n_contradicted) == next(
+                (e.n_verifiable, e.n_contradicted) for e in alone if e.reference == best.reference)
             # every reference's static map explains static points, whichever reference judges
             v, rig = next(j for j in judges if j[0].ref.name == best.reference)
             own = frame_evidence(est.frame, pts, T[:3, 3], est.t_est, v.ref, v, cfg, rp, rm2, rig)

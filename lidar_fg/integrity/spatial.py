@@ -120,6 +120,63 @@ class ReferenceViews:
     def nearest(self, t: float) -> int:
         return int(np.argmin(np.abs(self.ref.times - t)))
 
+    def gap(self, t: float) -> float:
+        """Seconds from ``t`` to this reference's nearest sweep."""
+        return abs(float(self.ref.times[self.nearest(t)]) - t)
+
+    def supported(self, P: np.ndarray, window: list[ReferenceView]) -> np.ndarray:
+        """Points of ``P`` within ``support_m`` of a return of ``window``."""
+        s = np.zeros(len(P), bool)
+        for v in window:
+            s |= np.isfinite(v.tree.query(P, distance_upper_bound=self.cfg.support_m)[0])
+        return s
+
+    def observe(self, P: np.ndarray, t: float, static: np.ndarray) -> Observation:
+        """What this reference observes at time ``t`` of the points ``P`` (map frame) that ``static`` does not
+        explain: the supported ones, and among the others the verifiable and the contradicted (module
+        docstring)."""
+        cfg = self.cfg
+        window = self.window(t)
+        free = ~static
+        sup = np.zeros(len(P), bool)
+        sup[free] = self.supported(P[free], window)
+        # the reference's rays at the points it does not explain: verifiable where most of the rays passing
+        # the point reached it (it is not behind an occlusion edge), contradicted where most of those that
+        # reached it passed through
+        seen = np.zeros(len(P), bool)
+        contra = np.zeros(len(P), bool)
+        cand = np.flatnonzero(free & ~sup)
+        if len(cand):
+            near, reach, through = self.rays_at(P[cand], window)
+            seen[cand] = (reach > 0) & (2 * reach >= near)
+            contra[cand] = seen[cand] & (2 * through > reach) & (through >= cfg.min_through)
+        return Observation(window, static, sup, seen, contra)
+
+
+@dataclass
+class Observation:
+    """A reference's view of a target frame's points at one time (:meth:`ReferenceViews.observe`)."""
+
+    window: list[ReferenceView] = field(repr=False)
+    static: np.ndarray  # explained by a base map (or the ground)
+    supported: np.ndarray  # not static, within support_m of a reference return now
+    seen: np.ndarray  # not static nor supported, verifiable
+    contradicted: np.ndarray  # seen, and the reference saw through it
+
+    @property
+    def coverage(self) -> int:
+        """Points the reference observes (supported or verifiable): its coverage of the frame by ray visibility."""
+        return int(self.supported.sum() + self.seen.sum())
+
+
+def static_union(models: Sequence[ReferenceModel], P: np.ndarray, cfg: IntegrityConfig,
+                 ground: bool = True) -> np.ndarray:
+    """Points of ``P`` explained by any of the ``models``' base maps (``ground``: or near the ground)."""
+    s = near_ground(P, cfg.min_height_m) if ground else np.zeros(len(P), bool)
+    for m in models:
+        s |= m.basemap.static_mask(P)
+    return s
+
 
 @dataclass
 class Cluster:
@@ -174,6 +231,7 @@ def frame_evidence(
     residual_m2: np.ndarray | None = None,
     rig_tracks: set[int] | None = None,
     static_models: Sequence[ReferenceModel] = (),
+    observation: Observation | None = None,
 ) -> FrameEvidence:
     """Evidence of target frame ``k`` whose points are ``points_map`` seen from ``origin_map`` at time ``t``.
 
@@ -181,50 +239,28 @@ def frame_evidence(
     whitened squared residuals (NaN: no correspondence). ``rig_tracks``: reference tracks of the target's
     own rig (not tested for missing returns: the target does not see itself). ``static_models``: other
     references whose base maps also explain static points (a wall only they see is no injected object).
+    ``observation``: :meth:`ReferenceViews.observe` of these points at ``t``, when the caller has it.
     """
     ev = FrameEvidence(k, n_points=len(points_map), reference=ref.name)
     if not np.isfinite(t) or len(points_map) == 0 or not np.all(np.isfinite(origin_map)):
         ev.problem = "no pose, time or points"
         return ev
     ev.ref_frame = views.nearest(t)
-    gap = abs(float(ref.times[ev.ref_frame]) - t)
+    gap = views.gap(t)
     if gap > cfg.max_reference_gap_periods * views.period:
         ev.problem = f"no reference sweep within {gap:.2f} s of the frame's time (a gap in the reference)"
         return ev
-    window = views.window(t)
-
-    def static_mask(P: np.ndarray) -> np.ndarray:
-        s = ref.basemap.static_mask(P)
-        for m in static_models:
-            s |= m.basemap.static_mask(P)
-        return s
-
-    static = static_mask(points_map) | near_ground(points_map, cfg.min_height_m)
-
-    def supported(P: np.ndarray) -> np.ndarray:
-        s = np.zeros(len(P), bool)
-        for v in window:
-            d, _ = v.tree.query(P, distance_upper_bound=cfg.support_m)
-            s |= np.isfinite(d)
-        return s
-
-    sup = supported(points_map)
-    # the reference's rays at the points it does not explain: verifiable where most of the rays passing
-    # the point reached it (it is not behind an occlusion edge), contradicted where most of those that
-    # reached it passed through
-    seen = np.zeros(len(points_map), bool)
-    contra = np.zeros(len(points_map), bool)
-    cand = np.flatnonzero(~static & ~sup)
-    if len(cand):
-        near, reach, through = views.rays_at(points_map[cand], window)
-        seen[cand] = (reach > 0) & (2 * reach >= near)
-        contra[cand] = seen[cand] & (2 * through > reach) & (through >= cfg.min_through)
-    ev.n_static, ev.n_supported = int(static.sum()), int((sup & ~static).sum())
+    if observation is None:
+        static = static_union([ref, *static_models], points_map, cfg)
+        observation = views.observe(points_map, t, static)
+    static, sup, seen, contra = observation.static, observation.supported, observation.seen, observation.contradicted
+    ev.n_static, ev.n_supported = int(static.sum()), int(sup.sum())
     ev.n_verifiable, ev.n_contradicted = int(seen.sum()), int(contra.sum())
 
     # global: whitened registration residuals of points the reference does not explain as moving now
     if residual_points_map is not None and residual_m2 is not None and len(residual_m2):
-        keep = ~supported(residual_points_map) | static_mask(residual_points_map)
+        Q = residual_points_map
+        keep = ~views.supported(Q, observation.window) | static_union([ref, *static_models], Q, cfg, ground=False)
         ev.residual_m2 = residual_m2[keep]
 
     # free space: clusters of unexplained target points
@@ -265,22 +301,27 @@ def covering_evidence(
     residual_points_map: np.ndarray | None = None,
     residual_m2: np.ndarray | None = None,
 ) -> FrameEvidence:
-    """:func:`frame_evidence` of frame ``k`` against each reference of ``judges`` (:func:`reference_judges`),
-    every reference's base map explaining static points; the evidence of the reference that sees the most of
-    the frame (verifiable plus supported points: coverage by ray visibility) is kept, the first listed on a
-    tie. One reference: its evidence."""
+    """:func:`frame_evidence` of frame ``k`` judged by the reference of ``judges`` (:func:`reference_judges`)
+    that sees the most of it, every reference's base map explaining static points. Coverage by ray visibility:
+    how many of the frame's points that no base map explains the reference supports or verifies at time ``t``
+    (:attr:`Observation.coverage`); the first listed wins a tie. A reference with no sweep near ``t`` does not
+    judge. One reference: its evidence."""
     models = [v.ref for v, _ in judges]
-    best = None
-    for i, (views, rig) in enumerate(judges):
-        ev = frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2,
-                            rig, static_models=models[:i] + models[i + 1:])
-        if best is None or (ev.ok and (not best.ok or _coverage(ev) > _coverage(best))):
-            best = ev
-    return best
-
-
-def _coverage(ev: FrameEvidence) -> int:
-    return ev.n_verifiable + ev.n_supported
+    if len(judges) == 1 or not np.isfinite(t) or len(points_map) == 0:
+        views, rig = judges[0]
+        return frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2,
+                              rig)
+    static = static_union(models, points_map, cfg)
+    best, best_obs = 0, None
+    for i, (views, _) in enumerate(judges):
+        if views.gap(t) > cfg.max_reference_gap_periods * views.period:
+            continue
+        obs = views.observe(points_map, t, static)
+        if best_obs is None or obs.coverage > best_obs.coverage:
+            best, best_obs = i, obs
+    views, rig = judges[best]
+    return frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2, rig,
+                          static_models=models[:best] + models[best + 1:], observation=best_obs)
 
 
 def near_ground(points: np.ndarray, height: float, cell: float = 1.0) -> np.ndarray:
