@@ -61,7 +61,8 @@ def _beyond_3_sigma(run, truth_offset: np.ndarray) -> int:
 
 
 def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
-    from lidar_fg.fleet import synchronise_targets, write_fleet_outputs
+    from lidar_fg.fleet import detect_targets, synchronise_targets, write_fleet_outputs
+    from lidar_fg.integrity import DetectConfig
     from lidar_fg.pipeline.run import build_reference_models
     from lidar_fg.sim import simulate
     from lidar_fg.sync import SyncConfig
@@ -75,7 +76,7 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
     model_bytes = len(pickle.dumps(ref, protocol=pickle.HIGHEST_PROTOCOL))
     frame_bytes = [p.stat().st_size for r in ds.targets for p in (r.where).iterdir()]
     t0 = time.perf_counter()
-    serial = synchronise_targets(ds, cfg=cfg)
+    serial = synchronise_targets(ds, cfg=cfg, keep_details=True)  # stage d kept for detect below
     wall = {"serial": time.perf_counter() - t0}
     identical = {}
     for n in ((1,) if ctx.quick else (1, 2)):
@@ -99,6 +100,18 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
                   "ok_frames_beyond_3_sigma": sum(_beyond_3_sigma(run, ds.select(n).truth().frames["offset_true"])
                                                   for n, run in runs.items()),
                   "frames_to_converge": {n: e["frames_to_converge"] for n, e in ev_on["targets"].items()}}
+    # integrity on the clean city (every spoofed verdict a false alarm), judged on the serial runs
+    t0 = time.perf_counter()
+    det = detect_targets(ds, ctx.tmp / "out_detect", DetectConfig(sync=cfg), sync_runs=serial)
+    wall_detect = time.perf_counter() - t0
+    judged = {n: d["counts"] for n, d in det.items()}
+    detect = {"wall_s": wall_detect, "frames": sum(sum(c.values()) for c in judged.values()),
+              "false_alarms": sum(c["spoofed"] for c in judged.values()),
+              "unverifiable": sum(c["unverifiable"] for c in judged.values()),
+              "alpha": DetectConfig().integrity.alpha,
+              "per_target": {n: {"counts": d["counts"], "judged_by_reference": d["frames_judged_by_reference"],
+                                 "flagged_by_test": {k: v for k, v in d["frames_flagged_by_test"].items() if v}}
+                             for n, d in det.items()}}
     per_target = {}
     for name, run in serial.items():
         e = ev["targets"][name]
@@ -127,6 +140,7 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
         "ok_frames_beyond_3_sigma": sum(_beyond_3_sigma(run, ds.select(n).truth().frames["offset_true"])
                                         for n, run in serial.items()),
         "online": online,
+        "detect": detect,
         "per_target": per_target,
     }
 
@@ -167,6 +181,15 @@ def fleet_markdown(results: dict) -> str:
                       "frames to converge "
                       f"{on['frames_to_converge']}; ok frames beyond 3 sigma {on['ok_frames_beyond_3_sigma']} of "
                       f"{on['ok_frames']}."]
+    d = e.get("detect")
+    if d:
+        lines += ["", f"Detect on the clean city (offline, self-calibrated nulls, alpha {d['alpha']:g}; "
+                      f"{d['wall_s']:.1f} s for every target): false alarms {d['false_alarms']} of {d['frames']} "
+                      f"frames, unverifiable {d['unverifiable']}. Frames judged per reference (the one that "
+                      "observes the most of each frame) and the tests that flagged:", "",
+                  "| target | verdicts | judged by | flagged by |", "|---|---|---|---|"]
+        for name, p in d["per_target"].items():
+            lines.append(f"| {name} | {p['counts']} | {p['judged_by_reference']} | {p['flagged_by_test'] or '-'} |")
     # capacity plan from the measured figures (a 10 Hz target, one single-threaded stream per core)
     s = e["stream_s_per_frame"]["median"]
     refs, targets, hz, hour = 50, 1000, 10.0, 3600.0
