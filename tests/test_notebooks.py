@@ -1,10 +1,12 @@
-"""The notebooks run top to bottom (executed with nbclient on the project's kernel)."""
+"""The notebooks run top to bottom (executed with nbclient on the project's kernel); one that reads the real
+recordings (``metadata.lidar_fg.needs_real_data``) is skipped when ``../shared/data/real`` is absent."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+from conftest import REAL_DATA
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
@@ -14,6 +16,8 @@ def test_notebook_runs(path):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     nb = nbformat.read(path, as_version=4)
+    if nb.metadata.get("lidar_fg", {}).get("needs_real_data") and not REAL_DATA.is_dir():
+        pytest.skip(f"real recordings not present at {REAL_DATA}")
     from jupyter_client.kernelspec import KernelSpecManager
 
     km = KernelSpecManager()

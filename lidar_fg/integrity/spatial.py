@@ -307,7 +307,7 @@ def covering_evidence(
     (:attr:`Observation.coverage`); the first listed wins a tie. A reference with no sweep near ``t`` does not
     judge. One reference: its evidence."""
     models = [v.ref for v, _ in judges]
-    if len(judges) == 1 or not np.isfinite(t) or len(points_map) == 0:
+    if len(judges) == 1 or not np.isfinite(t) or len(points_map) == 0 or not np.all(np.isfinite(origin_map)):
         views, rig = judges[0]
         return frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2,
                               rig)
