@@ -185,8 +185,9 @@ def test_each_frame_is_judged_by_the_reference_that_sees_most_of_it(serial):
             # coverage by ray visibility: no reference alone supports or verifies more of the frame than the judge
             cover = {e.reference: e.n_verifiable + e.n_supported for e in alone if e.ok}
             assert cover[best.reference] == max(cover.values()), (best.reference, cover)
-            assert (best.n_verifiable, best.n_contradicted) == next(
-                (e.n_verifiable, e.n_contradicted) for e in alone if e.reference == best.reference)
+            # what the other reference supports is explained: the judge verifies no more than alone, supports no less
+            judge_alone = next(e for e in alone if e.reference == best.reference)
+            assert best.n_verifiable <= judge_alone.n_verifiable and best.n_supported >= judge_alone.n_supported
             # every reference's static map explains static points, whichever reference judges
             v, rig = next(j for j in judges if j[0].ref.name == best.reference)
             own = frame_evidence(est.frame, pts, T[:3, 3], est.t_est, v.ref, v, cfg, rp, rm2, rig)

@@ -1,5 +1,6 @@
 """The notebooks run top to bottom (executed with nbclient on the project's kernel); one that reads the real
-recordings (``metadata.lidar_fg.needs_real_data``) is skipped when ``../shared/data/real`` is absent."""
+recordings (``metadata.lidar_fg.needs_real_data``) is skipped when ``../shared/data/real`` is absent. They run on their
+small settings (``LIDAR_FG_NOTEBOOK_QUICK``: fewer frames); the saved outputs are of the full settings."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs(path):
+def test_notebook_runs(path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
     nb = nbformat.read(path, as_version=4)
@@ -24,6 +25,7 @@ def test_notebook_runs(path):
     name = "python3" if "python3" in km.find_kernel_specs() else None
     if name is None:
         pytest.skip("no python3 kernel installed")
+    monkeypatch.setenv("LIDAR_FG_NOTEBOOK_QUICK", "1")  # small settings: the kernel inherits the environment
     client = nbclient.NotebookClient(
         nb, timeout=300, kernel_name=name, resources={"metadata": {"path": str(path.parent)}}
     )

@@ -76,7 +76,7 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
     model_bytes = len(pickle.dumps(ref, protocol=pickle.HIGHEST_PROTOCOL))
     frame_bytes = [p.stat().st_size for r in ds.targets for p in (r.where).iterdir()]
     t0 = time.perf_counter()
-    serial = synchronise_targets(ds, cfg=cfg, keep_details=True)  # stage d kept for detect below
+    serial = synchronise_targets(ds, cfg=cfg, keep_details=True)  # stage d kept for detect below (memory, not rows)
     wall = {"serial": time.perf_counter() - t0}
     identical = {}
     for n in ((1,) if ctx.quick else (1, 2)):
@@ -102,13 +102,14 @@ def fleet_city(ctx: BenchContext, seed: int, frames: int) -> dict:
                   "frames_to_converge": {n: e["frames_to_converge"] for n, e in ev_on["targets"].items()}}
     # integrity on the clean city (every spoofed verdict a false alarm), judged on the serial runs
     t0 = time.perf_counter()
-    det = detect_targets(ds, ctx.tmp / "out_detect", DetectConfig(sync=cfg), sync_runs=serial)
+    dcfg = DetectConfig(sync=cfg)
+    det = detect_targets(ds, ctx.tmp / "out_detect", dcfg, sync_runs=serial)
     wall_detect = time.perf_counter() - t0
     judged = {n: d["counts"] for n, d in det.items()}
     detect = {"wall_s": wall_detect, "frames": sum(sum(c.values()) for c in judged.values()),
               "false_alarms": sum(c["spoofed"] for c in judged.values()),
               "unverifiable": sum(c["unverifiable"] for c in judged.values()),
-              "alpha": DetectConfig().integrity.alpha,
+              "alpha": dcfg.integrity.alpha,
               "per_target": {n: {"counts": d["counts"], "judged_by_reference": d["frames_judged_by_reference"],
                                  "flagged_by_test": {k: v for k, v in d["frames_flagged_by_test"].items() if v}}
                              for n, d in det.items()}}
@@ -190,13 +191,18 @@ def fleet_markdown(results: dict) -> str:
                   "| target | verdicts | judged by | flagged by |", "|---|---|---|---|"]
         for name, p in d["per_target"].items():
             lines.append(f"| {name} | {p['counts']} | {p['judged_by_reference']} | {p['flagged_by_test'] or '-'} |")
-    # capacity plan from the measured figures (a 10 Hz target, one single-threaded stream per core)
-    s = e["stream_s_per_frame"]["median"]
+    # capacity plan from the measured figures (a 10 Hz target): core-seconds per frame from the one-worker Dask run
+    # (one single-threaded process; the serial run uses both cores in parts), else the serial per-stream figure
+    one = e["wall_s"].get("dask_1")
+    s = one / e["target_frames"] if one else e["stream_s_per_frame"]["median"]
     refs, targets, hz, hour = 50, 1000, 10.0, 3600.0
     mb_hour = e["reference_model_mb_per_sweep"] * hz * hour
-    lines += ["", "Capacity plan (from these figures; one single-threaded stream per core): offline cost per target "
-              f"frame {s * 1e3:.0f} ms median on this machine, so {targets} targets at {hz:g} Hz need {targets} x "
-              f"{hz:g} x {s:.3f} s = **{targets * hz * s:.0f} cores** to keep up. A reference model costs "
+    lines += ["", "Capacity plan (from these figures): offline synchronisation costs "
+              f"{s * 1e3:.0f} ms of one core per target frame on this machine ("
+              f"{'one single-threaded Dask worker' if one else 'serial, per stream'}), so {targets} targets at "
+              f"{hz:g} Hz need {targets} x {hz:g} x {s:.3f} s = **{targets * hz * s:.0f} cores** to keep up"
+              + (f", and detect {d['wall_s'] / d['frames'] * 1e3:.0f} ms more per frame" if d else "")
+              + ". A reference model costs "
               f"{e['reference_model_mb_per_sweep']:.2f} MB per reference sweep, **{mb_hour / 1e3:.0f} GB per "
               f"reference-hour**: the model of a whole hour does not fit a worker ({refs} references: "
               f"{refs * mb_hour / 1e6:.1f} TB); it has to be built and held per time window (issue 16: not done), and "

@@ -61,6 +61,7 @@ class ReferenceViews:
         #: the reference's sweep period: the median spacing of its frames (inf for a single frame)
         self.period = float(np.median(np.diff(ref.times))) if len(ref.times) > 1 else float("inf")
         self._cache: OrderedDict[int, ReferenceView] = OrderedDict()
+        self._reach: float | None = None  # m, :meth:`within_reach`
         self._size = cache
 
     def __len__(self) -> int:
@@ -120,6 +121,14 @@ class ReferenceViews:
     def nearest(self, t: float) -> int:
         return int(np.argmin(np.abs(self.ref.times - t)))
 
+    def within_reach(self, P: np.ndarray) -> bool:
+        """Whether any point of ``P`` lies within this reference's reach: the farthest point of its base map from
+        its origin, plus 10 % (no base map: always)."""
+        if self._reach is None:
+            pts = self.ref.basemap.points
+            self._reach = 1.1 * float(np.max(np.linalg.norm(pts - self.origin, axis=1))) if len(pts) else np.inf
+        return bool(len(P)) and float(np.min(np.linalg.norm(P - self.origin, axis=1))) <= self._reach
+
     def gap(self, t: float) -> float:
         """Seconds from ``t`` to this reference's nearest sweep."""
         return abs(float(self.ref.times[self.nearest(t)]) - t)
@@ -162,6 +171,23 @@ class Observation:
     supported: np.ndarray  # not static, within support_m of a reference return now
     seen: np.ndarray  # not static nor supported, verifiable
     contradicted: np.ndarray  # seen, and the reference saw through it
+    # other references whose returns now also explain points (a moving object only they see is not unexplained)
+    others: list[tuple[ReferenceViews, list[ReferenceView]]] = field(default_factory=list, repr=False)
+
+    def supported_any(self, views: ReferenceViews, Q: np.ndarray) -> np.ndarray:
+        """Points of ``Q`` within ``support_m`` of a return now of ``views`` (this observation's reference) or of
+        :attr:`others`."""
+        s = views.supported(Q, self.window)
+        for v, w in self.others:
+            s |= v.supported(Q, w)
+        return s
+
+    def explained_by(self, other: Observation, views: ReferenceViews) -> Observation:
+        """This observation with the points ``other`` (of ``views``, another reference) supports counted as
+        supported: neither verifiable nor contradicted here."""
+        sup = self.supported | other.supported
+        return Observation(self.window, self.static, sup, self.seen & ~sup, self.contradicted & ~sup,
+                           [*self.others, (views, other.window)])
 
     @property
     def coverage(self) -> int:
@@ -260,7 +286,7 @@ def frame_evidence(
     # global: whitened registration residuals of points the reference does not explain as moving now
     if residual_points_map is not None and residual_m2 is not None and len(residual_m2):
         Q = residual_points_map
-        keep = ~views.supported(Q, observation.window) | static_union([ref, *static_models], Q, cfg, ground=False)
+        keep = ~observation.supported_any(views, Q) | static_union([ref, *static_models], Q, cfg, ground=False)
         ev.residual_m2 = residual_m2[keep]
 
     # free space: clusters of unexplained target points
@@ -304,24 +330,34 @@ def covering_evidence(
     """:func:`frame_evidence` of frame ``k`` judged by the reference of ``judges`` (:func:`reference_judges`)
     that sees the most of it, every reference's base map explaining static points. Coverage by ray visibility:
     how many of the frame's points that no base map explains the reference supports or verifies at time ``t``
-    (:attr:`Observation.coverage`); the first listed wins a tie. A reference with no sweep near ``t`` does not
-    judge. One reference: its evidence."""
+    (:attr:`Observation.coverage`); the first listed wins a tie. A reference with no sweep near ``t``, or whose
+    reach (:meth:`ReferenceViews.within_reach`) no point of the frame is within, does not observe it. What any
+    observing reference sees moving now explains points (they are neither free-space candidates nor left in the
+    global test's residuals); free-space contradictions and missing returns are the judge's alone. One reference:
+    its evidence."""
     models = [v.ref for v, _ in judges]
     if len(judges) == 1 or not np.isfinite(t) or len(points_map) == 0 or not np.all(np.isfinite(origin_map)):
         views, rig = judges[0]
         return frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2,
                               rig)
     static = static_union(models, points_map, cfg)
-    best, best_obs = 0, None
+    seen = {}  # reference index -> its observation, for the references that can see the frame now
     for i, (views, _) in enumerate(judges):
-        if views.gap(t) > cfg.max_reference_gap_periods * views.period:
+        if views.gap(t) > cfg.max_reference_gap_periods * views.period or not views.within_reach(points_map):
             continue
-        obs = views.observe(points_map, t, static)
-        if best_obs is None or obs.coverage > best_obs.coverage:
-            best, best_obs = i, obs
+        seen[i] = views.observe(points_map, t, static)
+    if not seen:  # no reference sees the frame now: the first one's evidence says why
+        views, rig = judges[0]
+        return frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2,
+                              rig, static_models=models[1:])
+    best = max(seen, key=lambda i: (seen[i].coverage, -i))
+    obs = seen[best]
+    for i, other in seen.items():  # what another reference sees moving now is explained
+        if i != best:
+            obs = obs.explained_by(other, judges[i][0])
     views, rig = judges[best]
     return frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2, rig,
-                          static_models=models[:best] + models[best + 1:], observation=best_obs)
+                          static_models=models[:best] + models[best + 1:], observation=obs)
 
 
 def near_ground(points: np.ndarray, height: float, cell: float = 1.0) -> np.ndarray:
