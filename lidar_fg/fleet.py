@@ -66,7 +66,8 @@ def _sync_target(ds: Dataset, name: str, mode: str, method: str, cfg: SyncConfig
     """One target's run (a Dask task, or a step of the serial loop). Without ``keep_details`` the run drops
     what only in-process callers read (the shared reference model, stage d's per-frame G-ICP data)."""
     t0 = time.perf_counter()
-    run = synchronise(ds, mode=mode, method=method, cfg=cfg, progress=progress, target=name, reference_model=ref)
+    run = synchronise(ds, mode=mode, method=method, cfg=cfg, progress=progress, target=name, reference_model=ref,
+                      inputs_checked=True)  # check_targets said its warnings before the run
     run.info["sync_s"] = time.perf_counter() - t0  # this target's stream, wall clock (the shared model not included)
     if not keep_details:
         run = dataclasses.replace(run, reference=None, sequence=None, target_init=None)
@@ -120,7 +121,7 @@ def stitch_chunks(ds: Dataset, name: str, chunks: list[tuple[int, int, SyncRun]]
         timings.merge(run.timings)
     first = chunks[0][2]
     runs = [r for *_, r in chunks]
-    info = {"inputs": check_inputs(view), "chunks": [[a, b] for a, b, _ in chunks],
+    info = {"inputs": check_inputs(view, warn=False), "chunks": [[a, b] for a, b, _ in chunks],
             "sync_s": sum(r.info.get("sync_s", 0.0) for r in runs), "matches_by_reference": by_ref,
             "ntp_steps_detected": sum(r.info.get("ntp_steps_detected") or 0 for r in runs),
             "chunk_info": [{k: v for k, v in r.info.items() if k != "inputs"} for r in runs]}
@@ -281,7 +282,7 @@ def detect_targets(ds: Dataset, out: str | Path, cfg: DetectConfig, targets: lis
     for n in names:
         view = ds.select(n)
         srun = given.get(n) or synchronise(view, mode=cfg.mode, method="fg", cfg=cfg.sync, progress=progress,
-                                           reference_model=ref)
+                                           reference_model=ref, inputs_checked=True)
         run = detect(view, cfg, progress=progress, sync_run=srun, calibration=calibration)
         write_detect_outputs(out / n, run)
         if after_write is not None:

@@ -148,10 +148,11 @@ STAMP_UNIT_FACTOR = 10.0
 GNSS_MAX_DISTANCE_M = 10_000.0
 
 
-def check_inputs(ds: Dataset) -> dict:
+def check_inputs(ds: Dataset, warn: bool = True) -> dict:
     """Checks before any heavy work: frames present, stamps in nanoseconds (spacing against ``rate_hz``);
     warnings for what runs but deserves a look (target stamps outside the references' time span; GNSS far from
-    every reference). Returns the time spans and their overlap (``summary.json``: ``"inputs"``)."""
+    every reference; ``warn`` False: not logged, a caller said them already). Returns the time spans and their
+    overlap (``summary.json``: ``"inputs"``)."""
     refs, tgt = ds.references, ds.target
     for rec in (*refs, tgt):
         if not len(rec):
@@ -164,7 +165,8 @@ def check_inputs(ds: Dataset) -> dict:
                     f"{rec.info.role} scanner '{rec.name}': frames are {spacing_s:.3g} s apart (median of the "
                     f"file-name stamps) but rate_hz is {rec.info.rate_hz:g} ({expected_s:.3g} s): file names must be "
                     "stamps in integer nanoseconds (or rate_hz is wrong)", rec.where)
-    if len(refs) > 1:
+    say = log.warning if warn else log.debug
+    if len(refs) > 1 and warn:
         log.info("%d reference scanners in %s: all in the map frame of the first, '%s'; each target frame is timed "
                  "by the reference that sees it best", len(refs), ds.root, refs[0].name)
     t_ref = np.concatenate([r.stamps_ns for r in refs]) * 1e-9
@@ -173,7 +175,7 @@ def check_inputs(ds: Dataset) -> dict:
     margin = 1.0  # s: the clock-offset prior's range and more
     inside = float(np.mean((t_tgt >= t_ref0 - margin) & (t_tgt <= t_ref1 + margin)))
     if inside < 0.5:
-        log.warning("only %.0f %% of the target's frames lie within the reference's time span (%.3f-%.3f s, +-%g s): "
+        say("only %.0f %% of the target's frames lie within the reference's time span (%.3f-%.3f s, +-%g s): "
                     "frames outside it are unverifiable", 100 * inside, t_ref0, t_ref1, margin)
     report = {"reference_span_s": [t_ref0, t_ref1], "target_span_s": [float(t_tgt[0]), float(t_tgt[-1])],
               "target_frames_within_reference_span": inside, "span_margin_s": margin,
@@ -185,7 +187,7 @@ def check_inputs(ds: Dataset) -> dict:
         near = min(dist, key=dist.get)
         d = dist[near]
         if d > GNSS_MAX_DISTANCE_M:
-            log.warning("the target's GNSS fixes lie %.0f m (median) from the reference '%s'%s: wrong CRS or wrong "
+            say("the target's GNSS fixes lie %.0f m (median) from the reference '%s'%s: wrong CRS or wrong "
                         "fixes? Frames cannot be verified that far away", d, near,
                         " (the nearest)" if len(placed) > 1 else "")
         report["gnss_median_distance_to_reference_m"] = d
@@ -487,13 +489,14 @@ def matches_by_reference(estimates: list[FrameEstimate], time_reference: list[st
 # ------------------------------------------------------------------------------------------------ driver
 def synchronise(
     ds: Dataset, mode: str = "offline", method: str = "fg", cfg: SyncConfig | None = None, progress: bool = False,
-    target: str | None = None, reference_model: ReferenceModel | None = None,
+    target: str | None = None, reference_model: ReferenceModel | None = None, inputs_checked: bool = False,
 ) -> SyncRun:
     """Synchronise one target (``target``: its name; default the dataset's first) against the dataset's
     references (several: in the first one's map frame, ``docs/scale.md``); one row per target frame.
     ``reference_model``: stages a-c on them, built before (by
     :func:`~lidar_fg.pipeline.run.build_reference_models` with ``cfg.pipeline``) and shared by several targets
-    (:mod:`lidar_fg.fleet` runs every target of a dataset)."""
+    (:mod:`lidar_fg.fleet` runs every target of a dataset; ``inputs_checked``: its :func:`check_inputs` warnings
+    were given before the run, and are not repeated)."""
     if mode not in MODES:
         raise InputError(f"mode must be one of {MODES}, got {mode!r}")
     if method not in METHODS:
@@ -512,7 +515,7 @@ def synchronise(
     if len(ds.targets) > 1 or target is not None:
         ds = ds.select(target)
     tgt = ds.target
-    inputs = check_inputs(ds)
+    inputs = check_inputs(ds, warn=not inputs_checked)
     if reference_model is None:
         with timings.timer("stages_a_c.reference"):
             ref = build_reference_models(ds.references, cfg.pipeline, progress=progress)

@@ -218,7 +218,7 @@ def test_bad_fleets_fail_before_any_work(city, tmp_path):
         synchronise_targets(load_dataset(bad))
 
 
-def _one_frame_dataset(root, targets: tuple[str, ...], truth_rows=()) -> None:
+def _one_frame_dataset(root, targets: tuple[str, ...], truth_rows=(), target_stamp_ns: int = 10**9) -> None:
     """A reference and ``targets`` with one small frame each (and ``truth_rows`` in truth/frames.csv)."""
     from conftest import make_frame
 
@@ -229,10 +229,21 @@ def _one_frame_dataset(root, targets: tuple[str, ...], truth_rows=()) -> None:
         w.add_scanner(ScannerInfo("ref", "reference", T_world_sensor=np.eye(4), clock="gnss"))
         for name in targets:
             w.add_scanner(ScannerInfo(name, "target"))
-            w.write_frame(name, make_frame(50, stamp_ns=10**9, seed=1))
+            w.write_frame(name, make_frame(50, stamp_ns=target_stamp_ns, seed=1))
         w.write_frame("ref", make_frame(50, stamp_ns=10**9, seed=2))
         if truth_rows:
             w.write_truth(truth_rows)
+
+
+def test_an_input_warning_is_given_once_per_target(tmp_path, caplog):
+    from lidar_fg.fleet import synchronise_targets
+
+    _one_frame_dataset(tmp_path / "ds", ("a", "b"), target_stamp_ns=10**9 + 3600 * 10**9)  # an hour after the ref
+    with caplog.at_level("WARNING", logger="lidar_fg"):
+        runs = synchronise_targets(load_dataset(tmp_path / "ds"))
+    said = [r.getMessage() for r in caplog.records if "time span" in r.getMessage()]
+    assert len(said) == 2, said  # the pre-check's, one per target; the runs do not repeat it
+    assert all(len(run.rows) == 1 for run in runs.values())
 
 
 def test_a_target_named_like_an_output_file_is_refused(tmp_path):
