@@ -176,7 +176,7 @@ def check_inputs(ds: Dataset, warn: bool = True) -> dict:
     inside = float(np.mean((t_tgt >= t_ref0 - margin) & (t_tgt <= t_ref1 + margin)))
     if inside < 0.5:
         say("only %.0f %% of the target's frames lie within the reference's time span (%.3f-%.3f s, +-%g s): "
-                    "frames outside it are unverifiable", 100 * inside, t_ref0, t_ref1, margin)
+            "frames outside it are unverifiable", 100 * inside, t_ref0, t_ref1, margin)
     report = {"reference_span_s": [t_ref0, t_ref1], "target_span_s": [float(t_tgt[0]), float(t_tgt[-1])],
               "target_frames_within_reference_span": inside, "span_margin_s": margin,
               "references": len(refs), "targets": len(ds.targets)}
@@ -188,8 +188,7 @@ def check_inputs(ds: Dataset, warn: bool = True) -> dict:
         d = dist[near]
         if d > GNSS_MAX_DISTANCE_M:
             say("the target's GNSS fixes lie %.0f m (median) from the reference '%s'%s: wrong CRS or wrong "
-                        "fixes? Frames cannot be verified that far away", d, near,
-                        " (the nearest)" if len(placed) > 1 else "")
+                "fixes? Frames cannot be verified that far away", d, near, " (the nearest)" if len(placed) > 1 else "")
         report["gnss_median_distance_to_reference_m"] = d
     return report
 
