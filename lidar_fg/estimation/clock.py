@@ -38,12 +38,16 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.kalman import KalmanFilter
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from lidar_fg.config import Config
 from lidar_fg.estimation.factors import clock_process_covariance
 from lidar_fg.estimation.scale import mad_scale
+
+
+def chi2_ppf(p: float, dof: float) -> float:
+    """The chi-square quantile (``scipy.stats.chi2.ppf``'s own formula, without importing scipy.stats)."""
+    return float(2.0 * gammaincinv(dof / 2.0, p))
 
 
 @dataclass
@@ -102,12 +106,14 @@ class ClockTracker:
 
     def __init__(self, cfg: ClockConfig | None = None):
         self.cfg = c = cfg or ClockConfig()
+        from filterpy.kalman import KalmanFilter  # here: filterpy.kalman imports scipy.stats (0.7 s at CLI start-up)
+
         self.kf = KalmanFilter(dim_x=2, dim_z=1)
         self.kf.x = np.array([[c.prior_offset], [0.0]])
         self.kf.P = np.diag([c.prior_offset_sigma**2, c.prior_drift_sigma**2])
         self.kf.H = np.array([[1.0, 0.0]])
         self.stamp: float | None = None
-        self.threshold = float(chi2.ppf(c.gate_p, 1))
+        self.threshold = chi2_ppf(c.gate_p, 1)
         self.n_matches = 0
         self._rejected: deque[tuple[float, float, float, int]] = deque(maxlen=max(c.reinit_after, 1))
         self._misses = 0  # frames since the last accepted match (when at least one was rejected)
@@ -253,7 +259,7 @@ class ClockTracker:
         w = 1.0 / (np.array([r[2] for r in self._rejected]) ** 2 + c.jitter_sigma**2)
         mean = float(np.sum(w * z) / np.sum(w))
         spread = float(np.sum(w * (z - mean) ** 2))
-        if spread > chi2.ppf(c.consistency_p, len(z) - 1):
+        if spread > chi2_ppf(c.consistency_p, len(z) - 1):
             return None
         explained = False
         if self.n_matches > 0 and abs(mean - self.bias) > c.max_step_s:

@@ -17,7 +17,7 @@ clock tracker's accepted matches.
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import norm
+from scipy.special import ndtr, ndtri
 
 
 def _finite(z: np.ndarray) -> np.ndarray:
@@ -33,7 +33,8 @@ def huber_rho(z: np.ndarray, k: float) -> np.ndarray:
 
 def expected_huber(k: float) -> float:
     """E[huber_rho(z, k)] for z ~ N(0, 1) (1 as k grows; 0.933 at k = 1.345)."""
-    return float(2 * norm.cdf(k) - 1 + 2 * k * norm.pdf(k) - 2 * k**2 * norm.sf(k))
+    pdf = np.exp(-k**2 / 2.0) / np.sqrt(2 * np.pi)  # scipy.stats.norm's formulas, without importing scipy.stats
+    return float(2 * ndtr(k) - 1 + 2 * k * pdf - 2 * k**2 * ndtr(-k))
 
 
 def variance_factor(z: np.ndarray, n_params: int, k: float, iterations: int = 60) -> float:
@@ -57,7 +58,7 @@ def variance_factor(z: np.ndarray, n_params: int, k: float, iterations: int = 60
 
 
 #: the MAD of a standard normal is this fraction of its sigma
-MAD_NORMAL = float(norm.ppf(0.75))
+MAD_NORMAL = float(ndtri(0.75))
 
 
 def mad_scale(z: np.ndarray) -> float:
