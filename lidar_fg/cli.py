@@ -294,9 +294,6 @@ def cmd_detect(args: argparse.Namespace) -> int:
                 log.warning("calibration %s was fitted with another configuration of the tested statistics (%s%s): "
                             "its nulls may not hold for these", calibration.source, "; ".join(changed[:5]),
                             f"; and {len(changed) - 5} more" if len(changed) > 5 else "")
-        if len(ds.references) > 1:
-            log.warning("%d references: the spatial integrity tests (free space, missing returns, reference gaps) use "
-                        "the first one, '%s', only (docs/scale.md)", len(ds.references), ds.references[0].name)
         if len(names) == 1:
             run = detect(ds.select(names[0]), cfg, progress=not args.quiet, calibration=calibration)
             paths = write_detect_outputs(args.out, run)

@@ -341,18 +341,18 @@ def covering_evidence(
         return frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2,
                               rig)
     static = static_union(models, points_map, cfg)
-    seen = {}  # reference index -> its observation, for the references that can see the frame now
+    observing = {}  # reference index -> its observation, for the references that can see the frame now
     for i, (views, _) in enumerate(judges):
         if views.gap(t) > cfg.max_reference_gap_periods * views.period or not views.within_reach(points_map):
             continue
-        seen[i] = views.observe(points_map, t, static)
-    if not seen:  # no reference sees the frame now: the first one's evidence says why
+        observing[i] = views.observe(points_map, t, static)
+    if not observing:  # no reference sees the frame now: the first one's evidence says why
         views, rig = judges[0]
         return frame_evidence(k, points_map, origin_map, t, views.ref, views, cfg, residual_points_map, residual_m2,
                               rig, static_models=models[1:])
-    best = max(seen, key=lambda i: (seen[i].coverage, -i))
-    obs = seen[best]
-    for i, other in seen.items():  # what another reference sees moving now is explained
+    best = max(observing, key=lambda i: (observing[i].coverage, -i))
+    obs = observing[best]
+    for i, other in observing.items():  # what another reference sees moving now is explained
         if i != best:
             obs = obs.explained_by(other, judges[i][0])
     views, rig = judges[best]
