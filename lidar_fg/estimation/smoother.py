@@ -72,10 +72,6 @@ class SmootherResult:
                 f"seconds={ {k: round(v, 3) for k, v in self.seconds.items()} })")
 
 
-def _dim(key: int) -> int:
-    return {"x": 6, "l": 3}.get(chr(gtsam.Symbol(key).chr()).lower(), 1)
-
-
 def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int = 100,
                         relative_error_tol: float = 1e-7, lam: float = 1e-5) -> tuple[gtsam.Values, int]:
     """Levenberg-Marquardt driven from Python (damping ``lam * I`` as prior Jacobian factors).
@@ -87,7 +83,8 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     """
     ordering = gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
     keys = list(values.keys())
-    eyes = {k: np.eye(_dim(k)) for k in keys}
+    tangent = values.zeroVectors()  # each variable's tangent dimension (Pose3 6, Point3 3, double 1)
+    eyes = {k: np.eye(len(tangent.at(k))) for k in keys}
     err = graph.error(values)
     it = 0
     while it < max_iterations:
