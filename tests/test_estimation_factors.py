@@ -176,11 +176,22 @@ def test_time_match_on_pose_follows_the_position() -> None:
 
 def test_map_bias_shared_by_a_segment() -> None:
     """With the registration bias M(j) the map factor measures M(j)^-1 X(k): at M = identity it is the plain map
-    prior; frames of one segment share M(0), the next segment gets M(1)."""
-    nav = _nav()
-    b = FactorBuilder(FactorConfig(map_bias_sigma=0.05, map_bias_segment_s=10.0), nav)
-    assert b.map_bias_key(105.0, 100.0) == M(0) and b.map_bias_key(111.0, 100.0) == M(1)
-    assert FactorBuilder(FactorConfig(), nav).map_bias_key(105.0, 100.0) is None  # off by default
+    prior; frames of one segment (10 m along the GNSS track) share M(0), the next segment gets M(1); its prior is the
+    median of the segment's registration covariances."""
+    nav = _nav()  # about 8 m/s
+    b = FactorBuilder(FactorConfig(map_bias_segment_m=10.0), nav)
+    assert nav.track.arc_length(100.0) == 0.0
+    d = np.linalg.norm(np.diff(nav.track.xyz[:6], axis=0), axis=1).sum()
+    assert nav.track.arc_length(100.5) == pytest.approx(d, rel=1e-9) and 3.5 < d < 4.5
+    assert b.map_bias_key(100.5) == M(0) and b.map_bias_key(102.0) == M(1)
+    assert FactorBuilder(FactorConfig(), Navigation()).map_bias_key(100.5) is None  # no GNSS: the clock moves no pose
+    off = FactorConfig(map_bias_from_registration=False)
+    assert FactorBuilder(off, nav).map_bias_key(100.5) is None and not FactorBuilder(off, nav).models_map_bias
+    covs = [np.diag([s**2, 4 * s**2, 0.01]) for s in (0.01, 0.02, 0.5)]
+    prior = b.map_bias_prior(M(0), covs)
+    np.testing.assert_allclose(prior.noiseModel().covariance()[3:, 3:], covs[1], rtol=1e-9)
+    with pytest.raises(ValueError, match="no registration covariance"):
+        b.map_bias_prior(M(0), [])
     T, info = _pose(2), np.diag([1e4] * 3 + [400.0] * 3)
     v = gtsam.Values()
     v.insert(X(0), _pose(5))

@@ -21,8 +21,10 @@ Factors (the custom ones have analytic Jacobians, checked numerically in tests/t
   target moving at least ``COUPLING_MIN_SPEED`` by its GNSS (``time_match_on_pose``) a custom factor on ``O(k),
   X(k)`` [, ``S(j)``]: the peak moves with the estimated position by the match's pose gradient, and the matches of a
   segment share a systematic error ``S(j)``;
-* registration bias (``map_bias_sigma`` > 0, a target with GNSS): the map registrations of a segment measure
-  ``M(j)^-1 X(k)``, ``M(j)`` a translation shared by the segment's frames with a zero-mean prior;
+* registration bias (a target with GNSS, ``map_bias_from_registration`` or ``map_bias_sigma`` > 0): the map
+  registrations of a segment (``map_bias_segment_m`` along the GNSS track) measure ``M(j)^-1 X(k)``, ``M(j)`` a
+  translation shared by the segment's frames with a zero-mean prior: by default the median position covariance of
+  the segment's registrations (together they are no better than one of them);
 * GNSS pose-time coupling (custom, ``X(k), O(k)``): ``p + R lever - g(s_k + O)``, with ``g`` the GNSS
   track interpolated at the candidate time and its segment velocity the derivative w.r.t. ``O``;
 * rig observation (custom, ``X(k), O(k)`` [, ``L(0)``]): the reference sees the rig centroid ``c`` at its
@@ -38,6 +40,7 @@ Factors (the custom ones have analytic Jacobians, checked numerically in tests/t
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import gtsam
@@ -51,6 +54,8 @@ from lidar_fg.geometry import T_from_rpy
 __all__ = ["B", "D", "L", "M", "O", "S", "X", "FactorBuilder", "FactorConfig", "FrameFactors", "rpy_to_body_jacobian"]
 
 KERNELS = ("none", "huber", "cauchy")
+MAP_BIAS_RECENT = 10  # online: registrations whose median covariance is a new segment's M(j) prior
+MAP_BIAS_MAX_VAR = 100.0  # m^2: a registration's null direction enters M(j)'s prior as 10 m, not as infinity
 COUPLING_MIN_SPEED = 0.2  # m/s: a slower target's pose hardly depends on its clock (time matches stay priors)
 PPM = 1e-6  # unit of the drift variables D(k)
 
@@ -100,9 +105,15 @@ class FactorConfig(Config):
     time_match_systematic_m: float = 0.02  # m: > 0 (with time_match_on_pose): the matches of a segment share a
     # systematic error S(j) (s), prior sigma this many metres of actor surface (seen from behind by one scanner, from
     # the front by the other) times |J| of the match that opens the segment
-    map_bias_sigma: float = 0.0  # m: > 0: a navigated target's registrations share a systematic position error M(j)
-    # per segment of map_bias_segment_s (prior sigma per axis), instead of erring independently frame by frame
-    map_bias_segment_s: float = 10.0
+    map_bias_from_registration: bool = True  # a navigated target's registrations share a systematic position error
+    # M(j) per segment, its prior the median position covariance of the segment's registrations (online: of the last
+    # MAP_BIAS_RECENT when the segment opens): a segment's registrations together are no better than one of them. Its
+    # errors come from the structure in view (one deck, one facade), the same for every frame, not independent: with
+    # them independent the map's clock evidence averaged over a segment into a small, wrong sigma (rooftop
+    # development seeds 11 / 13, offline 40 frames: 37.8 / 424 ms off with sigmas of 7 / 47 ms; docs/similarity.md)
+    map_bias_sigma: float = 0.0  # m: without map_bias_from_registration, > 0: M(j) with this prior sigma per axis
+    map_bias_segment_m: float = 10.0  # m along the GNSS track: the segment of M(j) (the structure in view changes)
+    map_bias_segment_s: float = 10.0  # s: the segment of the matches' shared error S(j)
 
     choices = {"time_match_kernel": KERNELS, "gnss_kernel": KERNELS, "rig_kernel": KERNELS}
 
@@ -258,19 +269,34 @@ class FactorBuilder:
             return gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_map_sensor), information_model(information))
         return gtsam.BetweenFactorPose3(bias_key, X(k), gtsam.Pose3(T_map_sensor), information_model(information))
 
-    def map_bias_prior(self, key: int) -> gtsam.NonlinearFactor:
-        """Zero-mean prior of a segment's registration bias ``M(j)`` (rotation held at identity)."""
-        s = self.cfg.map_bias_sigma
-        return gtsam.PriorFactorPose3(key, gtsam.Pose3(), gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 1e-6),
-                                                                                                 np.full(3, s)]))
-
-    def map_bias_key(self, stamp: float, stamp0: float) -> int | None:
-        """``M(j)`` for a frame at ``stamp`` (segments of ``map_bias_segment_s`` from ``stamp0``), or None when
-        the bias is not modelled (``map_bias_sigma`` 0, or a target without GNSS: its clock does not move its pose)."""
+    @property
+    def models_map_bias(self) -> bool:
+        """Whether the registrations carry a shared bias ``M(j)`` (a target with GNSS: its clock moves its pose)."""
         c = self.cfg
-        if c.map_bias_sigma <= 0 or self.nav.track is None:
+        return self.nav.track is not None and (c.map_bias_from_registration or c.map_bias_sigma > 0)
+
+    def map_bias_prior(self, key: int, position_covariances: Sequence[np.ndarray] = ()) -> gtsam.NonlinearFactor:
+        """Zero-mean prior of a segment's registration bias ``M(j)`` (rotation held at identity): the median of
+        ``position_covariances`` (3x3, map frame: the segment's registrations) with ``map_bias_from_registration``,
+        else ``map_bias_sigma`` per axis."""
+        cov = np.eye(6) * 1e-12
+        if self.cfg.map_bias_from_registration:
+            if not len(position_covariances):
+                raise ValueError("map_bias_prior: no registration covariance for the segment's bias")
+            C = np.median(np.asarray(position_covariances, float), axis=0)
+            w, V = np.linalg.eigh(0.5 * (C + C.T))
+            cov[3:, 3:] = (V * np.clip(w, 1e-8, MAP_BIAS_MAX_VAR)) @ V.T  # a null direction: wide, not infinite
+        else:
+            cov[3:, 3:] = np.eye(3) * self.cfg.map_bias_sigma**2
+        return gtsam.PriorFactorPose3(key, gtsam.Pose3(), gtsam.noiseModel.Gaussian.Covariance(cov))
+
+    def map_bias_key(self, stamp: float) -> int | None:
+        """``M(j)`` for a frame at ``stamp``, segments of ``map_bias_segment_m`` along the GNSS track (at the raw
+        stamp: only the segment boundaries depend on it), or None when the bias is not modelled
+        (:attr:`models_map_bias`)."""
+        if not self.models_map_bias:
             return None
-        return M(self.segment(stamp, stamp0))
+        return M(int(max(self.nav.track.arc_length(stamp), 0.0) // max(self.cfg.map_bias_segment_m, 1e-3)))
 
     def odometry(self, k: int, T_prev_curr: np.ndarray, information: np.ndarray) -> gtsam.NonlinearFactor:
         return gtsam.BetweenFactorPose3(X(k - 1), X(k), gtsam.Pose3(T_prev_curr), information_model(information))

@@ -97,11 +97,19 @@ class GnssTrack:
         self.t = gnss.t
         self.xyz = _smooth(gnss.t, gnss.xyz, smooth_s) if smooth_s > 0 else gnss.xyz
         self.sigma = gnss.sigma
+        self._arc: np.ndarray | None = None
 
     def _segment(self, t: float) -> tuple[int, float]:
         i = int(np.searchsorted(self.t, t, side="right")) - 1
         i = min(max(i, 0), len(self.t) - 2)
         return i, (t - self.t[i]) / (self.t[i + 1] - self.t[i])
+
+    def arc_length(self, t: float) -> float:
+        """Distance travelled (m) along the (smoothed) track from its first fix to time ``t`` (clamped to the
+        series)."""
+        if self._arc is None:
+            self._arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(self.xyz, axis=0), axis=1))]
+        return float(np.interp(t, self.t, self._arc))
 
     def covers(self, t: float, max_gap: float = 0.5) -> bool:
         """True when ``t`` lies inside the series and the segment around it spans at most ``max_gap`` s."""

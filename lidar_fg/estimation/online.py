@@ -31,9 +31,10 @@ from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockPrediction, ClockTracker
 from lidar_fg.estimation.coupling import single_frame_offset_sigma
 from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
-from lidar_fg.estimation.factors import PPM, B, D, FactorBuilder, FactorConfig, L, O, X, pose_guess
+from lidar_fg.estimation.factors import MAP_BIAS_RECENT, PPM, B, D, FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
+from lidar_fg.guarantee.position import position_covariance
 from lidar_fg.timing import Timings
 from lidar_fg.types import FrameStatus
 
@@ -78,6 +79,7 @@ class OnlineSynchronizer:
         self._bias = self._drift = 0.0
         self._bias_sigma = self.cfg.factors.prior_offset_sigma
         self._in_graph = False
+        self._recent_map_cov: deque[tuple[int, np.ndarray]] = deque(maxlen=MAP_BIAS_RECENT)  # (frame, 3x3 position cov)
         self._rig_offset_in_graph = False  # L(0) inserted (estimate_rig_offset): re-stamped every frame to stay
         self._shared_in_graph: set[int] = set()  # segment variables S(j), M(j) in the graph (re-stamped while used)
         self._stamp0: float | None = None  # first frame's stamp: the segments count from it
@@ -158,8 +160,7 @@ class OnlineSynchronizer:
                                 initial_pose=self.initial_pose, restart_priors=restart_priors,
                                 map_bias_key=bias_key, systematic_key=sys_key)
         keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if cfg.factors.estimate_drift else [])
-        keys += self._rig_offset_key(ff) + self._segment_keys(ff, self.builder.segment(m.stamp, self._stamp0),
-                                                              sys_key, bias_key, m.offset_pose_gradient)
+        keys += self._rig_offset_key(ff) + self._segment_keys(ff, m, sys_key, bias_key)
         stamps = {k: m.stamp for k in keys}
         t1 = time.perf_counter()
         try:
@@ -196,17 +197,24 @@ class OnlineSynchronizer:
         bias ``M(j)`` (a registered frame) that frame ``m`` uses, None where it uses none."""
         sys_key = self.builder.systematic_key(m.stamp, self._stamp0) if (
             accepted and self.builder.coupled_match(m, offset_guess)) else None
-        return sys_key, self.builder.map_bias_key(m.stamp, self._stamp0) if m.has_map else None
+        return sys_key, self.builder.map_bias_key(m.stamp) if m.has_map else None
 
-    def _segment_keys(self, ff, segment: int, sys_key: int | None, bias_key: int | None,
-                      gradient: np.ndarray | None) -> list[int]:
+    def _segment_keys(self, ff, m: FrameMeasurements, sys_key: int | None, bias_key: int | None) -> list[int]:
         """The segment's shared variables (:meth:`FactorBuilder.systematic_key`, ``map_bias_key``): inserted with their
-        priors on first use and re-stamped with every frame of their segment, so the lag window keeps them while
-        it lasts; a past segment's leave with the lag (segments only move forward)."""
+        priors on first use (``M(j)``'s from the last ``MAP_BIAS_RECENT`` registrations) and re-stamped with every
+        frame of their segment, so the lag window keeps them while it lasts; a past segment's leave with the lag
+        (segments only move forward: ``S`` in time, ``M`` along the track)."""
+        if m.has_map and not (self._recent_map_cov and self._recent_map_cov[-1][0] == m.frame):  # once per frame
+            self._recent_map_cov.append((m.frame, position_covariance(m.map_information, m.T_map_sensor[:3, :3])))
         current = {key for key in (sys_key, bias_key) if key is not None}
-        self._shared_in_graph = {k for k in self._shared_in_graph if gtsam.Symbol(k).index() == segment}
+        segment = {"s": self.builder.segment(m.stamp, self._stamp0)}
+        if self.builder.models_map_bias:
+            segment["m"] = gtsam.Symbol(self.builder.map_bias_key(m.stamp)).index()
+        self._shared_in_graph = {k for k in self._shared_in_graph
+                                 if gtsam.Symbol(k).index() == segment.get(chr(gtsam.Symbol(k).chr()))}
+        gradient, recent = m.offset_pose_gradient, [c for _, c in self._recent_map_cov]
         for key, prior, value in ((sys_key, lambda k: self.builder.systematic_prior(k, gradient), 0.0),
-                                  (bias_key, self.builder.map_bias_prior, gtsam.Pose3())):
+                                  (bias_key, lambda k: self.builder.map_bias_prior(k, recent), gtsam.Pose3())):
             if key is not None and key not in self._shared_in_graph:
                 ff.graph.add(prior(key))
                 ff.values.insert(key, value)
@@ -231,7 +239,8 @@ class OnlineSynchronizer:
         cov = s.marginalCovariance(X(k)) if self.cfg.pose_covariance else None
         st = frame_status(used, m.has_time_match)
         sigma = float(np.sqrt(off_var))
-        if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
+        if st != FrameStatus.OK and not self.builder.models_map_bias:  # no time evidence of its own: not better than
+            # its own registration and GNSS (with M(j) the graph says so itself)
             sigma = float(np.hypot(sigma, single_frame_offset_sigma(m, self.nav, offset, self.cfg.factors)))
         return FrameEstimate(m.frame, m.stamp, offset, sigma, pose, cov, st,
                              nis=float("nan") if gate is None else gate.nis, used=used, reason=status_reason(st, m))
@@ -252,8 +261,7 @@ class OnlineSynchronizer:
                                  T_guess=T_guess, T_prev_curr_guess=None, accept_match=accepted, restart_priors=priors,
                                  map_bias_key=bias_key, systematic_key=sys_key)
         keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if self.cfg.factors.estimate_drift else [])
-        keys += self._rig_offset_key(ff2) + self._segment_keys(ff2, self.builder.segment(m.stamp, self._stamp0),
-                                                               sys_key, bias_key, m.offset_pose_gradient)
+        keys += self._rig_offset_key(ff2) + self._segment_keys(ff2, m, sys_key, bias_key)
         try:
             self._smoother.update(ff2.graph, ff2.values, {k: m.stamp for k in keys})
             self._updated(keys)

@@ -27,6 +27,7 @@ from lidar_fg.estimation.factors import B, FactorBuilder, FactorConfig, L, O, X,
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.estimation.scale import variance_factor
 from lidar_fg.geometry import invert
+from lidar_fg.guarantee.position import position_covariance
 from lidar_fg.types import FrameStatus
 
 log = logging.getLogger(__name__)
@@ -165,7 +166,8 @@ class Smoother:
             off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
             cov = marg.marginalCovariance(X(k)) if marg else None
             st = frame_status(used[k], m.has_time_match)
-            if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
+            if st != FrameStatus.OK and not self.builder.models_map_bias:  # no time evidence of its own: not better
+                # than its own registration and GNSS (with M(j) the graph says so itself)
                 off_sigma = float(np.hypot(off_sigma, single_frame_offset_sigma(m, nav, result.atDouble(O(k)),
                                                                                  cfg.factors)))
             out.append(FrameEstimate(m.frame, m.stamp, result.atDouble(O(k)), off_sigma,
@@ -227,12 +229,18 @@ class Smoother:
         """Every frame's factors (:class:`FactorBuilder`), then Levenberg-Marquardt from the guesses."""
         cfg = self.cfg
         graph, values, used = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
+        bias_keys = [self.builder.map_bias_key(m.stamp) if m.has_map else None for m in frames]
+        segment_covariances: dict[int, list[np.ndarray]] = {}  # each M(j)'s registrations' position covariances
+        for m, key in zip(frames, bias_keys, strict=True):
+            if key is not None:
+                segment_covariances.setdefault(key, []).append(position_covariance(m.map_information,
+                                                                                   m.T_map_sensor[:3, :3]))
         for k, m in enumerate(frames):
             dt = m.stamp - frames[k - 1].stamp if k else 0.0
             motion = invert(T_guess[k - 1]) @ T_guess[k] if k else None
-            bias_key = self.builder.map_bias_key(m.stamp, frames[0].stamp) if m.has_map else None
+            bias_key = bias_keys[k]
             if bias_key is not None and not values.exists(bias_key):
-                graph.add(self.builder.map_bias_prior(bias_key))
+                graph.add(self.builder.map_bias_prior(bias_key, segment_covariances[bias_key]))
                 values.insert(bias_key, gtsam.Pose3())
             sys_key = None
             if accept[k] and self.builder.coupled_match(m, off_guess[k]):
