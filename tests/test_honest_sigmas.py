@@ -103,10 +103,13 @@ def test_online_estimates_the_rig_body_offset_and_keeps_it_in_the_window() -> No
     the fixed-lag window by re-stamping) it is not, and the window stays bounded."""
     seq = make_sequence(SyntheticConfig(motion="walk", n_frames=120, seed=1, rig_rate=0.5, match_rate=0.0,
                                         rig_offset_sensor=(-0.4, 0.0, -0.8)))
-    const_cfg = OnlineConfig(factors=FactorConfig(estimate_rig_offset=False, rig_offset_sigma=0.1))
+    # the generator's registrations err independently frame by frame: modelled so (no shared M(j)), the map's clock
+    # evidence averages over frames and the figures below are the rig offset's (with M(j): 15 ms, NEES 1.3)
+    independent = FactorConfig(map_bias_from_registration=False)
+    const_cfg = OnlineConfig(factors=independent.replace(estimate_rig_offset=False, rig_offset_sigma=0.1))
     const = OnlineSynchronizer(const_cfg, nav=seq.nav)
     m_const = evaluate_estimates([const.push_target(m) for m in seq.frames], seq, skip=30)
-    sync = OnlineSynchronizer(nav=seq.nav)
+    sync = OnlineSynchronizer(OnlineConfig(factors=independent), nav=seq.nav)
     m = evaluate_estimates([sync.push_target(f) for f in seq.frames], seq, skip=30)
     assert m_const["offset_nees"] > 3.0 and m_const["offset_rmse_ms"] > 8.0  # the defect this guards against
     assert m["offset_rmse_ms"] < 5.0 and m["offset_nees"] < 2.0, m
@@ -145,3 +148,40 @@ def test_a_failed_restart_does_not_leave_the_rig_offset_marked_in_the_graph() ->
         out.append(sync.push_target(m))
     assert [e.frame for e in out] == list(range(40)) and sync.n_restarts == 1
     assert abs(out[-1].offset - seq.offset_true[-1]) < 3 * out[-1].offset_sigma
+
+
+def test_shared_registration_bias_is_not_averaged_away() -> None:
+    """A walk whose map registrations all err by the same 6 cm along the track (one deck, one facade: the error is
+    the structure's, not the frame's), with weak rig sightings as the only reference evidence. Independent, the map
+    factors average into a sigma sqrt(N) too small and the offset is confidently wrong (the defect: rooftop
+    development seeds 11 / 13); with the shared bias M(j) (default) the sigma is one registration's and covers it,
+    offline and online."""
+    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=40, seed=31, match_rate=0.0, rig_rate=0.5,
+                                        outlier_rate=0.0, gnss_corr_time=2.0))
+    bias = 0.06  # m along the track: 50 ms at 1.2 m/s
+    frames = []
+    for k, m in enumerate(seq.frames):
+        if m.has_map:
+            v = seq.T_true[min(k + 1, len(seq.frames) - 1), :3, 3] - seq.T_true[max(k - 1, 0), :3, 3]
+            T = m.T_map_sensor.copy()
+            T[:3, 3] += bias * v / np.linalg.norm(v)
+            m = m.__class__(**{**m.__dict__, "T_map_sensor": T})
+        frames.append(m)
+    independent = FactorConfig(map_bias_from_registration=False)
+    for mode in ("offline", "online"):
+        z = {}
+        for name, factors in (("independent", independent), ("shared", FactorConfig())):
+            if mode == "offline":
+                est = Smoother(SmootherConfig(factors=factors), nav=seq.nav).run(frames).frames
+            else:
+                sync = OnlineSynchronizer(OnlineConfig(factors=factors), nav=seq.nav)
+                est = [sync.push_target(m) for m in frames]
+            ok = np.array([f.status.value == "ok" for f in est])
+            ok[: 10 if mode == "online" else 0] = False  # online: once the clock has settled
+            err = np.array([f.offset for f in est]) - seq.offset_true
+            assert ok.sum() >= 10, mode
+            z[name] = np.abs(err / np.array([f.offset_sigma for f in est]))[ok]
+            if name == "shared":
+                assert np.all(np.abs(err[ok]) > 0.02), mode  # the bias is not removed (nothing can see it) ...
+        assert np.median(z["independent"]) > 4.0, (mode, z)  # ... independent, it is confidently wrong
+        assert np.max(z["shared"]) < 3.0, (mode, z)  # shared, its sigma covers it

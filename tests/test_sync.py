@@ -137,21 +137,27 @@ def test_cli_round_trip_writes_outputs(rooftop, cli_offline):
     assert summary["target_frames"] == FRAMES and summary["mode"] == "offline"
     ev = json.loads((cli_offline / "eval.json").read_text())
     assert ev["frames"] == FRAMES
-    # measured (22 frames, seed 1, calibrated defaults): offset RMSE 4.9 ms over all frames, position RMSE 3.8 cm
-    assert ev["offset_ms_all_frames"]["rmse"] < 15.0
+    # measured (22 frames, seed 1, defaults): offset RMSE 23.9 ms over all frames, every frame within 0.5 sigma (4.9 ms
+    # before the registrations shared a bias M(j): the map's clock evidence averaged over frames as if independent,
+    # docs/estimation.md); position RMSE 3.8 cm. The clock is not lost (half a 10 Hz period) and the sigmas cover it
+    assert ev["offset_ms_all_frames"]["rmse"] < 50.0
+    rows = read_sync_csv(cli_offline / "sync.csv")
+    z = (rows["offset"] - load_dataset(rooftop).truth().frames["offset_true"]) / rows["offset_sigma"]
+    assert np.all(np.abs(z) < 3.0), z
     assert ev["translation_m"]["rmse"] < 0.08
 
 
 def test_fg_offline_beats_paper_on_offset(rooftop, cli_offline, paper):
-    # measured (22 frames, seed 1): fg offline offset RMSE 4.9 ms over all frames, paper 315 ms (its smallest-
-    # G-ICP-residual frame is wrong in most frames, off by 100-600 ms). Thresholds leave a 3x margin on fg.
+    # measured (22 frames, seed 1): fg offline offset RMSE 23.9 ms over all frames (4.9 ms before M(j), above), paper
+    # 315 ms (its smallest-G-ICP-residual frame is wrong in most frames, off by 100-600 ms): 13x. Thresholds: the clock
+    # not lost (half a 10 Hz period) and paper worse by more than 5x
     e_fg = _offset_error_ms(rooftop, cli_offline)
     e_paper = _offset_error_ms(rooftop, paper)
     rmse_fg = np.sqrt(np.nanmean(e_fg**2))
     rmse_paper = np.sqrt(np.nanmean(e_paper**2))
     assert np.isfinite(e_fg).all()
-    assert rmse_fg < 15.0
-    assert rmse_paper > 10 * rmse_fg
+    assert rmse_fg < 50.0
+    assert rmse_paper > 5 * rmse_fg
 
 
 def test_online_outage_is_unverifiable_with_growing_sigma(outage):
