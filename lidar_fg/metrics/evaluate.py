@@ -109,6 +109,7 @@ def evaluate_run(dataset: str | Path, out: str | Path, target: str | None = None
         "translation_m": _stats(et),
         "rotation_deg": _stats(er),
         "nees_offset_mean": float(np.nanmean(nees_off[conv])) if np.isfinite(nees_off[conv]).any() else float("nan"),
+        "nees_offset_all_frames": float(np.nanmean(nees_off)) if np.isfinite(nees_off).any() else float("nan"),
         "nees_pose_per_dof_mean": float(np.nanmean(nees_pose)) if np.isfinite(nees_pose).any() else float("nan"),
     }
     if (out / "integrity.csv").is_file():  # a detect run: the integrity metrics too
@@ -180,17 +181,22 @@ def format_eval(res: dict) -> str:
 
 
 def _format_sync(res: dict) -> str:
-    o = res["offset_ms_after_convergence"]
+    o, a = res["offset_ms_after_convergence"], res["offset_ms_all_frames"]
+    never = res["frames_to_converge"] >= res["frames"]
+    converged = [] if never else [
+        f"offset after convergence: RMSE {o['rmse']:.2f} ms, median |e| {o['median_abs']:.2f} ms, "
+        f"p95 {o['p95_abs']:.2f} ms (n={o['n']}), NEES {res['nees_offset_mean']:.2f}"]
     return "\n".join(
         [
-            f"frames {res['frames']}, converged after {res['frames_to_converge']} frames",
-            f"offset after convergence: RMSE {o['rmse']:.2f} ms, median |e| {o['median_abs']:.2f} ms, "
-            f"p95 {o['p95_abs']:.2f} ms (n={o['n']})",
+            f"frames {res['frames']}, " + (f"never converged (offset error >= {CONVERGED_MS:g} ms at the last frame)"
+                                           if never else f"converged after {res['frames_to_converge']} frames"),
+            f"offset over all frames: RMSE {a['rmse']:.2f} ms, median |e| {a['median_abs']:.2f} ms, "
+            f"p95 {a['p95_abs']:.2f} ms, NEES {res.get('nees_offset_all_frames', float('nan')):.2f} (1 = honest)",
+            *converged,
             f"frame assignment: {res['frame_assignment_rate']:.1%} of all frames "
             f"({res['frame_assignment_rate_ok_frames']:.1%} of status-ok frames, {res['status_ok_fraction']:.0%} ok)",
             f"position RMSE {res['translation_m']['rmse'] * 100:.2f} cm, "
             f"rotation RMSE {res['rotation_deg']['rmse']:.3f} deg",
-            f"NEES: offset {res['nees_offset_mean']:.2f} (1 = honest), "
-            f"pose {res['nees_pose_per_dof_mean']:.2f} per dof",
+            f"pose NEES {res['nees_pose_per_dof_mean']:.2f} per dof (1 = honest)",
         ]
     )
