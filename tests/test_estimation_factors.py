@@ -177,7 +177,7 @@ def test_time_match_on_pose_follows_the_position() -> None:
 def test_map_bias_shared_by_a_segment() -> None:
     """With the registration bias M(j) the map factor measures M(j)^-1 X(k): at M = identity it is the plain map
     prior; frames of one segment (10 m along the GNSS track) share M(0), the next segment gets M(1); its prior is the
-    median of the segment's registration covariances."""
+    mean of the middle half (by trace) of the segment's registration covariances."""
     nav = _nav()  # about 8 m/s
     b = FactorBuilder(FactorConfig(map_bias_segment_m=10.0), nav)
     assert nav.track.arc_length(100.0) == 0.0
@@ -187,9 +187,11 @@ def test_map_bias_shared_by_a_segment() -> None:
     assert FactorBuilder(FactorConfig(), Navigation()).map_bias_key(100.5) is None  # no GNSS: the clock moves no pose
     off = FactorConfig(map_bias_from_registration=False)
     assert FactorBuilder(off, nav).map_bias_key(100.5) is None and not FactorBuilder(off, nav).models_map_bias
-    covs = [np.diag([s**2, 4 * s**2, 0.01]) for s in (0.01, 0.02, 0.5)]
+    R = Rotation.from_euler("z", 90, degrees=True).as_matrix()  # one registration turned: axes must not mix
+    covs = [np.diag([0.01**2, 0.04**2, 0.01]), R @ np.diag([0.02**2, 0.08**2, 0.01]) @ R.T,
+            np.diag([0.5**2, 1.0, 0.01]), np.diag([1e-6, 1e-6, 1e-6])]  # the largest and the smallest are trimmed
     prior = b.map_bias_prior(M(0), covs)
-    np.testing.assert_allclose(prior.noiseModel().covariance()[3:, 3:], covs[1], rtol=1e-9)
+    np.testing.assert_allclose(prior.noiseModel().covariance()[3:, 3:], (covs[0] + covs[1]) / 2, rtol=1e-9, atol=1e-15)
     with pytest.raises(ValueError, match="no registration covariance"):
         b.map_bias_prior(M(0), [])
     T, info = _pose(2), np.diag([1e4] * 3 + [400.0] * 3)
@@ -252,3 +254,35 @@ def test_clock_tracker_gates_by_nis() -> None:
     assert not g.accepted
     assert g.nis == pytest.approx(nis_expected, rel=1e-9)
     assert kf.bias == pytest.approx(pred.offset)
+
+
+def test_dense_marginals_equal_gtsams_and_survive_an_ill_conditioned_graph() -> None:
+    """DenseMarginals (the smoother's fallback) gives gtsam.Marginals' covariances on a graph both can invert, and
+    covariances on one whose information spans beyond double precision, where the sparse Cholesky gives up."""
+    from lidar_fg.estimation.smoother import DenseMarginals
+
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    g.add(gtsam.PriorFactorPose3(X(0), _pose(1), gtsam.noiseModel.Diagonal.Sigmas(np.r_[[0.01] * 3, [0.1] * 3])))
+    g.add(gtsam.BetweenFactorPose3(X(0), X(1), _pose(2), gtsam.noiseModel.Isotropic.Sigma(6, 0.05)))
+    g.add(gtsam.PriorFactorDouble(O(0), 0.1, gtsam.noiseModel.Isotropic.Sigma(1, 0.5)))
+    g.add(gtsam.BetweenFactorDouble(O(0), O(1), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 0.02)))
+    v.insert(X(0), _pose(1))
+    v.insert(X(1), _pose(1).compose(_pose(2)))
+    v.insert(O(0), 0.1)
+    v.insert(O(1), 0.1)
+    sparse, dense = gtsam.Marginals(g, v), DenseMarginals.of(g, v)
+    for key in (X(0), X(1), O(0), O(1)):
+        np.testing.assert_allclose(dense.marginalCovariance(key), sparse.marginalCovariance(key), rtol=1e-8, atol=1e-14)
+    # a chain whose level rests on a weak prior beside stiff links (a clock without evidence: its level on the prior,
+    # every step tied; scaled, its information spans 6e-11 of its largest, which gtsam's Cholesky refuses)
+    g2, v2 = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    g2.add(gtsam.PriorFactorDouble(O(0), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 1.0)))
+    for k in range(1, 40):
+        g2.add(gtsam.BetweenFactorDouble(O(k - 1), O(k), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 1e-4)))
+    for k in range(40):
+        v2.insert(O(k), 0.0)
+    with pytest.raises(RuntimeError):
+        gtsam.Marginals(g2, v2)
+    dense = DenseMarginals.of(g2, v2)
+    assert dense is not None
+    assert np.sqrt(dense.marginalCovariance(O(20))[0, 0]) == pytest.approx(1.0, rel=1e-3)

@@ -23,8 +23,8 @@ Factors (the custom ones have analytic Jacobians, checked numerically in tests/t
   segment share a systematic error ``S(j)``;
 * registration bias (a target with GNSS, ``map_bias_from_registration`` or ``map_bias_sigma`` > 0): the map
   registrations of a segment (``map_bias_segment_m`` along the GNSS track) measure ``M(j)^-1 X(k)``, ``M(j)`` a
-  translation shared by the segment's frames with a zero-mean prior: by default the median position covariance of
-  the segment's registrations (together they are no better than one of them);
+  translation shared by the segment's frames with a zero-mean prior: by default the mean position covariance of the
+  middle half of the segment's registrations (together they are no better than one of them);
 * GNSS pose-time coupling (custom, ``X(k), O(k)``): ``p + R lever - g(s_k + O)``, with ``g`` the GNSS
   track interpolated at the candidate time and its segment velocity the derivative w.r.t. ``O``;
 * rig observation (custom, ``X(k), O(k)`` [, ``L(0)``]): the reference sees the rig centroid ``c`` at its
@@ -106,7 +106,7 @@ class FactorConfig(Config):
     # systematic error S(j) (s), prior sigma this many metres of actor surface (seen from behind by one scanner, from
     # the front by the other) times |J| of the match that opens the segment
     map_bias_from_registration: bool = True  # a navigated target's registrations share a systematic position error
-    # M(j) per segment, its prior the median position covariance of the segment's registrations (online: of the last
+    # M(j) per segment, its prior the mean covariance of the middle half of the segment's registrations (online: last
     # MAP_BIAS_RECENT when the segment opens): a segment's registrations together are no better than one of them. Its
     # errors come from the structure in view (one deck, one facade), the same for every frame, not independent: with
     # them independent the map's clock evidence averaged over a segment into a small, wrong sigma (rooftop
@@ -276,16 +276,23 @@ class FactorBuilder:
         return self.nav.track is not None and (c.map_bias_from_registration or c.map_bias_sigma > 0)
 
     def map_bias_prior(self, key: int, position_covariances: Sequence[np.ndarray] = ()) -> gtsam.NonlinearFactor:
-        """Zero-mean prior of a segment's registration bias ``M(j)`` (rotation held at identity): the median of
-        ``position_covariances`` (3x3, map frame: the segment's registrations) with ``map_bias_from_registration``,
-        else ``map_bias_sigma`` per axis."""
+        """Zero-mean prior of a segment's registration bias ``M(j)`` (rotation held at identity): with
+        ``map_bias_from_registration`` the mean covariance of the middle half (by trace) of ``position_covariances``
+        (3x3, map frame: the segment's registrations), else ``map_bias_sigma`` per axis. A mean of covariances lies,
+        along every direction, between its members' (the along-track one sets the clock's sigma); an element-wise
+        median mixes the axes of differently oriented ones (rooftop development seed 18: 0.19 m along the track, less
+        than any of its registrations, 0.3-0.7 m), and the trimming keeps a degenerate registration out."""
         cov = np.eye(6) * 1e-12
         if self.cfg.map_bias_from_registration:
             if not len(position_covariances):
                 raise ValueError("map_bias_prior: no registration covariance for the segment's bias")
-            C = np.median(np.asarray(position_covariances, float), axis=0)
-            w, V = np.linalg.eigh(0.5 * (C + C.T))
-            cov[3:, 3:] = (V * np.clip(w, 1e-8, MAP_BIAS_MAX_VAR)) @ V.T  # a null direction: wide, not infinite
+            covs = np.asarray(position_covariances, float)
+            w, V = np.linalg.eigh(0.5 * (covs + covs.transpose(0, 2, 1)))
+            covs = (V * np.clip(w, 1e-8, MAP_BIAS_MAX_VAR)[:, None, :]) @ V.transpose(0, 2, 1)  # a null direction:
+            # wide, not infinite
+            order = np.argsort(np.trace(covs, axis1=1, axis2=2))
+            n = len(order)
+            cov[3:, 3:] = covs[order[n // 4: max(n - n // 4, n // 4 + 1)]].mean(axis=0)
         else:
             cov[3:, 3:] = np.eye(3) * self.cfg.map_bias_sigma**2
         return gtsam.PriorFactorPose3(key, gtsam.Pose3(), gtsam.noiseModel.Gaussian.Covariance(cov))

@@ -239,9 +239,9 @@ class OnlineSynchronizer:
         cov = s.marginalCovariance(X(k)) if self.cfg.pose_covariance else None
         st = frame_status(used, m.has_time_match)
         sigma = float(np.sqrt(off_var))
-        if st != FrameStatus.OK and not self.builder.models_map_bias:  # no time evidence of its own: not better than
-            # its own registration and GNSS (with M(j) the graph says so itself)
-            sigma = float(np.hypot(sigma, single_frame_offset_sigma(m, self.nav, offset, self.cfg.factors)))
+        if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
+            # (M(j) does not say all of it: the trajectory's shape still ties a shared translation to the clock)
+            sigma = max(sigma, single_frame_offset_sigma(m, self.nav, offset, self.cfg.factors))
         return FrameEstimate(m.frame, m.stamp, offset, sigma, pose, cov, st,
                              nis=float("nan") if gate is None else gate.nis, used=used, reason=status_reason(st, m))
 

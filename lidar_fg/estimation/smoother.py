@@ -121,6 +121,43 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     return values, it
 
 
+class DenseMarginals:
+    """Marginal covariances from the dense information matrix, scaled to a unit diagonal before it is inverted.
+
+    Why: ``gtsam.Marginals`` (sparse Cholesky) refuses a graph whose information spans more than double precision,
+    e.g. a run without any clock evidence, where the offset's level and its drift rest on their priors (information
+    1e-5 in ppm units) beside the bias process (1e9): rooftop development seed 18. Scaled, the same matrix inverts.
+    Only for graphs up to :attr:`MAX_DIM` tangent dimensions (the dense inverse is cubic)."""
+
+    MAX_DIM = 6000
+
+    def __init__(self, cov: np.ndarray, slices: dict[int, slice]):
+        self._cov, self._slices = cov, slices
+
+    @classmethod
+    def of(cls, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> DenseMarginals | None:
+        keys = list(values.keys())
+        tangent = values.zeroVectors()
+        dims = [len(tangent.at(k)) for k in keys]
+        if sum(dims) > cls.MAX_DIM:
+            return None
+        ordering = gtsam.Ordering()
+        for k in keys:
+            ordering.push_back(k)
+        H, _ = graph.linearize(values).hessian(ordering)
+        d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+        w, V = np.linalg.eigh(H / np.outer(d, d))
+        if not np.all(np.isfinite(w)) or w.min() <= w.max() * 1e-15:
+            return None
+        cov = (V / w) @ V.T / np.outer(d, d)
+        ends = np.cumsum(dims)
+        return cls(cov, {k: slice(int(e - n), int(e)) for k, n, e in zip(keys, dims, ends, strict=True)})
+
+    def marginalCovariance(self, key: int) -> np.ndarray:  # noqa: N802 (gtsam.Marginals' name)
+        s = self._slices[key]
+        return self._cov[s, s]
+
+
 class Smoother:
     """Batch smoother over a sequence of :class:`FrameMeasurements` (frames in stamp order)."""
 
@@ -159,17 +196,18 @@ class Smoother:
         if cfg.covariances:
             try:
                 marg = gtsam.Marginals(graph, result)
-            except RuntimeError as e:  # an ill-conditioned graph: estimates stand, sigmas become NaN
-                log.warning("smoother: no marginal covariances (%s)", str(e).strip().splitlines()[0])
+            except RuntimeError as e:  # ill-conditioned for the sparse Cholesky: dense, scaled, when small enough
+                marg = DenseMarginals.of(graph, result)
+                if marg is None:
+                    log.warning("smoother: no marginal covariances (%s)", str(e).strip().splitlines()[0])
         out = []
         for k, m in enumerate(frames):
             off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
             cov = marg.marginalCovariance(X(k)) if marg else None
             st = frame_status(used[k], m.has_time_match)
-            if st != FrameStatus.OK and not self.builder.models_map_bias:  # no time evidence of its own: not better
-                # than its own registration and GNSS (with M(j) the graph says so itself)
-                off_sigma = float(np.hypot(off_sigma, single_frame_offset_sigma(m, nav, result.atDouble(O(k)),
-                                                                                 cfg.factors)))
+            if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
+                # (M(j) does not say all of it: the trajectory's shape still ties a shared translation to the clock)
+                off_sigma = max(off_sigma, single_frame_offset_sigma(m, nav, result.atDouble(O(k)), cfg.factors))
             out.append(FrameEstimate(m.frame, m.stamp, result.atDouble(O(k)), off_sigma,
                                      result.atPose3(X(k)).matrix(), cov, st, used=used[k],
                                      reason=status_reason(st, m)))
