@@ -185,3 +185,23 @@ def test_shared_registration_bias_is_not_averaged_away() -> None:
                 assert np.all(np.abs(err[ok]) > 0.02), mode  # the bias is not removed (nothing can see it) ...
         assert np.median(z["independent"]) > 4.0, (mode, z)  # ... independent, it is confidently wrong
         assert np.max(z["shared"]) < 3.0, (mode, z)  # shared, its sigma covers it
+
+
+def test_registration_bias_segments_along_a_drive() -> None:
+    """At car speed the registration bias M(j) changes every 10 m: offline one M per segment and Levenberg-Marquardt
+    steps through them (1ede0c2: with several Pose3 M(j) damped as 1-D it never moved from its start); online each
+    segment's M leaves the fixed-lag window with its segment. The generator's registrations err independently, so the
+    shared bias is the conservative model here: the offsets stay inside 3 sigma."""
+    seq = make_sequence(SyntheticConfig(motion="car", n_frames=150, seed=32, match_rate=0.3, outlier_rate=0.0))
+    builder = Smoother(nav=seq.nav).builder
+    segments = {builder.map_bias_key(m.stamp) for m in seq.frames if m.has_map}
+    arc = seq.nav.track.arc_length(seq.frames[-1].stamp) - seq.nav.track.arc_length(seq.frames[0].stamp)
+    assert len(segments) >= int(arc // 10.0) >= 8
+    res = Smoother(nav=seq.nav).run(seq.frames)
+    assert res.iterations > 1 and res.error_final < 1e-3 * res.error_initial
+    sync = OnlineSynchronizer(nav=seq.nav)
+    online = [sync.push_target(m) for m in seq.frames]
+    assert sync.n_restarts == 0 and sync.n_variables < 120
+    for est in (res.frames, online[30:]):
+        err = np.array([f.offset for f in est]) - seq.offset_true[-len(est):]
+        assert np.all(np.abs(err) < 3 * np.array([f.offset_sigma for f in est]))

@@ -54,7 +54,7 @@ from lidar_fg.geometry import T_from_rpy
 __all__ = ["B", "D", "L", "M", "O", "S", "X", "FactorBuilder", "FactorConfig", "FrameFactors", "rpy_to_body_jacobian"]
 
 KERNELS = ("none", "huber", "cauchy")
-MAP_BIAS_RECENT = 10  # online: registrations whose median covariance is a new segment's M(j) prior
+MAP_BIAS_RECENT = 10  # online: the registrations whose covariances make a new segment's M(j) prior
 MAP_BIAS_MAX_VAR = 100.0  # m^2: a registration's null direction enters M(j)'s prior as 10 m, not as infinity
 COUPLING_MIN_SPEED = 0.2  # m/s: a slower target's pose hardly depends on its clock (time matches stay priors)
 PPM = 1e-6  # unit of the drift variables D(k)

@@ -121,6 +121,9 @@ def levenberg_marquardt(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     return values, it
 
 
+MIN_SCALED_EIGENVALUE = 1e-12  # of the largest: below, the weakest direction's variance is not known to a few %
+
+
 class DenseMarginals:
     """Marginal covariances from the dense information matrix, scaled to a unit diagonal before it is inverted.
 
@@ -129,7 +132,7 @@ class DenseMarginals:
     1e-5 in ppm units) beside the bias process (1e9): rooftop development seed 18. Scaled, the same matrix inverts.
     Only for graphs up to :attr:`MAX_DIM` tangent dimensions (the dense inverse is cubic)."""
 
-    MAX_DIM = 6000
+    MAX_DIM = 4000  # 128 MB per dense matrix
 
     def __init__(self, cov: np.ndarray, slices: dict[int, slice]):
         self._cov, self._slices = cov, slices
@@ -145,17 +148,24 @@ class DenseMarginals:
         for k in keys:
             ordering.push_back(k)
         H, _ = graph.linearize(values).hessian(ordering)
+        if H.shape[0] != sum(dims):  # a variable without any factor: the slices would shift
+            return None
         d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
         w, V = np.linalg.eigh(H / np.outer(d, d))
-        if not np.all(np.isfinite(w)) or w.min() <= w.max() * 1e-15:
+        del H
+        if not np.all(np.isfinite(w)) or w.min() <= w.max() * MIN_SCALED_EIGENVALUE:
             return None
-        cov = (V / w) @ V.T / np.outer(d, d)
+        cov = (V / w) @ V.T
+        del V
+        cov /= np.outer(d, d)
+        log.info("smoother: marginals from the dense information (scaled condition %.1e; gtsam's sparse Cholesky "
+                 "refused it)", w.max() / w.min())
         ends = np.cumsum(dims)
         return cls(cov, {k: slice(int(e - n), int(e)) for k, n, e in zip(keys, dims, ends, strict=True)})
 
     def marginalCovariance(self, key: int) -> np.ndarray:  # noqa: N802 (gtsam.Marginals' name)
         s = self._slices[key]
-        return self._cov[s, s]
+        return self._cov[s, s].copy()  # a copy: a view would keep the whole dense matrix alive
 
 
 class Smoother:
