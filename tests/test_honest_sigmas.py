@@ -205,3 +205,27 @@ def test_registration_bias_segments_along_a_drive() -> None:
     for est in (res.frames, online[30:]):
         err = np.array([f.offset for f in est]) - seq.offset_true[-len(est):]
         assert np.all(np.abs(err) < 3 * np.array([f.offset_sigma for f in est]))
+
+
+def test_shared_match_error_widened_where_the_matches_disagree_with_the_rest() -> None:
+    """Time matches that all err by the same 100 ms (a car's seen surface against the pushed-back one), each claiming
+    4 ms, on a walk whose registrations and GNSS tie the clock: with the 2 cm prior of S(j) they pull the clock and
+    are over-confident; with S(j) from the data (solution separation, default) the matches' shared error is widened
+    to what their disagreement with the rest says, and the sigmas cover the error."""
+    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=60, seed=33, match_rate=0.5, outlier_rate=0.0,
+                                        match_sigma=(0.004, 0.004)))
+    frames = []
+    for k, m in enumerate(seq.frames):
+        if m.has_time_match:
+            v = seq.T_true[min(k + 1, len(seq.frames) - 1), :3, 3] - seq.T_true[max(k - 1, 0), :3, 3]
+            across = np.cross(v / np.linalg.norm(v), [0.0, 0.0, 1.0])  # movers crossing the walk: J across it
+            m = m.__class__(**{**m.__dict__, "offset_peak": m.offset_peak + 0.1,
+                               "offset_pose_gradient": across / 1.2, "offset_position": m.T_map_sensor[:3, 3].copy()})
+        frames.append(m)
+    z, err = {}, {}
+    for name, cfg in (("prior", SmootherConfig(systematic_from_data=False)), ("data", SmootherConfig())):
+        res = Smoother(cfg, nav=seq.nav).run(frames)
+        e = res.offsets - seq.offset_true
+        z[name], err[name] = np.abs(e / res.offset_sigmas), np.sqrt(np.mean(e**2))
+    assert np.median(z["prior"]) > 3.0  # the defect: pulled by the matches, confident
+    assert np.max(z["data"]) < 3.0 and err["data"] < 0.2 * err["prior"]  # measured: 4.8 / 0.26; 72.7 / 3.6 ms

@@ -377,11 +377,11 @@ class FactorBuilder:
             return None
         return S(self.segment(stamp, stamp0))
 
-    def systematic_prior(self, key: int, gradient: np.ndarray) -> gtsam.NonlinearFactor:
+    def systematic_prior(self, key: int, gradient: np.ndarray, sigma: float | None = None) -> gtsam.NonlinearFactor:
         """Zero-mean prior of ``S(j)``: ``time_match_systematic_m`` of surface times ``|J|`` (s/m) of the match that
-        opens the segment."""
-        sigma = max(self.cfg.time_match_systematic_m * float(np.linalg.norm(gradient)), 1e-6)
-        return gtsam.PriorFactorDouble(key, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
+        opens the segment, or ``sigma`` (s) when larger (the smoother's estimate from the data)."""
+        base = max(self.cfg.time_match_systematic_m * float(np.linalg.norm(gradient)), 1e-6)
+        return gtsam.PriorFactorDouble(key, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, max(base, sigma or 0.0)))
 
     def gnss(self, k: int, stamp: float, offset_guess: float) -> gtsam.NonlinearFactor | None:
         """GNSS pose-time factor, or None when the GNSS track does not cover ``stamp + offset_guess``."""

@@ -41,6 +41,8 @@ class SmootherConfig(Config):
     relative_error_tol: float = 1e-7
     covariances: bool = True  # marginal covariances (offset sigma, pose covariance) per frame
     rescale_matches: bool = True  # solve again with the time matches' sigmas x their a posteriori scale when > 1
+    systematic_from_data: bool = True  # solve again with a segment's shared match error S(j) as large as the matches'
+    # disagreement with the clock the rest of the evidence gives, where that exceeds both their sigmas
 
 
 @dataclass
@@ -199,6 +201,13 @@ class Smoother:
             frames = [replace(m, offset_sigma=m.offset_sigma * scale) if m.has_time_match else m for m in frames]
             graph, values, result, used, more = self._solve(frames, *lin)  # the clock pass's verdicts stand
             iterations += more
+        systematic = self._systematic_from_separation(frames, lin) if cfg.systematic_from_data else {}
+        if systematic:
+            log.info("smoother: the time matches of %d segment(s) disagree with the clock the other evidence gives "
+                     "beyond their sigmas; their shared error S(j) widened to %s ms", len(systematic),
+                     ", ".join(f"{1e3 * s:.1f}" for s in systematic.values()))
+            graph, values, result, used, more = self._solve(frames, *lin, systematic_sigma=systematic)
+            iterations += more
         tracker = lin[-1]
         err0 = graph.error(values)
         t2 = time.perf_counter()
@@ -273,8 +282,10 @@ class Smoother:
 
         return accept, step, off_guess, drift_guess, T_guess, rig_velocity, tracker
 
-    def _solve(self, frames, accept, step, off_guess, drift_guess, T_guess, rig_velocity, _tracker):
-        """Every frame's factors (:class:`FactorBuilder`), then Levenberg-Marquardt from the guesses."""
+    def _solve(self, frames, accept, step, off_guess, drift_guess, T_guess, rig_velocity, _tracker,
+               systematic_sigma: dict[int, float] | None = None):
+        """Every frame's factors (:class:`FactorBuilder`), then Levenberg-Marquardt from the guesses;
+        ``systematic_sigma``: the prior sigma (s) of some segments' shared match error ``S(j)``, by key."""
         cfg = self.cfg
         graph, values, used = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
         bias_keys = [self.builder.map_bias_key(m.stamp) if m.has_map else None for m in frames]
@@ -294,7 +305,8 @@ class Smoother:
             if accept[k] and self.builder.coupled_match(m, off_guess[k]):
                 sys_key = self.builder.systematic_key(m.stamp, frames[0].stamp)
                 if sys_key is not None and not values.exists(sys_key):
-                    graph.add(self.builder.systematic_prior(sys_key, m.offset_pose_gradient))
+                    graph.add(self.builder.systematic_prior(sys_key, m.offset_pose_gradient,
+                                                            (systematic_sigma or {}).get(sys_key)))
                     values.insert(sys_key, 0.0)
             ff = self.builder.frame(m, first=k == 0, dt=dt, offset_guess=off_guess[k], drift_guess=drift_guess[k],
                                     T_guess=T_guess[k], T_prev_curr_guess=motion, accept_match=accept[k],
@@ -308,6 +320,45 @@ class Smoother:
             values.insertPoint3(L(0), self.builder.rig_offset_sensor)
         result, iterations = levenberg_marquardt(graph, values, cfg.max_iterations, cfg.relative_error_tol)
         return graph, values, result, used, iterations
+
+    def _systematic_from_separation(self, frames: list[FrameMeasurements], lin) -> dict:
+        """The shared match error ``S(j)`` each segment's data call for (s, by key), where larger than its prior.
+
+        Solution separation: solve without the time matches (the clock from the map registrations, GNSS and rig
+        sightings, with its marginal sigma), then per segment the weighted mean ``s`` of what each coupled match says
+        ``S(j)`` is at that solution (``O - peak - J (p - p0)``), and its variance ``v`` (the matches' own, and the
+        match-free clock's, shared by the segment). ``E[s^2] = sigma_S^2 + v``, so ``sigma_S^2 = s^2 - v`` where that
+        exceeds the prior: a disagreement the two sides' sigmas explain changes nothing. A car's matches err by up to
+        half its length (the seen surface against the pushed-back one) where a walker's err by centimetres; this
+        lets the data say which (street development seed 206: 18.7 ms off with the 2 cm prior)."""
+        accept, off_guess = lin[0], lin[2]
+        segments: dict[int, list[int]] = {}
+        for k, m in enumerate(frames):
+            if accept[k] and self.builder.coupled_match(m, off_guess[k]):
+                key = self.builder.systematic_key(m.stamp, frames[0].stamp)
+                if key is not None:
+                    segments.setdefault(key, []).append(k)
+        if not segments:
+            return {}
+        free = [replace(m, offset_informative=False) if m.has_time_match else m for m in frames]
+        graph, _, res, _, _ = self._solve(free, [False] * len(frames), *lin[1:])
+        try:
+            marg = gtsam.Marginals(graph, res)
+        except RuntimeError:
+            marg = DenseMarginals.of(graph, res)
+        if marg is None:
+            return {}
+        out = {}
+        for key, ks in segments.items():
+            s_k = np.array([res.atDouble(O(k)) - frames[k].offset_peak - frames[k].offset_pose_gradient
+                            @ (res.atPose3(X(k)).translation() - frames[k].offset_position) for k in ks])
+            w = 1.0 / np.array([frames[k].offset_sigma ** 2 + self.cfg.factors.jitter_sigma**2 for k in ks])
+            s = float(np.sum(w * s_k) / np.sum(w))
+            v = 1.0 / float(np.sum(w)) + float(np.mean([marg.marginalCovariance(O(k))[0, 0] for k in ks]))
+            prior = self.cfg.factors.time_match_systematic_m * float(np.linalg.norm(frames[ks[0]].offset_pose_gradient))
+            if s * s - v > prior**2:
+                out[key] = float(np.sqrt(s * s - v))
+        return out
 
     def _match_scale(self, frames, result: gtsam.Values, used: list[dict], n_steps: int) -> float:
         """Variance factor (:mod:`lidar_fg.estimation.scale`) of the accepted time matches about the smoothed clock
