@@ -210,8 +210,9 @@ def test_registration_bias_segments_along_a_drive() -> None:
 def test_shared_match_error_widened_where_the_matches_disagree_with_the_rest() -> None:
     """Time matches that all err by the same 100 ms (a car's seen surface against the pushed-back one), each claiming
     4 ms, on a walk whose registrations and GNSS tie the clock: with the 2 cm prior of S(j) they pull the clock and
-    are over-confident; with S(j) from the data (solution separation, default) the matches' shared error is widened
-    to what their disagreement with the rest says, and the sigmas cover the error."""
+    are over-confident (the default); with S(j) from the data (solution separation, ``systematic_from_data``, off by
+    default: it follows the match-free clock, right or wrong) the matches' shared error is widened to what their
+    disagreement with the rest says, and the sigmas cover the error."""
     seq = make_sequence(SyntheticConfig(motion="walk", n_frames=60, seed=33, match_rate=0.5, outlier_rate=0.0,
                                         match_sigma=(0.004, 0.004)))
     frames = []
@@ -223,7 +224,7 @@ def test_shared_match_error_widened_where_the_matches_disagree_with_the_rest() -
                                "offset_pose_gradient": across / 1.2, "offset_position": m.T_map_sensor[:3, 3].copy()})
         frames.append(m)
     z, err = {}, {}
-    for name, cfg in (("prior", SmootherConfig(systematic_from_data=False)), ("data", SmootherConfig())):
+    for name, cfg in (("prior", SmootherConfig()), ("data", SmootherConfig(systematic_from_data=True))):
         res = Smoother(cfg, nav=seq.nav).run(frames)
         e = res.offsets - seq.offset_true
         z[name], err[name] = np.abs(e / res.offset_sigmas), np.sqrt(np.mean(e**2))

@@ -41,8 +41,11 @@ class SmootherConfig(Config):
     relative_error_tol: float = 1e-7
     covariances: bool = True  # marginal covariances (offset sigma, pose covariance) per frame
     rescale_matches: bool = True  # solve again with the time matches' sigmas x their a posteriori scale when > 1
-    systematic_from_data: bool = True  # solve again with a segment's shared match error S(j) as large as the matches'
-    # disagreement with the clock the rest of the evidence gives, where that exceeds both their sigmas
+    systematic_from_data: bool = False  # solve again with a segment's shared match error S(j) as large as the
+    # matches' disagreement with the clock the rest of the evidence gives, where that exceeds both their sigmas. Off:
+    # it cannot tell which side errs and follows the match-free clock; evaluation seeds (7a2978f, on): street 1002
+    # 12.2 -> 9.2 ms but rooftop 1002 / 1003 14.0 / 11.9 -> 50.5 / 53.0 ms (benchmarks/results/
+    # generality_7a2978f_systematic_tried); street development seed 206 18.7 -> 6.3 ms
 
 
 @dataclass
