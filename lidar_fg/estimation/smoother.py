@@ -332,8 +332,10 @@ class Smoother:
         ``S(j)`` is at that solution (``O - peak - J (p - p0)``), and its variance ``v`` (the matches' own, and the
         match-free clock's, shared by the segment). ``E[s^2] = sigma_S^2 + v``, so ``sigma_S^2 = s^2 - v`` where that
         exceeds the prior: a disagreement the two sides' sigmas explain changes nothing. A car's matches err by up to
-        half its length (the seen surface against the pushed-back one) where a walker's err by centimetres; this
-        lets the data say which (street development seed 206: 18.7 ms off with the 2 cm prior)."""
+        half its length (the seen surface against the pushed-back one) where a walker's err by centimetres (street
+        development seed 206: 18.7 -> 6.3 ms). But the test cannot tell which side errs, and where the match-free clock
+        is the wrong one the widened ``S(j)`` follows it (rooftop evaluation seeds 1002 / 1003: 14.0 / 11.9 -> 50.5 /
+        53.0 ms): hence ``SmootherConfig.systematic_from_data`` is off by default."""
         accept, off_guess = lin[0], lin[2]
         segments: dict[int, list[int]] = {}
         for k, m in enumerate(frames):
