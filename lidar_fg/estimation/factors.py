@@ -279,9 +279,10 @@ class FactorBuilder:
         """Zero-mean prior of a segment's registration bias ``M(j)`` (rotation held at identity): with
         ``map_bias_from_registration`` the mean covariance of the middle half (by trace) of ``position_covariances``
         (3x3, map frame: the segment's registrations), else ``map_bias_sigma`` per axis. A mean of covariances lies,
-        along every direction, between its members' (the along-track one sets the clock's sigma); an element-wise
-        median mixes the axes of differently oriented ones (rooftop development seed 18: 0.19 m along the track, less
-        than any of its registrations, 0.3-0.7 m), and the trimming keeps a degenerate registration out."""
+        along every direction, between its members' (the along-track one sets the clock's sigma), which an
+        element-wise median need not (it mixes the axes of differently oriented ones); the trimming keeps a degenerate
+        registration out. Measured on rooftop development seed 18 both give 0.50 m along the track (its registrations
+        0.29-0.72 m): the choice is for the guarantee, not from a measured difference."""
         cov = np.eye(6) * 1e-12
         if self.cfg.map_bias_from_registration:
             if not len(position_covariances):

@@ -173,6 +173,15 @@ class DenseMarginals:
         return self._cov[s, s].copy()  # a copy: a view would keep the whole dense matrix alive
 
 
+def marginals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> gtsam.Marginals | DenseMarginals | None:
+    """``gtsam.Marginals``; when its sparse Cholesky refuses the graph, :class:`DenseMarginals`; None when neither
+    can."""
+    try:
+        return gtsam.Marginals(graph, values)
+    except RuntimeError:
+        return DenseMarginals.of(graph, values)
+
+
 class Smoother:
     """Batch smoother over a sequence of :class:`FrameMeasurements` (frames in stamp order)."""
 
@@ -214,14 +223,9 @@ class Smoother:
         tracker = lin[-1]
         err0 = graph.error(values)
         t2 = time.perf_counter()
-        marg = None
-        if cfg.covariances:
-            try:
-                marg = gtsam.Marginals(graph, result)
-            except RuntimeError as e:  # ill-conditioned for the sparse Cholesky: dense, scaled, when small enough
-                marg = DenseMarginals.of(graph, result)
-                if marg is None:
-                    log.warning("smoother: no marginal covariances (%s)", str(e).strip().splitlines()[0])
+        marg = marginals(graph, result) if cfg.covariances else None
+        if cfg.covariances and marg is None:
+            log.warning("smoother: no marginal covariances (an ill-conditioned graph; sigmas are NaN)")
         out = []
         for k, m in enumerate(frames):
             off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
@@ -347,10 +351,7 @@ class Smoother:
             return {}
         free = [replace(m, offset_informative=False) if m.has_time_match else m for m in frames]
         graph, _, res, _, _ = self._solve(free, [False] * len(frames), *lin[1:])
-        try:
-            marg = gtsam.Marginals(graph, res)
-        except RuntimeError:
-            marg = DenseMarginals.of(graph, res)
+        marg = marginals(graph, res)
         if marg is None:
             return {}
         out = {}
