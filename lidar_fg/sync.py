@@ -32,6 +32,7 @@ from lidar_fg.estimation import (
     SmootherConfig,
 )
 from lidar_fg.estimation.coupling import CoarseOffset, coarse_offset, placement
+from lidar_fg.estimation.estimate import with_unverified_pose
 from lidar_fg.estimation.factors import FactorConfig
 from lidar_fg.geometry import invert, orthonormalised
 from lidar_fg.guarantee import (
@@ -401,7 +402,7 @@ class OnlineStream:
                 self.sim.forget_before(frame.index - cfg.similarity.time.persistence_frames)
             lik = self.sim.curve(pose, cfg.variant, window=pred.window, placement=self.place(pose))
         with timings.timer("frame.update"):
-            est = self.sync.push_target(_measurements(pose, rel, lik, cfg))
+            est = checked_pose(self.sync.push_target(_measurements(pose, rel, lik, cfg)), init, self.ref, cfg)
         self.estimates.append(est)
         self.poses.append(pose)
         self.relatives.append(rel)
@@ -417,6 +418,15 @@ class OnlineStream:
         frames = np.array([p.frame for p in self.poses], dtype=np.int64)
         liks = {self.cfg.variant: list(self.likelihoods)}
         return SequenceResult(frames, list(self.poses), list(self.relatives), liks)
+
+
+def checked_pose(est: FrameEstimate, init: TargetInit, ref: ReferenceModel, cfg: SyncConfig) -> FrameEstimate:
+    """``est`` as it stands, or, when its pose rests on a global registration the reference does not verify
+    (``init.pose_problem``), ``unverifiable`` with the pose covariance widened to the reference's reach and a free
+    yaw (:func:`~lidar_fg.estimation.estimate.with_unverified_pose`)."""
+    if not init.pose_problem:
+        return est
+    return with_unverified_pose(est, init.pose_problem, ref.reach, cfg.smoother.factors.prior_offset_sigma)
 
 
 def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):
@@ -525,6 +535,8 @@ def synchronise(
     nav = navigation(ds, ref.T_map_world)
     runner = {"fg": {"offline": _offline_fg, "online": _online_fg}, "paper": {"offline": _paper}}[method][mode]
     estimates, extra = runner(ds, ref, init, nav, cfg, timings, progress)
+    if mode != "online":  # (online: OnlineStream.push checked each estimate as it came)
+        estimates = [checked_pose(e, init, ref, cfg) for e in estimates]
     origin_world = invert(ref.T_map_world)[:3, 3]
     sim = extra.pop("similarity", [float("nan")] * len(estimates))
     seq = extra.pop("sequence", None)
@@ -540,6 +552,7 @@ def synchronise(
     cov = np.stack([e.pose_covariance if e.pose_covariance is not None else np.full((6, 6), np.nan) for e in estimates])
     info = {
         "initial_pose_method": init.method,
+        "initial_pose_verified": not init.pose_problem,
         "rig_sightings": len(init.rig_sightings),
         "basemap": repr(ref.basemap),
         "inputs": inputs,

@@ -142,3 +142,57 @@ def test_seeded_tracker_gates_a_wrong_first_match():
     assert not tr.gate(0.320, 0.004).accepted
     g = tr.gate(0.122, 0.004)
     assert g.accepted and abs(tr.bias - 0.121) < 0.003
+
+
+def test_an_unverified_pose_is_unverifiable_with_a_sigma_that_covers_a_wrong_place():
+    """A pose from a global registration the reference contradicts may be at the wrong place entirely (randomised
+    evaluation seed 1003: 29 m and 177 deg off with centimetre sigmas): widened, its NEES is honest again."""
+    from scipy.spatial.transform import Rotation
+
+    from lidar_fg.estimation.estimate import FrameEstimate, with_unverified_pose
+    from lidar_fg.geometry import invert, make_T
+    from lidar_fg.types import FrameStatus
+
+    T_est = make_T(Rotation.from_euler("zyx", [162.0, 1.0, -0.5], degrees=True).as_matrix(), [-14.7, -15.3, -1.6])
+    T_true = make_T(Rotation.from_euler("zyx", [-21.0, -1.5, 1.0], degrees=True).as_matrix(), [-29.4, 3.2, -1.2])
+    tight = np.diag([1e-6, 1e-6, 1e-6, 1e-4, 1e-4, 1e-4])
+    est = FrameEstimate(3, 10.0, 0.02, 0.004, T_est, tight, FrameStatus.OK)
+    D = invert(T_est) @ T_true  # the error in the estimate's tangent, as lidar-fg eval scores it
+    xi = np.r_[Rotation.from_matrix(D[:3, :3]).as_rotvec(), D[:3, 3]]
+    assert xi @ np.linalg.solve(tight, xi) / 6 > 1e5  # what the run reported: confidently wrong
+    wide = with_unverified_pose(est, "initial pose from global registration not verified", 75.0, 0.5)
+    nees = xi @ np.linalg.solve(wide.pose_covariance, xi) / 6
+    assert nees < 2.0  # measured: 0.51
+    assert wide.status == FrameStatus.UNVERIFIABLE and wide.reason.startswith("initial pose from global")
+    assert wide.offset_sigma == 0.5 and wide.offset == est.offset and wide.T_map_sensor is T_est
+    # the position sigma is the reach on every axis, added to the registration's
+    assert np.allclose(wide.pose_covariance[3:, 3:], tight[3:, 3:] + 75.0**2 * np.eye(3))
+
+
+def test_sync_marks_every_frame_of_an_unverified_global_registration():
+    """``sync.checked_pose`` (offline after the smoother, online in ``OnlineStream.push``): a verified or navigated
+    pose passes unchanged; a contradicted global registration makes the frame unverifiable, with the reason."""
+    from types import SimpleNamespace
+
+    from lidar_fg.estimation.estimate import FrameEstimate
+    from lidar_fg.pipeline.locate import GlobalRegistration
+    from lidar_fg.pipeline.run import TargetInit
+    from lidar_fg.sync import SyncConfig, checked_pose
+    from lidar_fg.types import FrameStatus
+
+    est = FrameEstimate(0, 1.0, 0.01, 0.002, np.eye(4), np.eye(6) * 1e-6, FrameStatus.OK)
+    ref = SimpleNamespace(reach=60.0)
+    cfg = SyncConfig()
+
+    def init(contradicted: float) -> TargetInit:
+        reg = GlobalRegistration(np.eye(4), 0.7, 0.4, False, 0.3, contradicted=contradicted, max_contradicted=0.05,
+                                 min_score=0.1)
+        return TargetInit(np.eye(4)[None], "global_registration", global_registration=reg)
+
+    assert checked_pose(est, TargetInit(np.eye(4)[None], "gnss_ahrs"), ref, cfg) is est
+    assert checked_pose(est, init(0.01), ref, cfg) is est
+    out = checked_pose(est, init(0.29), ref, cfg)
+    assert out.status == FrameStatus.UNVERIFIABLE
+    assert out.reason == ("initial pose from global registration not verified: 29 % of the target's structure lies "
+                          "where the reference saw free space")
+    assert out.position_sigma == pytest.approx(np.full(3, 60.0), rel=1e-6)

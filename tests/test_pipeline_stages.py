@@ -304,6 +304,47 @@ def test_global_registration_rejects_the_flip_of_a_near_symmetric_scene(asymmetr
         assert res.ambiguous and res.score_ratio > 0.95
 
 
+def _unmapped_yard(rng):
+    """A yard a reference at (0, 0, 5) maps only north of itself (ground, a low wall at y = 25 it sees over, two
+    poles); south of it, out of its view, a wall of the same shape at y = -25 and three bollards."""
+    def ground(y0, y1, n=40000):
+        return np.column_stack([rng.uniform(-30, 30, n), rng.uniform(y0, y1, n), rng.normal(0, 0.01, n)])
+
+    def wall(y, n=3000):
+        return np.column_stack([rng.uniform(-12, 12, n), np.full(n, float(y)), rng.uniform(0, 1.2, n)])
+
+    north = np.vstack([ground(0, 50), wall(25), _pole(rng, -6, 12), _pole(rng, 5, 15)])
+    bollards = [_pole(rng, x, y, n=1500, h=1.0) for x, y in [(-4, -10), (3, -14), (8, -8)]]
+    south = np.vstack([ground(-50, 0), wall(-25), *bollards])
+    return north, south
+
+
+def test_global_registration_is_not_verified_where_the_reference_saw_through_the_target():
+    """A target that sees only what the reference never mapped: its wall fits the mapped wall turned by 180 deg,
+    but its poles then stand where the reference's rays reached the ground. Not verified; a target looking at
+    the mapped side is (and is right)."""
+    from lidar_fg.pipeline.basemap import reference_free_space
+
+    rng = np.random.default_rng(7)
+    north, south = _unmapped_yard(rng)
+    origin = np.array([0.0, 0.0, 5.0])
+    free = reference_free_space([north], origin, north, 0.4, 30000, np.random.default_rng(0))
+    cfg = LocateConfig()
+    T_south = make_T(Rotation.from_euler("z", -90, degrees=True).as_matrix(), [0.0, -6.0, 1.5])
+    res = global_registration(_cone_view(south, T_south, half_fov_deg=60), north, cfg, free)
+    # measured: the best hypothesis faces the mapped wall from behind (its bollards beyond it, where the reference
+    # saw the ground over the wall) or the same wall from the front; 13-17 % of their structure contradicted
+    assert not res.verified and res.contradicted > cfg.max_contradicted
+    assert "free space" in res.describe() or "explains only" in res.describe()
+    T_north = make_T(Rotation.from_euler("z", 90, degrees=True).as_matrix(), [0.0, 6.0, 1.5])
+    res = global_registration(_cone_view(north, T_north, half_fov_deg=60), north, cfg, free)
+    err_t = np.linalg.norm(res.T_map_level[:3, 3] - T_north[:3, 3])
+    assert res.verified and res.describe() == "" and err_t < 0.1
+    assert res.contradicted < 0.01
+    # the contradicted hypotheses were refined and ranked too (each with its share)
+    assert len(res.hypothesis_contradicted) == len(res.hypotheses)
+
+
 def test_global_registration_on_a_simulated_playground(tmp_path):
     """The fixed target of a small simulated playground (8 frames, seed 1: FPFH + RANSAC gave 15.6 m / 21.9 deg
     on 40 frames) located against the reference's map, checked against the simulator's truth."""
@@ -320,6 +361,7 @@ def test_global_registration_on_a_simulated_playground(tmp_path):
     assert init.method == "global_registration"
     assert e["init_t_error_median_m"] < 0.3 and e["init_r_error_median_deg"] < 1.0
     assert not init.global_registration.ambiguous and init.global_registration.score_ratio < 0.6
+    assert init.global_registration.verified and not init.pose_problem  # the reference contradicts none of it
 
 
 def test_ahrs_attitude_interpolates_across_the_roll_and_yaw_wrap():

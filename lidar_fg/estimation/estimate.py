@@ -5,7 +5,8 @@ Status (``sync.csv``, ``docs/formats.md``), decided on the evidence that entered
 * ``ok``: the frame is tied to the trusted reference by an accepted time match or a rig observation;
 * ``rejected``: the frame's time match was rejected as an outlier (NIS gate) and nothing else from the
   reference tied it; its estimate comes from the clock model and the other factors;
-* ``unverifiable``: no reference evidence at all (an outage, an uninformative match). GNSS alone does
+* ``unverifiable``: no reference evidence at all (an outage, an uninformative match), or a pose that rests
+  on a global registration the reference does not verify (:func:`with_unverified_pose`). GNSS alone does
   not make a frame ``ok``: it is the untrusted target's own sensor.
 
 Every frame gets an estimate (offset, pose and their sigmas), whatever its status.
@@ -13,7 +14,7 @@ Every frame gets an estimate (offset, pose and their sigmas), whatever its statu
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -93,3 +94,31 @@ class FrameEstimate:
         return (f"FrameEstimate(frame={self.frame}, offset={self.offset * 1e3:.2f}+-{self.offset_sigma * 1e3:.2f} ms, "
                 f"xyz={np.round(self.T_map_sensor[:3, 3], 3).tolist()}, sigma_xyz={np.round(s, 4).tolist()}, "
                 f"status={self.status.value})")
+
+
+#: the sigma of a yaw known to be nowhere in particular (uniform on the circle), rad
+FREE_YAW_SIGMA = float(np.pi / np.sqrt(3.0))
+#: rad, roll and pitch of a levelled pose put at an unverified place: the ground there may tilt otherwise (a 10 %
+#: grade is 5.7 deg)
+UNVERIFIED_TILT_SIGMA = 0.1
+
+
+def with_unverified_pose(est: FrameEstimate, problem: str, sigma_m: float,
+                         offset_sigma_s: float) -> FrameEstimate:
+    """The estimate of a frame whose pose rests on a global registration the reference does not verify (it may
+    have picked the wrong place: randomised evaluation seed 1003 was 29 m and 177 deg off with centimetre
+    sigmas). ``unverifiable`` with ``problem`` as the reason; its pose covariance widened by a position
+    sigma of ``sigma_m`` on each axis (the reference's reach), a free yaw and ``UNVERIFIED_TILT_SIGMA`` of roll and
+    pitch, its offset sigma at least ``offset_sigma_s`` (the clock prior: time matches at a wrong pose are no
+    evidence)."""
+    T = est.T_map_sensor
+    cov = np.zeros((6, 6)) if est.pose_covariance is None else np.nan_to_num(np.asarray(est.pose_covariance, float))
+    if T is not None and np.all(np.isfinite(T)):
+        R = T[:3, :3]
+        widen = np.diag([UNVERIFIED_TILT_SIGMA**2, UNVERIFIED_TILT_SIGMA**2, FREE_YAW_SIGMA**2])  # map axes
+        cov = cov.copy()
+        cov[:3, :3] += R.T @ widen @ R  # in the sensor frame (right perturbation)
+        cov[3:, 3:] += sigma_m**2 * np.eye(3)
+    reason = "; ".join(r for r in (problem, est.reason) if r)
+    return replace(est, pose_covariance=cov, status=FrameStatus.UNVERIFIABLE, reason=reason,
+                   offset_sigma=max(est.offset_sigma, offset_sigma_s))

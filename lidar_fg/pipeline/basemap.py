@@ -84,10 +84,7 @@ class BaseMap:
             return np.zeros(0, bool)
         if self.grid is not None:
             return self.grid.static_mask(points)
-        k = voxel_keys(points, self.cfg.voxel_size)
-        pos = np.searchsorted(self.dilated_keys, k)
-        pos = np.minimum(pos, len(self.dilated_keys) - 1)
-        return self.dilated_keys[pos] == k
+        return in_keys(voxel_keys(points, self.cfg.voxel_size), self.dilated_keys)
 
     def __len__(self) -> int:
         return len(self.points)
@@ -212,6 +209,28 @@ def free_space_keys(
 _DENSE_MASK_MAX = 1 << 27  # voxels (bytes) of the free-space mask; a larger box falls back to sorting
 
 
+def reference_free_space(sweeps: list[np.ndarray], origin: np.ndarray, static_points: np.ndarray, voxel: float,
+                         max_rays: int, rng) -> np.ndarray:
+    """Sorted keys of the ``voxel`` cells the reference saw through: passed by the rays from ``origin`` to the
+    returns of ``sweeps`` (map frame), minus the cells within one voxel of ``static_points`` (the static map).
+    Where a trusted reference saw empty space, no static structure of a correctly placed target can be."""
+    if not sweeps:
+        return np.zeros(0, np.int64)
+    free = unique_keys(np.concatenate([free_space_keys(p, origin, voxel, max_rays, rng) for p in sweeps]))
+    if len(static_points):
+        occupied = unique_keys((voxel_keys(static_points, voxel)[:, None] + neighbour_offsets(1)[None, :]).ravel())
+        free = free[~np.isin(free, occupied, assume_unique=True)]
+    return free
+
+
+def in_keys(keys: np.ndarray, sorted_keys: np.ndarray) -> np.ndarray:
+    """Whether each of ``keys`` is one of ``sorted_keys`` (sorted, unique)."""
+    if not len(sorted_keys):
+        return np.zeros(len(keys), bool)
+    pos = np.minimum(np.searchsorted(sorted_keys, keys), len(sorted_keys) - 1)
+    return sorted_keys[pos] == keys
+
+
 def unpack_axes(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N,) packed keys -> their x, y, z voxel coordinates, one 1-D int64 array per axis (the inverse of
     :func:`pack_keys`; per-axis min / max are cheap on these, not on an (N, 3) array)."""
@@ -239,7 +258,7 @@ def free_window_counts(keys: np.ndarray, occupied: list[np.ndarray], free: list[
             f = unique_keys(np.concatenate(fr)) if fr else np.zeros(0, np.int64)
             f = f[~np.isin(f, occ, assume_unique=True)]
             if len(f):
-                n_free += f[np.minimum(np.searchsorted(f, keys), len(f) - 1)] == keys
+                n_free += in_keys(keys, f)
         return n_free
 
     def dense(k: np.ndarray) -> np.ndarray:

@@ -44,6 +44,13 @@ class LocateConfig(Config):
     refine_distances: tuple[float, ...] = (1.0, 0.5)
     score_distance: float = 0.5  # m, re-scoring: share of source structure points with a map point this close
     ambiguity_ratio: float = 0.85  # second-best / best score at or above this: ambiguous (playground: 0.31-0.73)
+    # free-space check of the hypotheses: the share of the source's structure that lands where the reference saw
+    # empty space (docs/pipeline.md: correct poses 0.1-2.5 %, wrong ones 7-56 % on development seeds)
+    max_contradicted: float = 0.05  # a hypothesis above this is contradicted by the reference
+    min_score: float = 0.3  # a pose explaining less of the source's structure than this is not verified
+    free_voxel: float = 0.4  # m, cells of the reference's free space
+    free_sweeps: int = 10  # reference sweeps (spread over the recording) whose rays give the free space
+    free_max_rays: int = 30_000  # rays per sweep
     workers: int = 1  # FFT and G-ICP threads; 1 is faster here (small problems; 2 threads: 4.4 s vs 1.9 s under load)
     fpfh_voxel: float = 0.5
     ransac_distance: float = 1.0
@@ -109,6 +116,9 @@ class GlobalRegistration:
     ``ambiguous`` flags an unreliable result: the best and the second-best *distinct* refined hypotheses
     (more than ``distinct_distance`` m or ``distinct_yaw_deg`` apart) score alike (``score_ratio`` =
     second / best >= ``LocateConfig.ambiguity_ratio``), as in a near-symmetric scene.
+    ``contradicted``: the share of the source's structure that lands in the reference's free space (NaN when no
+    free space was given). ``verified``: neither ambiguous nor contradicted (``LocateConfig.max_contradicted``);
+    an unverified pose is a guess, and the sync outputs say so (``docs/pipeline.md``).
     """
 
     T_map_level: np.ndarray
@@ -119,21 +129,61 @@ class GlobalRegistration:
     hypotheses: list[tuple[float, np.ndarray]] = field(default_factory=list, repr=False)  # (score, T), best first
     method: str = "bev"
     seconds: float = 0.0
+    contradicted: float = float("nan")
+    hypothesis_contradicted: list[float] = field(default_factory=list, repr=False)  # per entry of ``hypotheses``
+    max_contradicted: float = float("inf")
+    min_score: float = 0.0
+
+    @property
+    def verified(self) -> bool:
+        return not self.ambiguous and not self.contradicted > self.max_contradicted and self.score >= self.min_score
+
+    def describe(self) -> str:
+        """Why the pose is not verified ("" when it is)."""
+        if self.contradicted > self.max_contradicted:
+            return (f"{100 * self.contradicted:.0f} % of the target's structure lies where the reference saw free "
+                    f"space")
+        if self.score < self.min_score:
+            return f"the map explains only {100 * self.score:.0f} % of the target's structure"
+        if self.ambiguous:
+            return f"a distinct runner-up scores {self.score_ratio:.2f} of the best"
+        return ""
 
     def __iter__(self):
         return iter((self.T_map_level, self.fitness))
 
 
-def _structure(points: np.ndarray, cfg: LocateConfig) -> np.ndarray:
+def _structure_mask(points: np.ndarray, cfg: LocateConfig) -> np.ndarray:
     """Points standing ``structure_min``..``structure_max`` m above the local ground (lowest point of each
     ``ground_cell``): poles, trunks, walls, furniture. Both clouds are levelled, so this is the same set in both."""
+    if not len(points):
+        return np.zeros(0, bool)
     keys = np.floor(points[:, :2] / cfg.ground_cell).astype(np.int64)
     _, inv = np.unique(keys, axis=0, return_inverse=True)
     inv = inv.ravel()
     ground = np.full(inv.max() + 1, np.inf)
     np.minimum.at(ground, inv, points[:, 2])
     h = points[:, 2] - ground[inv]
-    return points[(h > cfg.structure_min) & (h < cfg.structure_max)]
+    return (h > cfg.structure_min) & (h < cfg.structure_max)
+
+
+def _structure(points: np.ndarray, cfg: LocateConfig) -> np.ndarray:
+    return points[_structure_mask(points, cfg)]
+
+
+def _persistent(points: np.ndarray, frame_ids: np.ndarray, voxel: float) -> np.ndarray:
+    """Points whose ``voxel`` cell holds points of at least half of the frames (and of two): what does not move
+    in front of a fixed scanner. Walkers cross a cell in a few frames; the reference saw through their cells at
+    other times, so they would count as contradicted."""
+    from lidar_fg.pipeline.basemap import voxel_keys
+
+    n_frames = len(np.unique(frame_ids))
+    if n_frames < 2:
+        return np.ones(len(points), bool)
+    keys, inv = np.unique(voxel_keys(points, voxel), return_inverse=True)
+    pairs = np.unique(np.stack([inv.ravel(), frame_ids]), axis=1)  # (cell, frame) pairs
+    frames_per_cell = np.bincount(pairs[0], minlength=len(keys))
+    return frames_per_cell[inv.ravel()] >= max(2, int(np.ceil(n_frames / 2)))
 
 
 def _occupancy(xy: np.ndarray, lo: np.ndarray, cell: float, shape: tuple[int, int]) -> np.ndarray:
@@ -173,8 +223,12 @@ def bev_hypotheses(
     cell = cfg.bev_cell
     r = float(np.linalg.norm(src, axis=1).max()) + cell
     lo, hi = dst.min(axis=0), dst.max(axis=0)
-    shape = tuple(fft.next_fast_len(int(np.ceil(x / cell)) + 2, real=True) for x in hi - lo + 2 * r)
-    origin = lo - r  # map grid origin; the source grid is centred on the source origin at (-r, -r)
+    # translations t with the source's reach (r) overlapping the map's structure: lo - r .. hi + r. The correlation
+    # is circular, so the map grid is padded by the source grid's width (2 r) on both sides: a target standing
+    # outside the box of the map's structure (south of it all) was otherwise found one grid period away (62 m)
+    shape = tuple(fft.next_fast_len(int(np.ceil(x / cell)) + 2, real=True) for x in hi - lo + 4 * r)
+    origin = lo - 2 * r  # map grid origin; the source grid is centred on the source origin at (-r, -r)
+    u_max = np.ceil((hi - lo + 2 * r) / cell).astype(np.int64)  # shifts beyond: no overlap, or wrapped
     M = _occupancy(dst, origin, cell, shape)
     if cfg.bev_dilate > 0:
         M = ndimage.binary_dilation(M, iterations=cfg.bev_dilate).astype(np.float32)
@@ -186,6 +240,8 @@ def bev_hypotheses(
         S = _occupancy(xy, np.array([-r, -r]), cell, shape)
         n = float(S.sum())
         C = fft.irfft2(FM * np.conj(fft.rfft2(S, workers=cfg.workers)), s=shape, workers=cfg.workers)
+        C[u_max[0] + 1 :, :] = 0.0
+        C[:, u_max[1] + 1 :] = 0.0
         # C[u, v] = sum_ij M[i + u, j + v] S[i, j]: a source cell at (-r + i cell) lands on map cell i + u
         flat = np.argpartition(C.ravel(), -cfg.peaks_per_yaw * 16)[-cfg.peaks_per_yaw * 16 :]
         picked: list[np.ndarray] = []
@@ -224,34 +280,56 @@ def _ground_z(source_level: np.ndarray, target_map: np.ndarray, T: np.ndarray, c
     return float(np.median(d)) if d else 0.0
 
 
-def global_registration(source_level: np.ndarray, target_map: np.ndarray, cfg: LocateConfig) -> GlobalRegistration:
+def global_registration(source_level: np.ndarray, target_map: np.ndarray, cfg: LocateConfig,
+                        free_keys: np.ndarray | None = None,
+                        source_frames: np.ndarray | None = None) -> GlobalRegistration:
     """Coarse-to-fine ``T_map_level`` of a levelled source against a gravity-aligned map.
 
     ``cfg.method == "bev"`` (default): both clouds are levelled, so the search is over yaw and translation.
     :func:`bev_hypotheses` gives the best ``hypotheses`` distinct (yaw, x, y), the height comes from the
     ground, each is refined by 6-DoF G-ICP (``refine_distances``, coarse to fine) and re-scored by the share
-    of source points within ``score_distance`` of the map; the best wins, and the result is ``ambiguous``
-    when a distinct runner-up scores alike. ``"fpfh_ransac"``: Open3D FPFH + RANSAC refined by
-    point-to-plane ICP (6-DoF, one hypothesis; flips ~180 deg in the near-symmetric playground).
+    of source points within ``score_distance`` of the map. ``free_keys`` (sorted ``free_voxel`` keys the
+    reference saw through, :func:`~lidar_fg.pipeline.basemap.reference_free_space`): a hypothesis that puts more
+    than ``max_contradicted`` of the source's structure there is contradicted, and ranks after every one that is
+    not; ``source_frames`` (per source point, the frame it came from) restricts that check to structure seen in at
+    least half of the frames (not the walkers). The best wins; the result is ``ambiguous`` when a distinct,
+    uncontradicted runner-up scores alike.
+    ``"fpfh_ransac"``: Open3D FPFH + RANSAC refined by point-to-plane ICP (6-DoF, one hypothesis; flips
+    ~180 deg in the near-symmetric playground).
     """
     import time
 
     t0 = time.perf_counter()
-    if cfg.method == "fpfh_ransac":
-        T, fit = _fpfh_ransac(source_level, target_map, cfg)
-        return GlobalRegistration(T, fit, fit, False, 0.0, [(fit, T)], "fpfh_ransac", time.perf_counter() - t0)
-    if cfg.method != "bev":
+    if cfg.method not in ("bev", "fpfh_ransac"):
         raise ValueError(f"LocateConfig.method must be bev or fpfh_ransac, got {cfg.method!r}")
     from scipy.spatial import cKDTree
 
+    from lidar_fg.pipeline.basemap import in_keys, voxel_keys
     from lidar_fg.registration import RegistrationConfig, prepare, register
+
+    is_structure = _structure_mask(source_level, cfg)
+    structure = source_level[is_structure]
+    fixed = structure
+    if source_frames is not None:
+        fixed = structure[_persistent(structure, np.asarray(source_frames)[is_structure], cfg.free_voxel)]
+
+    def contradicted(T: np.ndarray) -> float:
+        if free_keys is None or len(fixed) < 10:
+            return float("nan")
+        return float(in_keys(voxel_keys(fixed @ T[:3, :3].T + T[:3, 3], cfg.free_voxel), free_keys).mean())
+
+    if cfg.method == "fpfh_ransac":
+        T, fit = _fpfh_ransac(source_level, target_map, cfg)
+        c = contradicted(T)
+        return GlobalRegistration(T, fit, fit, False, 0.0, [(fit, T)], "fpfh_ransac", time.perf_counter() - t0,
+                                  c, [c], cfg.max_contradicted, cfg.min_score)
 
     coarse = RegistrationConfig(voxel_size=cfg.hypothesis_voxel, num_threads=cfg.workers)
     fine = coarse.replace(voxel_size=cfg.refine_voxel)
     dst_c, src_c = prepare(target_map, coarse), prepare(source_level, coarse)
     tree = cKDTree(target_map)
-    probe = _structure(source_level, cfg)  # re-scoring on structure: ground fits anywhere in a flat park
-    probe = probe[voxel_downsample(probe, cfg.refine_voxel)] if len(probe) >= 10 else src_c.points
+    # re-scoring on structure: ground fits anywhere in a flat park
+    probe = structure[voxel_downsample(structure, cfg.refine_voxel)] if len(structure) >= 10 else src_c.points
 
     def score(T: np.ndarray) -> float:
         d, _ = tree.query(probe @ T[:3, :3].T + T[:3, 3], distance_upper_bound=cfg.score_distance)
@@ -266,11 +344,16 @@ def global_registration(source_level: np.ndarray, target_map: np.ndarray, cfg: L
         refined.append((score(T), T))
     if not refined:
         T, fit = _fpfh_ransac(source_level, target_map, cfg)
-        return GlobalRegistration(T, fit, fit, True, 1.0, [(fit, T)], "fpfh_ransac", time.perf_counter() - t0)
-    refined.sort(key=lambda h: -h[0])
-    best_fit, best_T = refined[0]
-    rivals = [f for f, T in refined[1:] if _distinct(T, [best_T], cfg.distinct_distance, cfg.distinct_yaw_deg)]
-    ratio = rivals[0] / best_fit if rivals and best_fit > 0 else 0.0
+        c = contradicted(T)
+        return GlobalRegistration(T, fit, fit, True, 1.0, [(fit, T)], "fpfh_ransac", time.perf_counter() - t0,
+                                  c, [c], cfg.max_contradicted, cfg.min_score)
+    scored = [(s, T, contradicted(T)) for s, T in refined]
+    # ranked by the structure the map explains minus the structure the reference contradicts (NaN: not checked)
+    scored.sort(key=lambda h: -(h[0] - np.nan_to_num(h[2])))
+    best_fit, best_T, _ = scored[0]
+    rivals = [f for f, T, c in scored[1:] if not c > cfg.max_contradicted
+              and _distinct(T, [best_T], cfg.distinct_distance, cfg.distinct_yaw_deg)]
+    ratio = max(rivals) / best_fit if rivals and best_fit > 0 else 0.0
     dst, src = prepare(target_map, fine), prepare(source_level, fine)
     for dist in cfg.refine_distances:
         best_T = register(dst, src, best_T, fine.replace(max_correspondence_distance=dist)).T_target_source
@@ -281,9 +364,13 @@ def global_registration(source_level: np.ndarray, target_map: np.ndarray, cfg: L
         score(best_T),
         bool(ratio >= cfg.ambiguity_ratio),
         float(ratio),
-        refined,
+        [(f, T) for f, T, _ in scored],
         "bev",
         time.perf_counter() - t0,
+        contradicted(best_T),
+        [c for _, _, c in scored],
+        cfg.max_contradicted,
+        cfg.min_score,
     )
 
 

@@ -12,10 +12,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lidar_fg.arrays import unique_keys
 from lidar_fg.config import Config
 from lidar_fg.errors import InputError
 from lidar_fg.geometry import transform_points
-from lidar_fg.pipeline.basemap import BaseMap, BaseMapBuilder, BaseMapConfig
+from lidar_fg.pipeline.basemap import BaseMap, BaseMapBuilder, BaseMapConfig, reference_free_space
 from lidar_fg.pipeline.clean import CleanConfig, Plane, Region, common_region, fill_ground, fit_planes
 from lidar_fg.pipeline.locate import (
     GlobalRegistration,
@@ -84,6 +85,12 @@ class ReferenceModel:
         return np.vstack([self.own_map_points] + [n.own_map_points for n in self.neighbours])
 
     @property
+    def reach(self) -> float:
+        """m, the farthest point of this reference's base map from its origin (0 without a base map)."""
+        pts = self.basemap.points
+        return float(np.max(np.linalg.norm(pts - self.T_map_sensor[:3, 3], axis=1))) if len(pts) else 0.0
+
+    @property
     def all_references(self) -> list[ReferenceModel]:
         """This model and its neighbours."""
         return [self, *self.neighbours]
@@ -101,6 +108,14 @@ class TargetInit:
     timings: Timings = field(default_factory=Timings)
     global_registration: GlobalRegistration | None = None  # fixed targets: hypotheses, score, ambiguity
     neighbour_rigs: list[RigObservation | None] = field(default_factory=list)  # the rig as each neighbour sees it
+
+    @property
+    def pose_problem(self) -> str:
+        """Why the initial pose is not verified (a global registration the reference contradicts, or an ambiguous
+        one); "" when it is or when it came from navigation or ``scanner.json``."""
+        reg = self.global_registration
+        return "" if reg is None or reg.verified else f"initial pose from global registration not verified: " \
+            f"{reg.describe()}"
 
     @property
     def rig_sightings(self) -> list[Cluster]:
@@ -172,6 +187,19 @@ def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, pro
     )
 
 
+def free_space(ref: ReferenceModel, cfg: LocateConfig) -> np.ndarray:
+    """Sorted ``cfg.free_voxel`` keys every reference of ``ref`` saw through (``free_sweeps`` sweeps each, spread
+    over its recording), minus the cells of the static map: where a correctly placed target has no structure."""
+    rng = np.random.default_rng(cfg.seed)
+    keys = []
+    for m in ref.all_references:
+        step = max(1, len(m.frames) // max(cfg.free_sweeps, 1))
+        sweeps = [f.points for f in m.frames[::step][: cfg.free_sweeps]]
+        keys.append(reference_free_space(sweeps, m.T_map_sensor[:3, 3], ref.map_points, cfg.free_voxel,
+                                         cfg.free_max_rays, rng))
+    return unique_keys(np.concatenate(keys)) if keys else np.zeros(0, np.int64)
+
+
 def gnss_in_map(gnss: GnssSeries, T_map_world: np.ndarray) -> GnssSeries:
     return GnssSeries(gnss.t, transform_points(T_map_world, gnss.xyz), gnss.sigma)
 
@@ -205,15 +233,16 @@ def initialise_target(
                         first.T_out_sensor, f.points[preprocess_target(f, cfg.preprocess, level=False).index]
                     )
                 )
-            reg = global_registration(np.vstack(acc), ref.map_points, cfg.locate)
+            frame_ids = np.repeat(np.arange(len(acc)), [len(a) for a in acc])
+            reg = global_registration(np.vstack(acc), ref.map_points, cfg.locate, free_space(ref, cfg.locate),
+                                      frame_ids)
         T = reg.T_map_level @ first.T_out_sensor
         init = TargetInit(
             np.tile(T, (K, 1, 1)), "global_registration", fitness=reg.fitness, timings=timings, global_registration=reg
         )
-        if reg.ambiguous:  # a distinct runner-up scored alike: the pose is unreliable
-            log.warning(
-                "global registration of '%s' is ambiguous: runner-up scores %.2f of the best", tgt.name, reg.score_ratio
-            )
+        if not reg.verified:  # contradicted by the reference's free space, or a distinct runner-up scored alike
+            log.warning("target '%s': %s; its poses are a guess (pose sigma widened, frames unverifiable)", tgt.name,
+                        init.pose_problem)
     with timings.timer("clean.region"):
         f0 = tgt[0]
         init.region = common_region(ref.basemap.points, transform_points(init.T_map_sensor[0], f0.points), cfg.clean)
