@@ -34,7 +34,7 @@ from lidar_fg.estimation import (
 from lidar_fg.estimation.coupling import CoarseOffset, coarse_offset, placement
 from lidar_fg.estimation.estimate import with_unverified_pose
 from lidar_fg.estimation.factors import FactorConfig
-from lidar_fg.geometry import invert, orthonormalised
+from lidar_fg.geometry import invert
 from lidar_fg.guarantee import (
     OffsetLikelihood,
     SequenceResult,
@@ -44,8 +44,8 @@ from lidar_fg.guarantee import (
     register_relative,
     register_target_frame,
     run_sequence,
-    twist_between,
 )
+from lidar_fg.guarantee.deskew import predict_next
 from lidar_fg.guarantee.references import time_similarity
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
@@ -301,6 +301,7 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
                 placement=_placer(nav, cfg.smoother.factors, cfg),
                 probes=[_probe(nav, init, s + o, cfg) for s, o in zip(tgt.stamps, offsets, strict=True)],
                 progress=progress,
+                chain=init.moving,
             )
         with timings.timer("offline.smoother"):
             res = smooth_sequence(seq, tgt.stamps, init, nav, cfg)
@@ -443,18 +444,14 @@ def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: 
 def _predicted_pose(k, stamp, offset, estimates, init, nav) -> tuple[np.ndarray, np.ndarray | None]:
     """Initial pose for frame k: GNSS/AHRS at the predicted true time when the target has GNSS, else the
     previous estimate moved by the last motion; plus the body twist for deskewing."""
-    twist = None
+    T_next, twist = None, None
     if len(estimates) >= 2:
         a, b = estimates[-2], estimates[-1]
-        twist = twist_between(a.T_map_sensor, b.T_map_sensor, max(b.stamp - a.stamp, 1e-3))
+        T_next, twist = predict_next(a.T_map_sensor, b.T_map_sensor, max(b.stamp - a.stamp, 1e-3))
     if nav.gnss is not None and init.method == "gnss_ahrs":
         return pose_from_gnss_ahrs(stamp, offset, nav.gnss, nav.ahrs, nav.lever_arm_sensor), twist
-    if len(estimates) >= 2:
-        a, b = estimates[-2], estimates[-1]
-        # re-orthonormalised: the registration composes its result onto this guess, and the scale error of
-        # b a^-1 b (invert() transposes) grows x2.4 per frame; on the fixed playground target det(R) reached 0.94
-        # by frame 38 and the online run diverged (poses ~1e29, the 300-frame benchmark crashed)
-        return orthonormalised(b.T_map_sensor @ (invert(a.T_map_sensor) @ b.T_map_sensor)), twist
+    if T_next is not None:
+        return T_next, twist
     if estimates:
         return estimates[-1].T_map_sensor, twist
     return init.T_map_sensor[k], twist
@@ -464,7 +461,7 @@ def _paper(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool
     """The paper's method: each frame's pose from G-ICP against the map, its time from the reference frame
     with the smallest G-ICP RMSE (discrete; sigma = a frame period / sqrt(12), the quantisation)."""
     seq = run_sequence(ref, ds.target, init.T_map_sensor, cfg.similarity, modes=("paper",), rig_track_ids=None,
-                       progress=progress)
+                       progress=progress, chain=init.moving)
     for k in ("registration", "similarity.paper"):
         for s in seq.timings.get(k, []):
             timings.add(f"frame.{k.split('.')[0] if k == 'registration' else 'similarity'}", s)

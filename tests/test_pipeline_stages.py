@@ -374,3 +374,30 @@ def test_ahrs_attitude_interpolates_across_the_roll_and_yaw_wrap():
     expected = T_from_rpy(180.0, 2.0, 180.0, degrees=True)[:3, :3]
     angle = Rotation.from_matrix(T[:3, :3].T @ expected).magnitude()
     assert np.degrees(angle) < 1e-6
+
+
+def test_odometry_accumulates_a_moving_target_and_leaves_a_fixed_one_in_place():
+    """A target without pose data: its first frames are accumulated by frame-to-frame G-ICP (a moving target's
+    frames smeared into one cloud before, and randomised development seed 309 was located 3 m off)."""
+    from lidar_fg.pipeline.run import PipelineConfig, odometry
+    from lidar_fg.types import Recording, ScannerInfo
+
+    rng = np.random.default_rng(11)
+    scene = _static_scene(rng, 20000, 8000)
+    scene = np.vstack([scene, *(_pole(rng, x, y) for x, y in [(6, 6), (-7, 3), (10, -4), (2, -9)])])
+
+    def recording(step_m: float) -> tuple[Recording, list[np.ndarray]]:
+        T = [make_T(Rotation.from_euler("z", 20 + 2 * k, degrees=True).as_matrix(), [-3 + step_m * k, 1, 1.5])
+             for k in range(5)]
+        frames = [Frame(points=transform_points(invert(Tk), scene[rng.permutation(len(scene))[:15000]]),
+                        stamp_ns=1_000_000_000 + k * 100_000_000) for k, Tk in enumerate(T)]
+        return Recording.from_frames(ScannerInfo("t", "target"), frames), T
+
+    moving, T_true = recording(0.4)
+    T_first = odometry(moving, 5, PipelineConfig())
+    for k in range(5):
+        want = invert(T_true[0]) @ T_true[k]
+        assert np.linalg.norm(T_first[k][:3, 3] - want[:3, 3]) < 0.05  # measured: <= 0.3 mm
+    fixed, _ = recording(0.0)
+    T_fixed = odometry(fixed, 5, PipelineConfig())
+    assert np.max(np.linalg.norm(T_fixed[:, :3, 3], axis=1)) < PipelineConfig().moving_m / 4

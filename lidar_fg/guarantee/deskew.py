@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from lidar_fg.geometry import invert
+from lidar_fg.geometry import invert, orthonormalised
 
 
 def twist_between(T_a: np.ndarray, T_b: np.ndarray, dt: float) -> np.ndarray:
@@ -14,6 +14,14 @@ def twist_between(T_a: np.ndarray, T_b: np.ndarray, dt: float) -> np.ndarray:
     D = invert(T_a) @ T_b
     w = Rotation.from_matrix(D[:3, :3]).as_rotvec()
     return np.concatenate([w, D[:3, 3]]) / max(dt, 1e-6)
+
+
+def predict_next(T_a: np.ndarray, T_b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pose after ``T_b`` by the motion from ``T_a`` to ``T_b`` (equal spacing), and that motion's body twist
+    (``dt``: the seconds between a and b). Re-orthonormalised: the registration composes its result onto this
+    guess, and the scale error of b a^-1 b grows x2.4 per frame (on the fixed playground target det(R) reached 0.94
+    by frame 38 and the online run diverged, poses ~1e29)."""
+    return orthonormalised(T_b @ (invert(T_a) @ T_b)), twist_between(T_a, T_b, dt)
 
 
 def deskew(points_sensor: np.ndarray, t: np.ndarray, twist: np.ndarray) -> np.ndarray:

@@ -51,7 +51,8 @@ class PipelineConfig(Config):
     locate: LocateConfig = field(default_factory=LocateConfig)
     clean: CleanConfig = field(default_factory=CleanConfig)
     basemap_max_frames: int = 0  # reference frames used for the base map (0: all)
-    global_reg_frames: int = 10  # levelled target frames accumulated for global registration (fixed targets)
+    global_reg_frames: int = 10  # levelled target frames accumulated for global registration (no pose data)
+    moving_m: float = 0.2  # m: a target without pose data whose odometry moves more over those frames is moving
 
 
 @dataclass
@@ -108,6 +109,7 @@ class TargetInit:
     timings: Timings = field(default_factory=Timings)
     global_registration: GlobalRegistration | None = None  # fixed targets: hypotheses, score, ambiguity
     neighbour_rigs: list[RigObservation | None] = field(default_factory=list)  # the rig as each neighbour sees it
+    moving: bool = False  # no pose data and moving (its own odometry): frames registered from their predecessors
 
     @property
     def pose_problem(self) -> str:
@@ -187,6 +189,26 @@ def build_reference_model(ref: Recording, cfg: PipelineConfig | None = None, pro
     )
 
 
+def odometry(tgt: Recording, n: int, cfg: PipelineConfig) -> np.ndarray:
+    """``T_first_k`` (n, 4, 4) of the first ``n`` target frames by frame-to-frame G-ICP (constant-velocity start);
+    a frame that does not register keeps its predecessor's pose. Fixed targets: identities to the registration's
+    noise (millimetres)."""
+    from lidar_fg.registration import RegistrationConfig, prepare, register
+
+    rcfg = RegistrationConfig(voxel_size=cfg.locate.refine_voxel, max_correspondence_distance=1.0)
+    T_first = np.tile(np.eye(4), (max(n, 1), 1, 1))
+    step = np.eye(4)
+    prev = prepare(tgt[0].points[preprocess_target(tgt[0], cfg.preprocess, level=False).index], rcfg)
+    for k in range(1, n):
+        f = tgt[k]
+        cur = prepare(f.points[preprocess_target(f, cfg.preprocess, level=False).index], rcfg)
+        res = register(prev, cur, step, rcfg)
+        step = res.T_target_source if res.ok else np.eye(4)
+        T_first[k] = T_first[k - 1] @ step
+        prev = cur
+    return T_first
+
+
 def free_space(ref: ReferenceModel, cfg: LocateConfig) -> np.ndarray:
     """Sorted ``cfg.free_voxel`` keys every reference of ``ref`` saw through (``free_sweeps`` sweeps each, spread
     over its recording), minus the cells of the static map: where a correctly placed target has no structure."""
@@ -225,21 +247,26 @@ def initialise_target(
         with timings.timer("locate.global_registration"):
             n = min(cfg.global_reg_frames, K)
             first = preprocess_target(tgt[0], cfg.preprocess)
+            T_first = odometry(tgt, n, cfg)  # (n, 4, 4) T_first_k: identities for a fixed target
             acc = [first.points]
-            for k in range(1, n):  # a fixed target: frames share one levelling
+            for k in range(1, n):  # in the first frame's levelling, moved by the target's own odometry
                 f = tgt[k]
-                acc.append(
-                    transform_points(
-                        first.T_out_sensor, f.points[preprocess_target(f, cfg.preprocess, level=False).index]
-                    )
-                )
+                acc.append(transform_points(first.T_out_sensor @ T_first[k],
+                                            f.points[preprocess_target(f, cfg.preprocess, level=False).index]))
             frame_ids = np.repeat(np.arange(len(acc)), [len(a) for a in acc])
             reg = global_registration(np.vstack(acc), ref.map_points, cfg.locate, free_space(ref, cfg.locate),
                                       frame_ids)
         T = reg.T_map_level @ first.T_out_sensor
-        init = TargetInit(
-            np.tile(T, (K, 1, 1)), "global_registration", fitness=reg.fitness, timings=timings, global_registration=reg
-        )
+        poses = np.tile(T, (K, 1, 1))
+        poses[:n] = T @ T_first
+        moved = float(np.max(np.linalg.norm(T_first[:, :3, 3], axis=1)))
+        poses[n:] = poses[n - 1]  # a moving target's later frames: chained from their registered predecessors
+        init = TargetInit(poses, "global_registration", fitness=reg.fitness, timings=timings, global_registration=reg,
+                          moving=moved > cfg.moving_m)
+        if init.moving:
+            log.info("target '%s' has no navigation and moves (%.1f m over its first %d frames): its frames are "
+                     "accumulated by their own odometry for the global registration and registered from their "
+                     "predecessors", tgt.name, moved, n)
         if not reg.verified:  # contradicted by the reference's free space, or a distinct runner-up scored alike
             log.warning("target '%s': %s; its poses are a guess (pose sigma widened, frames unverifiable)", tgt.name,
                         init.pose_problem)
