@@ -47,7 +47,7 @@ class LocateConfig(Config):
     # free-space check of the hypotheses: the share of the source's structure that lands where the reference saw
     # empty space (docs/pipeline.md: correct poses 0.1-2.5 %, wrong ones 7-56 % on development seeds)
     max_contradicted: float = 0.05  # a hypothesis above this is contradicted by the reference
-    min_score: float = 0.3  # a pose explaining less of the source's structure than this is not verified
+    min_score: float = 0.5  # a pose explaining less than this share of the source's structure is not verified
     free_voxel: float = 0.4  # m, cells of the reference's free space
     free_sweeps: int = 10  # reference sweeps (spread over the recording) whose rays give the free space
     free_max_rays: int = 30_000  # rays per sweep

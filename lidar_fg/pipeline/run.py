@@ -52,7 +52,8 @@ class PipelineConfig(Config):
     clean: CleanConfig = field(default_factory=CleanConfig)
     basemap_max_frames: int = 0  # reference frames used for the base map (0: all)
     global_reg_frames: int = 10  # levelled target frames accumulated for global registration (no pose data)
-    moving_m: float = 0.2  # m: a target without pose data whose odometry moves more over those frames is moving
+    moving_m: float = 0.5  # m: a target without pose data whose odometry moves more over those frames is moving
+    # (a fixed target's odometry drifts among walkers: up to 0.29 m over 10 frames on playground development seeds)
 
 
 @dataclass
@@ -247,7 +248,10 @@ def initialise_target(
         with timings.timer("locate.global_registration"):
             n = min(cfg.global_reg_frames, K)
             first = preprocess_target(tgt[0], cfg.preprocess)
-            T_first = odometry(tgt, n, cfg)  # (n, 4, 4) T_first_k: identities for a fixed target
+            T_first = odometry(tgt, n, cfg)  # (n, 4, 4) T_first_k
+            moved = float(np.max(np.linalg.norm(T_first[:, :3, 3], axis=1)))
+            if moved <= cfg.moving_m:  # a fixed target: its frames share one pose (its odometry's drift made
+                T_first[:] = np.eye(4)  # playground development seed 5 start 0.14 m off, not 0.01)
             acc = [first.points]
             for k in range(1, n):  # in the first frame's levelling, moved by the target's own odometry
                 f = tgt[k]
@@ -259,7 +263,6 @@ def initialise_target(
         T = reg.T_map_level @ first.T_out_sensor
         poses = np.tile(T, (K, 1, 1))
         poses[:n] = T @ T_first
-        moved = float(np.max(np.linalg.norm(T_first[:, :3, 3], axis=1)))
         poses[n:] = poses[n - 1]  # a moving target's later frames: chained from their registered predecessors
         init = TargetInit(poses, "global_registration", fitness=reg.fitness, timings=timings, global_registration=reg,
                           moving=moved > cfg.moving_m)
