@@ -424,10 +424,11 @@ class OnlineStream:
 def checked_pose(est: FrameEstimate, init: TargetInit, ref: ReferenceModel, cfg: SyncConfig) -> FrameEstimate:
     """``est`` as it stands, or, when its pose rests on a global registration the reference does not verify
     (``init.pose_problem``), ``unverifiable`` with the pose covariance widened to the reference's reach and a free
-    yaw (:func:`~lidar_fg.estimation.estimate.with_unverified_pose`)."""
+    yaw, and a free attitude for a moving target (:func:`~lidar_fg.estimation.estimate.with_unverified_pose`)."""
     if not init.pose_problem:
         return est
-    return with_unverified_pose(est, init.pose_problem, ref.reach, cfg.smoother.factors.prior_offset_sigma)
+    return with_unverified_pose(est, init.pose_problem, ref.reach, cfg.smoother.factors.prior_offset_sigma,
+                                free_attitude=init.moving)
 
 
 def _online_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool):

@@ -167,6 +167,9 @@ def test_an_unverified_pose_is_unverifiable_with_a_sigma_that_covers_a_wrong_pla
     assert wide.offset_sigma == 0.5 and wide.offset == est.offset and wide.T_map_sensor is T_est
     # the position sigma is the reach on every axis, added to the registration's
     assert np.allclose(wide.pose_covariance[3:, 3:], tight[3:, 3:] + 75.0**2 * np.eye(3))
+    # a moving target's attitude is held by no levelling: free on every axis (a tilt of 0.3 rad then costs < 1)
+    free = with_unverified_pose(est, "not verified", 75.0, 0.5, free_attitude=True)
+    assert np.allclose(np.linalg.eigvalsh(free.pose_covariance[:3, :3]), np.pi**2 / 3 + 1e-6)
 
 
 def test_sync_marks_every_frame_of_an_unverified_global_registration():

@@ -103,19 +103,20 @@ FREE_YAW_SIGMA = float(np.pi / np.sqrt(3.0))
 UNVERIFIED_TILT_SIGMA = 0.1
 
 
-def with_unverified_pose(est: FrameEstimate, problem: str, sigma_m: float,
-                         offset_sigma_s: float) -> FrameEstimate:
+def with_unverified_pose(est: FrameEstimate, problem: str, sigma_m: float, offset_sigma_s: float,
+                         free_attitude: bool = False) -> FrameEstimate:
     """The estimate of a frame whose pose rests on a global registration the reference does not verify (it may
     have picked the wrong place: randomised evaluation seed 1003 was 29 m and 177 deg off with centimetre
     sigmas). ``unverifiable`` with ``problem`` as the reason; its pose covariance widened by a position
     sigma of ``sigma_m`` on each axis (the reference's reach), a free yaw and ``UNVERIFIED_TILT_SIGMA`` of roll and
-    pitch, its offset sigma at least ``offset_sigma_s`` (the clock prior: time matches at a wrong pose are no
-    evidence)."""
+    pitch (``free_attitude``: free on every axis, for a moving target whose attitude no levelling holds), its offset
+    sigma at least ``offset_sigma_s`` (the clock prior: time matches at a wrong pose are no evidence)."""
     T = est.T_map_sensor
     cov = np.zeros((6, 6)) if est.pose_covariance is None else np.nan_to_num(np.asarray(est.pose_covariance, float))
     if T is not None and np.all(np.isfinite(T)):
         R = T[:3, :3]
-        widen = np.diag([UNVERIFIED_TILT_SIGMA**2, UNVERIFIED_TILT_SIGMA**2, FREE_YAW_SIGMA**2])  # map axes
+        tilt = FREE_YAW_SIGMA if free_attitude else UNVERIFIED_TILT_SIGMA
+        widen = np.diag([tilt**2, tilt**2, FREE_YAW_SIGMA**2])  # map axes
         cov = cov.copy()
         cov[:3, :3] += R.T @ widen @ R  # in the sensor frame (right perturbation)
         cov[3:, 3:] += sigma_m**2 * np.eye(3)
