@@ -301,7 +301,6 @@ def _offline_fg(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress:
                 placement=_placer(nav, cfg.smoother.factors, cfg),
                 probes=[_probe(nav, init, s + o, cfg) for s, o in zip(tgt.stamps, offsets, strict=True)],
                 progress=progress,
-                chain=init.moving,
             )
         with timings.timer("offline.smoother"):
             res = smooth_sequence(seq, tgt.stamps, init, nav, cfg)
@@ -462,7 +461,7 @@ def _paper(ds, ref, init, nav, cfg: SyncConfig, timings: Timings, progress: bool
     """The paper's method: each frame's pose from G-ICP against the map, its time from the reference frame
     with the smallest G-ICP RMSE (discrete; sigma = a frame period / sqrt(12), the quantisation)."""
     seq = run_sequence(ref, ds.target, init.T_map_sensor, cfg.similarity, modes=("paper",), rig_track_ids=None,
-                       progress=progress, chain=init.moving)
+                       progress=progress)
     for k in ("registration", "similarity.paper"):
         for s in seq.timings.get(k, []):
             timings.add(f"frame.{k.split('.')[0] if k == 'registration' else 'similarity'}", s)

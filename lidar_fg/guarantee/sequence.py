@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lidar_fg.guarantee.config import SimilarityConfig
-from lidar_fg.guarantee.deskew import predict_next, twists_from_poses
+from lidar_fg.guarantee.deskew import twists_from_poses
 from lidar_fg.guarantee.likelihood import OffsetLikelihood
 from lidar_fg.guarantee.paper import PaperConfig, PaperTimeGuarantee
 from lidar_fg.guarantee.position import Placement, TargetPose, prepare_map, register_relative, register_target_frame
@@ -55,16 +55,13 @@ def run_sequence(
     probes: list[np.ndarray | None] | None = None,
     progress: bool = False,
     neighbour_rig_ids: list[list[int] | None] | None = None,
-    chain: bool = False,
 ) -> SequenceResult:
     """Stage d over a target recording: register every frame against the base map (deskewed with the
     twist of the initial poses), relative poses, the persistence filter, then each mode's likelihood
     (``placement(pose)``: where a frame lies for each candidate offset, see ``TimeSimilarity.curve``;
     ``probes``: per frame, map-frame basin probes or None, see :func:`register_target_frame`; ``progress``: a bar per
     loop). With ``ref.neighbours`` (several references) the map is all their static maps and each frame's time
-    match the best of theirs (:mod:`lidar_fg.guarantee.references`; ``neighbour_rig_ids``: the rig's tracks in each).
-    ``chain``: a frame whose two predecessors registered starts from their motion continued, not from its initial
-    pose (a moving target without navigation, ``TargetInit.moving``)."""
+    match the best of theirs (:mod:`lidar_fg.guarantee.references`; ``neighbour_rig_ids``: the rig's tracks in each)."""
     cfg = cfg or SimilarityConfig()
     frames = np.arange(len(target)) if frames is None else np.asarray(frames)
     map_cloud = prepare_map(ref, cfg.pose)
@@ -72,11 +69,7 @@ def run_sequence(
     timings: dict[str, list[float]] = {"registration": [], "relative": []}
     poses, rel = [], []
     for k in progress_bar(frames, len(frames), "stage d: registration", progress, leave=False):
-        T0, twist = T_map_sensor_init[int(k)], twists[int(k)]
-        if chain and len(poses) >= 2 and poses[-1].frame == k - 1 and all(q.result.ok for q in poses[-2:]):
-            a, b = poses[-2], poses[-1]
-            T0, twist = predict_next(a.T_map_sensor, b.T_map_sensor, max(b.stamp - a.stamp, 1e-3))
-        p = register_target_frame(map_cloud, target[int(k)], T0, cfg.pose, twist,
+        p = register_target_frame(map_cloud, target[int(k)], T_map_sensor_init[int(k)], cfg.pose, twists[int(k)],
                                   None if probes is None else probes[int(k)])
         timings["registration"].append(p.seconds)
         r = None

@@ -110,7 +110,7 @@ class TargetInit:
     timings: Timings = field(default_factory=Timings)
     global_registration: GlobalRegistration | None = None  # fixed targets: hypotheses, score, ambiguity
     neighbour_rigs: list[RigObservation | None] = field(default_factory=list)  # the rig as each neighbour sees it
-    moving: bool = False  # no pose data and moving (its own odometry): frames registered from their predecessors
+    moving: bool = False  # no pose data and moving (its own odometry over the first global_reg_frames)
 
     @property
     def pose_problem(self) -> str:
@@ -263,13 +263,15 @@ def initialise_target(
         T = reg.T_map_level @ first.T_out_sensor
         poses = np.tile(T, (K, 1, 1))
         poses[:n] = T @ T_first
-        poses[n:] = poses[n - 1]  # a moving target's later frames: chained from their registered predecessors
+        # a moving target's later frames start from its last accumulated pose. Chaining them from their registered
+        # predecessors' motion was tried: on randomised seed 1001 (a car, 11 m in 39 frames) it lost the map from
+        # frame 21 (35 m off) where these starts gave 0.09 m median, 0.18 m worst (development seed 314: 0.26 vs 0.03 m)
+        poses[n:] = poses[n - 1]
         init = TargetInit(poses, "global_registration", fitness=reg.fitness, timings=timings, global_registration=reg,
                           moving=moved > cfg.moving_m)
         if init.moving:
             log.info("target '%s' has no navigation and moves (%.1f m over its first %d frames): its frames are "
-                     "accumulated by their own odometry for the global registration and registered from their "
-                     "predecessors", tgt.name, moved, n)
+                     "accumulated by their own odometry for the global registration", tgt.name, moved, n)
         if not reg.verified:  # contradicted by the reference's free space, or a distinct runner-up scored alike
             log.warning("target '%s': %s; its poses are a guess (pose sigma widened, frames unverifiable)", tgt.name,
                         init.pose_problem)
