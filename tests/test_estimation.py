@@ -199,3 +199,20 @@ def test_sync_marks_every_frame_of_an_unverified_global_registration():
     assert out.reason == ("initial pose from global registration not verified: 29 % of the target's structure lies "
                           "where the reference saw free space")
     assert out.position_sigma == pytest.approx(np.full(3, 60.0), rel=1e-6)
+
+
+def test_integrity_evidence_of_an_unverified_pose_is_empty():
+    """A target placed by an unverified global registration stands at a guessed place: its frames get no spatial
+    evidence (so no spatial test accuses or clears them), each with the reason."""
+    from types import SimpleNamespace
+
+    from lidar_fg.integrity.config import IntegrityConfig
+    from lidar_fg.integrity.detect import gather_evidence
+
+    init = SimpleNamespace(pose_problem="initial pose from global registration not verified: 29 % ...")
+    run = SimpleNamespace(reference=object(), sequence=object(), target_init=init,
+                          estimates=[SimpleNamespace(frame=k) for k in range(3)])
+    ev = gather_evidence(run, IntegrityConfig())
+    assert [e.frame for e in ev] == [0, 1, 2]
+    assert not any(e.ok for e in ev) and all(e.problem == init.pose_problem for e in ev)
+    assert not any(e.clusters or e.objects for e in ev)

@@ -11,7 +11,8 @@ Verdict of a frame: the tests that ran on it (``m`` of them) are each run at ``a
 so the verdict's family-wise false-alarm rate is at most ``alpha``; the local tests inside
 ``free_space`` / ``missing_return`` are combined by Benjamini-Hochberg at that level. ``spoofed`` when any
 test rejects; ``clean`` when none does and at least one test with evidence about the content or its time
-ran; ``unverifiable`` otherwise (no pose or time, nothing the reference can check).
+ran; ``unverifiable`` otherwise (no pose or time, nothing the reference can check; a target whose pose rests on an
+unverified global registration gets only the duplicate test, ``TargetInit.pose_problem``).
 """
 
 from __future__ import annotations
@@ -101,6 +102,9 @@ def gather_evidence(run: SyncRun, cfg: IntegrityConfig, progress: bool = False) 
     if run.reference is None or run.sequence is None:
         raise ConfigError("integrity tests need a factor-graph sync run (method 'fg'): it keeps stage d's output")
     seq = run.sequence
+    problem = run.target_init.pose_problem if run.target_init is not None else ""
+    if problem:  # the frames stand at a guessed place: nothing there is evidence for or against them
+        return [FrameEvidence(est.frame, problem=problem) for est in run.estimates]
     judges = reference_judges([ReferenceViews(m, cfg) for m in run.reference.all_references], run.target_init)
     out = []
     for est, pose in progress_bar(zip(run.estimates, seq.poses, strict=True), len(seq.poses), "integrity", progress):
@@ -331,8 +335,13 @@ def detect(
                             ", ".join(cal.self_fitted))
         else:
             cal = calibration
+    unverified = sync_run.target_init.pose_problem if sync_run.target_init is not None else ""
+    if unverified:  # spatial and time tests would judge the target at a guessed place; the duplicate test does not
+        log.warning("integrity: %s: only pose-free tests (duplicate) can judge its frames; the others are "
+                    "unverifiable", unverified)
     with timings.timer("decide"):
-        rows, tests, suspects = decide(evidence, time, digests, cal, icfg, sync_run.origin_world)
+        rows, tests, suspects = decide(evidence, None if unverified else time, digests, cal, icfg,
+                                       sync_run.origin_world)
     if len(rows) != len(ds.target):
         raise RuntimeError(f"internal error: {len(rows)} integrity rows for {len(ds.target)} target frames")
     run = IntegrityRun(sync_run, cfg, rows, tests, suspects, cal, evidence, time, timings)
