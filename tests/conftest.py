@@ -43,26 +43,57 @@ def frame() -> Frame:
     return make_frame()
 
 
-#: modules whose tests are spread one by one over the workers (``make test`` runs ``pytest -n 2 --dist loadgroup``);
-#: every other module runs on one worker, so its module-scoped fixtures (a simulated dataset, a detect run) are built
+#: fixture scopes shared by several tests of a module: the tests that share one run on one worker, so it is built
 #: once, not once per worker
-SPREAD_MODULES = ("test_doc_snippets",)
+SHARED_SCOPES = ("module", "class", "package")
 
 
 #: the longest modules (minutes of fixtures), handed to the workers first: a long group that starts last leaves the
-#: other worker idle at the end (the suite took 300-460 s with the same tests in file order); the doc snippets,
-#: spread one by one, fill the end
+#: other worker idle at the end (the suite took 300-460 s with the same tests in file order); the tests that share no
+#: fixture (the doc snippets, the notebooks, ...), spread one by one, fill the end
 LONG_MODULES = ("test_fleet", "test_sync", "test_integrity", "test_notebooks", "test_integrity_real", "test_live",
                 "test_sim_city", "test_generality")
 
 
+def _shared_fixtures(item: pytest.Item) -> set[str]:
+    """The module-, class- or package-scoped fixtures ``item`` uses, directly or through other fixtures."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:  # not a python test function: keep it with its module
+        return {"<module>"}
+    return {name for name, defs in info.name2fixturedefs.items() if defs and defs[-1].scope in SHARED_SCOPES}
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """``make test`` runs ``pytest -n 2 --dist loadgroup``: the tests of a module that share a module-scoped
+    fixture (directly or through another test: one connected set of fixtures) form one ``xdist_group``; a test
+    that uses none is spread on its own (the doc snippets, the notebooks, the statistics tests). Two fixtures of a
+    module that no test uses together (a 45-frame detect run and a 12-frame one) may be built on both workers at
+    once, each still only once."""
+
+    def module_of(item: pytest.Item) -> str:
+        return getattr(getattr(item, "module", None), "__name__", "")
+
     def rank(item: pytest.Item) -> int:
-        module = getattr(getattr(item, "module", None), "__name__", "").rsplit(".", 1)[-1]
+        module = module_of(item).rsplit(".", 1)[-1]
         return LONG_MODULES.index(module) if module in LONG_MODULES else len(LONG_MODULES)
 
     items.sort(key=rank)  # stable: file order within a module and among the others
+    shared = {id(item): _shared_fixtures(item) for item in items}
+    parent: dict[tuple[str, str], tuple[str, str]] = {}  # union-find over (module, fixture)
+
+    def find(x: tuple[str, str]) -> tuple[str, str]:
+        while parent.setdefault(x, x) != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
     for item in items:
-        module = getattr(getattr(item, "module", None), "__name__", "")
-        if module.rsplit(".", 1)[-1] not in SPREAD_MODULES:
-            item.add_marker(pytest.mark.xdist_group(module))
+        keys = sorted((module_of(item), name) for name in shared[id(item)])
+        for k in keys[1:]:
+            parent[find(k)] = find(keys[0])
+    for item in items:
+        names = shared[id(item)]
+        if names and item.get_closest_marker("xdist_group") is None:  # a module's own group (test_fleet) stays
+            module, name = find((module_of(item), min(names)))
+            # no "]" in the name: xdist reads the group after the last "@" of the node id only when no "]" follows
+            item.add_marker(pytest.mark.xdist_group(f"{module}:{name}"))

@@ -167,9 +167,12 @@ def test_each_frame_is_judged_by_the_reference_that_sees_most_of_it(serial):
 
     cfg = IntegrityConfig()
     judged_by = set()
+    views: dict[int, ReferenceViews] = {}  # one per reference: the serial runs share one reference model
     for run in serial.values():
         models = run.reference.all_references
-        judges = reference_judges([ReferenceViews(m, cfg) for m in models], run.target_init)
+        for m in models:
+            views.setdefault(id(m), ReferenceViews(m, cfg))
+        judges = reference_judges([views[id(m)] for m in models], run.target_init)
         for est, pose in zip(run.estimates, run.sequence.poses, strict=True):
             if not np.isfinite(est.t_est):
                 continue

@@ -160,9 +160,12 @@ class TimeCalibration:
 def cusum(z: np.ndarray, k: np.ndarray | float, cap: float = np.inf) -> np.ndarray:
     """One-sided Page CUSUM of ``z`` (NaN counts as 0: no evidence) with allowance ``k`` (per frame or
     one value), held below ``cap`` so that the alarm ends within a few frames of the end of an attack."""
+    zz = np.nan_to_num(z, nan=0.0)
     kk = np.broadcast_to(np.asarray(k, float), np.shape(z))
+    if zz.dtype == np.float64:  # Python floats: the same IEEE double arithmetic, ~5x faster than numpy scalars
+        zz, kk = zz.tolist(), kk.tolist()
     s, out = 0.0, np.zeros(len(z))
-    for i, (v, a) in enumerate(zip(np.nan_to_num(z, nan=0.0), kk, strict=True)):
+    for i, (v, a) in enumerate(zip(zz, kk, strict=True)):
         s = min(max(0.0, s + v - a), cap)
         out[i] = s
     return out
@@ -218,13 +221,15 @@ def time_tests(
     """Per frame ``time_nis`` (the combined chi-square) and ``time_cusum`` results (p-values; levels are
     set by the verdict)."""
     z, dof = combined(ev, cal)
+    has = dof > 0
+    # one call per array, not per frame (a scalar call into scipy.stats costs ~0.1 ms): the same values
+    p_all, thr_all = np.full(len(z), np.nan), np.full(len(z), np.nan)
+    if has.any():
+        p_all[has], thr_all[has] = chi2.sf(z[has], dof[has]), chi2.isf(cfg.alpha, dof[has])
     nis = []
-    for v, d in zip(z, dof, strict=True):
-        if d > 0:
-            p = float(chi2.sf(v, d))
-            nis.append(
-                TestResult("time_nis", float(v), float(d), p, cfg.alpha, float(chi2.isf(cfg.alpha, d)), p <= cfg.alpha)
-            )
+    for v, d, h, p, thr in zip(z.tolist(), dof.tolist(), has.tolist(), p_all.tolist(), thr_all.tolist(), strict=True):
+        if h:
+            nis.append(TestResult("time_nis", v, d, p, cfg.alpha, thr, p <= cfg.alpha))
         else:
             nis.append(TestResult("time_nis", alpha=cfg.alpha))
     s = cusum(z, cfg.cusum_k * np.maximum(dof, 1.0), cal.cusum_cap)
