@@ -112,14 +112,14 @@ def with_unverified_pose(est: FrameEstimate, problem: str, sigma_m: float, offse
     pitch (``free_attitude``: free on every axis, for a moving target whose attitude no levelling holds), its offset
     sigma at least ``offset_sigma_s`` (the clock prior: time matches at a wrong pose are no evidence)."""
     T = est.T_map_sensor
-    cov = np.zeros((6, 6)) if est.pose_covariance is None else np.nan_to_num(np.asarray(est.pose_covariance, float))
+    cov = est.pose_covariance  # a frame without a pose keeps its (absent) covariance
     if T is not None and np.all(np.isfinite(T)):
+        cov = np.zeros((6, 6)) if cov is None else np.nan_to_num(np.asarray(cov, float))
         R = T[:3, :3]
         tilt = FREE_YAW_SIGMA if free_attitude else UNVERIFIED_TILT_SIGMA
         widen = np.diag([tilt**2, tilt**2, FREE_YAW_SIGMA**2])  # map axes
-        cov = cov.copy()
         cov[:3, :3] += R.T @ widen @ R  # in the sensor frame (right perturbation)
         cov[3:, 3:] += sigma_m**2 * np.eye(3)
     reason = "; ".join(r for r in (problem, est.reason) if r)
     return replace(est, pose_covariance=cov, status=FrameStatus.UNVERIFIABLE, reason=reason,
-                   offset_sigma=max(est.offset_sigma, offset_sigma_s))
+                   offset_sigma=float(np.fmax(est.offset_sigma, offset_sigma_s)))  # (NaN: not estimated)
