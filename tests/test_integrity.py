@@ -440,6 +440,22 @@ def test_a_calibration_from_an_unfinished_or_mixed_run_is_refused(clean_detected
         load_calibration(folder / "calibration.json")
 
 
+def test_no_calibration_is_fitted_where_the_target_pose_is_unverified(monkeypatch, tmp_path):
+    """A recording whose target pose rests on an unverified global registration gives no nulls: its spatial and time
+    evidence was taken at a guessed place (fit_calibration refuses, naming the recording and the reason)."""
+    from importlib import import_module
+    from types import SimpleNamespace
+
+    detect_module = import_module("lidar_fg.integrity.detect")  # the package's `detect` is the function
+
+    problem = "initial pose from global registration not verified: 29 % of its structure where the reference saw"
+    run = SimpleNamespace(sync=SimpleNamespace(target_init=SimpleNamespace(pose_problem=problem)))
+    monkeypatch.setattr(detect_module, "detect", lambda ds, cfg=None, progress=False: run)
+    with pytest.raises(InputError, match="cannot fit the integrity nulls") as err:
+        detect_module.fit_calibration(SimpleNamespace(root=tmp_path / "recording"))
+    assert "not verified" in str(err.value) and "recording" in str(err.value)
+
+
 def test_detect_refuses_a_binary_calibration_and_one_inside_its_output(clean_detected, tmp_path, capsys):
     ds, out = clean_detected
     (tmp_path / "calibration.json").write_bytes(bytes(range(256)))

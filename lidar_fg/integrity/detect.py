@@ -335,7 +335,7 @@ def detect(
                             ", ".join(cal.self_fitted))
         else:
             cal = calibration
-    unverified = sync_run.target_init.pose_problem if sync_run.target_init is not None else ""
+    unverified = _pose_problem(sync_run)
     if unverified:  # spatial and time tests would judge the target at a guessed place; the duplicate test does not
         log.warning("integrity: %s: only pose-free tests (duplicate) can judge its frames; the others are "
                     "unverifiable", unverified)
@@ -351,6 +351,13 @@ def detect(
              "self-calibrated" if cal.source == "self" else f"from {cal.source}", s["counts"],
              {k: v for k, v in s["frames_flagged_by_test"].items() if v} or "none", len(suspects))
     return run
+
+
+def _pose_problem(run) -> str:
+    """Why the target's pose is not verified (``TargetInit.pose_problem``) for a sync or integrity run, else ""."""
+    sync_run = getattr(run, "sync", run)
+    init = getattr(sync_run, "target_init", None)
+    return init.pose_problem if init is not None else ""
 
 
 def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
@@ -374,10 +381,14 @@ def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
         save_npz(out / "reference_map.npz", points=pts + run.sync.origin_world)
         paths["reference_map"] = out / "reference_map.npz"
     paths["detect_config"] = run.cfg.save(out / "detect_config.json")
-    try:
-        paths["calibration"] = save_calibration(out, run.calibration, fitted_on(run))
-    except InputError as e:  # a null this run could not fit (NaN): its outputs stand, its calibration is not one
-        log.warning("%s: no calibration.json written: %s", out, e)
+    unverified = _pose_problem(run)
+    if unverified:  # its nulls were fitted on evidence taken at a guessed place: no calibration for another run
+        log.warning("%s: no calibration.json written: %s", out, unverified)
+    else:
+        try:
+            paths["calibration"] = save_calibration(out, run.calibration, fitted_on(run))
+        except InputError as e:  # a null this run could not fit (NaN): its outputs stand, its calibration is not one
+            log.warning("%s: no calibration.json written: %s", out, e)
     summary = {**run.sync.summary(), "integrity": run.summary()}
     paths["summary"] = write_summary(out / "summary.json", summary)
     mark_output(out, "detect", files=paths.values(), run_id=run_id)
@@ -389,6 +400,11 @@ def fit_calibration(ds: Dataset, cfg: DetectConfig | None = None,
     """Run ``detect`` on the clean recording ``ds`` and return ``(calibration, fitted_on, run)``: the nulls it
     fitted on itself and the record of where and how (:func:`fitted_on`)."""
     run = detect(ds, cfg, progress=progress)
+    unverified = _pose_problem(run)
+    if unverified:
+        raise InputError(f"cannot fit the integrity nulls on this recording: {unverified}; its spatial and time "
+                         "evidence was taken at a guessed pose (give the target an initial pose or navigation, or "
+                         "calibrate on another clean recording)", path=ds.root)
     record = fitted_on(run)
     judged, flagged = record["frames_with_verdict"], record["flagged"]
     if judged and flagged > 3 * run.cfg.integrity.alpha * judged + 2:
