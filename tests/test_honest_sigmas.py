@@ -111,8 +111,11 @@ def test_online_estimates_the_rig_body_offset_and_keeps_it_in_the_window() -> No
     m_const = evaluate_estimates([const.push_target(m) for m in seq.frames], seq, skip=30)
     sync = OnlineSynchronizer(OnlineConfig(factors=independent), nav=seq.nav)
     m = evaluate_estimates([sync.push_target(f) for f in seq.frames], seq, skip=30)
-    assert m_const["offset_nees"] > 3.0 and m_const["offset_rmse_ms"] > 8.0  # the defect this guards against
+    assert m_const["offset_rmse_ms"] > 8.0  # the defect this guards against: a biased clock ...
     assert m["offset_rmse_ms"] < 5.0 and m["offset_nees"] < 2.0, m
+    # ... which the sigmas of both cover: with GNSS a sighting fixes the rig's body offset, it does not time the frame,
+    # so these frames are unverifiable with at least their own registration's sigma (frame_status)
+    assert m_const["offset_nees"] < 2.0, m_const
     assert sync.n_restarts == 0 and sync.n_variables < 100
     est = sync._smoother.calculateEstimatePoint3(L(0))
     assert est[0] == pytest.approx(-0.4, abs=0.1) and abs(est[1]) < 0.1
@@ -153,9 +156,10 @@ def test_a_failed_restart_does_not_leave_the_rig_offset_marked_in_the_graph() ->
 def test_shared_registration_bias_is_not_averaged_away() -> None:
     """A walk whose map registrations all err by the same 6 cm along the track (one deck, one facade: the error is
     the structure's, not the frame's), with weak rig sightings as the only reference evidence. Independent, the map
-    factors average into a sigma sqrt(N) too small and the offset is confidently wrong (the defect: rooftop
-    development seeds 11 / 13); with the shared bias M(j) (default) the sigma is one registration's and covers it,
-    offline and online."""
+    factors averaged into a sigma sqrt(N) too small and the offset was confidently wrong (the defect: rooftop
+    development seeds 11 / 13); with the shared bias M(j) (default) the graph's sigma is one registration's and covers
+    it, offline and online. With GNSS the sightings do not time the frames (frame_status): every frame is
+    unverifiable, its sigma at least its own registration's, which covers the bias under either model."""
     seq = make_sequence(SyntheticConfig(motion="walk", n_frames=40, seed=31, match_rate=0.0, rig_rate=0.5,
                                         outlier_rate=0.0, gnss_corr_time=2.0))
     bias = 0.06  # m along the track: 50 ms at 1.2 m/s
@@ -176,15 +180,15 @@ def test_shared_registration_bias_is_not_averaged_away() -> None:
             else:
                 sync = OnlineSynchronizer(OnlineConfig(factors=factors), nav=seq.nav)
                 est = [sync.push_target(m) for m in frames]
-            ok = np.array([f.status.value == "ok" for f in est])
-            ok[: 10 if mode == "online" else 0] = False  # online: once the clock has settled
+            assert all(f.status.value == "unverifiable" for f in est), mode
+            assert all("rig sightings" in f.reason for f, m in zip(est, frames, strict=True) if m.rig_observations)
+            settled = np.arange(len(est)) >= (10 if mode == "online" else 0)
             err = np.array([f.offset for f in est]) - seq.offset_true
-            assert ok.sum() >= 10, mode
-            z[name] = np.abs(err / np.array([f.offset_sigma for f in est]))[ok]
+            z[name] = np.abs(err / np.array([f.offset_sigma for f in est]))[settled]
             if name == "shared":
-                assert np.all(np.abs(err[ok]) > 0.02), mode  # the bias is not removed (nothing can see it) ...
-        assert np.median(z["independent"]) > 4.0, (mode, z)  # ... independent, it is confidently wrong
-        assert np.max(z["shared"]) < 3.0, (mode, z)  # shared, its sigma covers it
+                assert np.all(np.abs(err[settled]) > 0.02), mode  # the bias is not removed (nothing can see it) ...
+        assert np.max(z["shared"]) < 3.0, (mode, z)  # ... but its sigma covers it
+        assert np.max(z["independent"]) < 3.0, (mode, z)  # (and the single-frame floor covers the independent model)
 
 
 def test_registration_bias_segments_along_a_drive() -> None:
