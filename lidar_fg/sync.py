@@ -46,6 +46,7 @@ from lidar_fg.guarantee import (
     run_sequence,
 )
 from lidar_fg.guarantee.deskew import predict_next
+from lidar_fg.guarantee.position import basin_corrected
 from lidar_fg.guarantee.references import time_similarity
 from lidar_fg.io.dataset import Dataset
 from lidar_fg.io.outputs import SyncRow, write_summary, write_sync_csv, write_trajectory_tum
@@ -102,6 +103,8 @@ class SyncConfig(Config):
     second_pass_m: float = 0.3
     fused_placement: bool = False  # without probes, place a navigated frame for each candidate offset at the fusion
     # of its registration and GNSS at that time (estimation.coupling.fused_placement)
+    basin_correction: bool = True  # a probed registration (similarity.pose.probe_m > 0) enters the graph corrected
+    # for the start it kept (guarantee.position.basin_corrected): shifted and its information scaled along each probe
 
     choices = {"variant": ("frame", "continuous")}
 
@@ -240,6 +243,9 @@ def _measurements(pose: TargetPose, rel, lik: OffsetLikelihood | None, cfg: Sync
     m = FrameMeasurements(frame=pose.frame, stamp=pose.stamp, problem=pose.problem)
     if pose.result.ok:
         m.T_map_sensor, m.map_information = pose.T_map_sensor, pose.result.information / cfg.map_inflation
+        if cfg.basin_correction:
+            m.T_map_sensor, m.map_information = basin_corrected(pose, m.map_information,
+                                                                cfg.similarity.pose.max_retained)
     if rel is not None and rel.ok:
         m.T_prev_curr, m.odom_information = rel.T_target_source, rel.information / cfg.odom_inflation
     if lik is not None and np.isfinite(lik.offset):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from lidar_fg.estimation import Navigation
 from lidar_fg.estimation.coupling import placement
@@ -123,3 +124,38 @@ def test_fused_placement_follows_gnss_where_the_registration_is_weak():
     assert p.covariance[0, 0] == pytest.approx(1.0 / (1.0 + 1.0 / s2), rel=1e-4)
     assert p.covariance[1, 1] == pytest.approx(1.0 / (1e6 + 1.0 / s2), rel=1e-4)
     assert placement(pose, Navigation(), fcfg, 1.0, 0.5, fuse=True) is None  # no GNSS
+
+
+def test_basin_correction_undoes_the_kept_start_and_widens_the_information():
+    """x = (1 - r) x_true + r x_init along each probe: the corrected registration is x_true, its information along
+    the probe scaled by (1 - r)^2; beyond max_retained no shift and (almost) no information (a rotated sensor: the
+    probes are map-frame, the information body-frame)."""
+    from lidar_fg.guarantee.position import basin_corrected, position_covariance
+
+    R = Rotation.from_euler("z", 60.0, degrees=True).as_matrix()
+    x_true, x_init, r = np.array([5.0, -2.0, 1.0]), np.array([5.8, -1.7, 1.0]), np.array([0.4, 0.1])
+    U = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    x_reg = x_true + (r[:, None] * U * ((x_init - x_true) @ U.T)[:, None]).sum(axis=0)
+    T_reg, T_init = make_T(R=R, t=x_reg), make_T(R=R, t=x_init)
+    info = np.diag([1e4, 1e4, 1e4, 400.0, 900.0, 2500.0])
+    pose = _pose(T_reg, info, r, 0.3 * U)
+    pose.T_init = T_init
+    T, info_c = basin_corrected(pose, info, max_retained=0.5)
+    np.testing.assert_allclose(T[:3, 3], x_true, atol=1e-12)
+    np.testing.assert_allclose(T[:3, :3], R)
+    C0, C = position_covariance(info, R), position_covariance(info_c, R)
+    for u, ri in zip(U, r, strict=True):
+        assert u @ C @ u == pytest.approx(u @ C0 @ u / (1 - ri) ** 2, rel=1e-5)  # (position_covariance regularises)
+    z = np.array([0.0, 0.0, 1.0])
+    assert z @ C @ z == pytest.approx(z @ C0 @ z, rel=1e-5)
+    # a basin too flat for the linear model: the registration stays, its sigma along the probe 50x wider
+    pose.retained = np.array([0.9, 0.1])
+    T, info_c = basin_corrected(pose, info, max_retained=0.5)
+    C = position_covariance(info_c, R)
+    assert (T[:3, 3] - x_reg) @ U[0] == pytest.approx(0.0, abs=1e-12)
+    assert np.sqrt(U[0] @ C @ U[0]) == pytest.approx(50 * np.sqrt(U[0] @ C0 @ U[0]), rel=1e-3)
+    # without probes or a start: unchanged
+    pose.T_init = None
+    T, info_c = basin_corrected(pose, info, max_retained=0.5)
+    np.testing.assert_array_equal(T, T_reg)
+    np.testing.assert_array_equal(info_c, info)

@@ -39,6 +39,7 @@ class TargetPose:
     retained: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)  # per probe: the fraction of
     # an initial displacement the registration kept (probe_basin)
     probe: np.ndarray | None = field(default=None, repr=False)  # (n, 3) the probes (map frame, m), or None
+    T_init: np.ndarray | None = field(default=None, repr=False)  # the pose the registration started from
     # points_sensor downsampled with G-ICP covariances, as the map registration prepared them: the frame-to-frame
     # registration reuses it (register_relative); sequence loops drop it once the next frame has used it
     prepared: PreparedCloud | None = field(default=None, repr=False)
@@ -140,7 +141,7 @@ def register_target_frame(
     ok = np.isfinite(retained)
     return TargetPose(frame.index, frame.stamp, T, res, pts, t, prep.index, time.perf_counter() - t0,
                       "" if res.ok else frame_problem(frame, len(res.source_points), res, cfg), retained[ok],
-                      probe[ok] if ok.any() else None, src)
+                      probe[ok] if ok.any() else None, T_init=np.asarray(T_map_sensor_init, float), prepared=src)
 
 
 def probe_basin(
@@ -173,6 +174,37 @@ def probe_basin(
     e = np.concatenate([np.zeros(3), T[:3, :3].T @ u])  # the probe direction in the body tangent [rot, trans]
     A = np.eye(6) + (scale - 1.0) * np.outer(e, e)
     return replace(res, information=A @ res.information @ A), r
+
+
+def basin_corrected(pose: TargetPose, information: np.ndarray, max_retained: float,
+                    min_scale: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """The registration as a measurement of the true pose, corrected for the start it kept (``T_map_sensor``,
+    6x6 information in gtsam's body tangent [rotation, translation]).
+
+    Along each probe ``u`` with retained fraction ``r`` (:func:`probe_basin`) the registered position is, to first
+    order, ``x = (1 - r) x_true + r x_init``: it measures ``x_true = x + r / (1 - r) (x - x_init)`` with its
+    information along ``u`` scaled by ``(1 - r)^2``. Beyond ``max_retained`` the basin is too flat for the linear
+    model: no shift, information along ``u`` scaled by ``min_scale^2`` (a sigma 50x wider, not infinite). For a
+    navigated target the start is GNSS at a guessed clock, so an uncorrected registration pulls the clock toward that
+    guess with the curvature's confidence (rooftop development seed 21, 40 frames: 595 ms off, sigma 79 ms).
+    Without probes or a start: the registration and ``information`` unchanged."""
+    T, info = np.asarray(pose.T_map_sensor, float).copy(), np.asarray(information, float)
+    if pose.probe is None or pose.T_init is None or not len(pose.retained):
+        return T, info
+    R, kept = T[:3, :3], T[:3, 3] - pose.T_init[:3, 3]
+    for p, r in zip(pose.probe, pose.retained, strict=True):
+        if not np.isfinite(r):
+            continue
+        u = p / np.linalg.norm(p)
+        if r <= max_retained:
+            scale = 1.0 - r
+            T[:3, 3] += r / scale * float(kept @ u) * u
+        else:
+            scale = min_scale
+        e = np.concatenate([np.zeros(3), R.T @ u])  # u in the body tangent [rot, trans]
+        A = np.eye(6) + (max(scale, min_scale) - 1.0) * np.outer(e, e)
+        info = A @ info @ A
+    return T, info
 
 
 def frame_problem(frame: Frame, n_usable: int, res: RegistrationResult, cfg: PoseConfig) -> str:
