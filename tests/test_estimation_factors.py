@@ -25,8 +25,9 @@ from lidar_fg.estimation.factors import (
     rig_error,
     rpy_to_body_jacobian,
     time_match_error,
+    time_match_shared_error,
 )
-from lidar_fg.estimation.measurements import Navigation
+from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import T_from_rpy
 from lidar_fg.types import GnssSeries
 
@@ -142,6 +143,32 @@ def test_time_match_on_pose_jacobians(systematic: bool) -> None:
         v.insert(S(0), 0.013)
         keys.append(S(0))
     check_jacobians(time_match_error(0.1, np.array([0.5, -0.3, 0.1]), np.array([1.0, 2.0, 0.3])), keys, v)
+
+
+def test_time_match_shared_error_jacobians() -> None:
+    v = gtsam.Values()
+    v.insert(O(4), 0.137)
+    v.insert(S(1), -0.02)
+    check_jacobians(time_match_shared_error(0.1), [O(4), S(1)], v)
+
+
+def test_an_uncoupled_match_shares_its_segments_systematic() -> None:
+    """A fixed target's match (no GNSS: not coupled) with a pose gradient gets the segment's S(j) too: the offset
+    sigma of one match grows by the prior (2 cm x |J| 0.8 s/m = 16 ms) in quadrature."""
+    b = FactorBuilder(FactorConfig(time_match_systematic_m=0.02))
+    J, p0 = np.array([0.8, 0.0, 0.0]), np.zeros(3)
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    g.add(b.time_match(0, 0.10, 0.01, None, None, S(0)))
+    g.add(b.systematic_prior(S(0), J))
+    v.insert(O(0), 0.0)
+    v.insert(S(0), 0.0)
+    r = gtsam.LevenbergMarquardtOptimizer(g, v).optimize()
+    assert r.atDouble(O(0)) == pytest.approx(0.10, abs=1e-6)
+    assert np.sqrt(gtsam.Marginals(g, r).marginalCovariance(O(0))[0, 0]) == pytest.approx(np.hypot(0.01, 0.016),
+                                                                                         rel=1e-3)
+    m = FrameMeasurements(frame=0, stamp=100.0, offset_peak=0.1, offset_sigma=0.01, offset_informative=True,
+                          offset_pose_gradient=J, offset_position=p0)
+    assert b.shares_systematic(m) and not b.coupled_match(m, 0.0)
 
 
 def test_time_match_on_pose_follows_the_position() -> None:

@@ -114,7 +114,7 @@ def test_online_estimates_the_rig_body_offset_and_keeps_it_in_the_window() -> No
     assert m_const["offset_rmse_ms"] > 8.0  # the defect this guards against: a biased clock ...
     assert m["offset_rmse_ms"] < 5.0 and m["offset_nees"] < 2.0, m
     # ... which the sigmas of both cover: with GNSS a sighting fixes the rig's body offset, it does not time the frame,
-    # so these frames are unverifiable with at least their own registration's sigma (frame_status)
+    # so these frames' sigmas are at least their own registration's (timed_by_the_map)
     assert m_const["offset_nees"] < 2.0, m_const
     assert sync.n_restarts == 0 and sync.n_variables < 100
     est = sync._smoother.calculateEstimatePoint3(L(0))
@@ -158,8 +158,8 @@ def test_shared_registration_bias_is_not_averaged_away() -> None:
     the structure's, not the frame's), with weak rig sightings as the only reference evidence. Independent, the map
     factors averaged into a sigma sqrt(N) too small and the offset was confidently wrong (the defect: rooftop
     development seeds 11 / 13); with the shared bias M(j) (default) the graph's sigma is one registration's and covers
-    it, offline and online. With GNSS the sightings do not time the frames (frame_status): every frame is
-    unverifiable, its sigma at least its own registration's, which covers the bias under either model."""
+    it, offline and online. With GNSS the sightings do not time the frames (timed_by_the_map): every sigma is at
+    least the frame's own registration's, which covers the bias under either model."""
     seq = make_sequence(SyntheticConfig(motion="walk", n_frames=40, seed=31, match_rate=0.0, rig_rate=0.5,
                                         outlier_rate=0.0, gnss_corr_time=2.0))
     bias = 0.06  # m along the track: 50 ms at 1.2 m/s
@@ -180,8 +180,7 @@ def test_shared_registration_bias_is_not_averaged_away() -> None:
             else:
                 sync = OnlineSynchronizer(OnlineConfig(factors=factors), nav=seq.nav)
                 est = [sync.push_target(m) for m in frames]
-            assert all(f.status.value == "unverifiable" for f in est), mode
-            assert all("rig sightings" in f.reason for f, m in zip(est, frames, strict=True) if m.rig_observations)
+            assert all(f.status.value == "ok" for f, m in zip(est, frames, strict=True) if m.rig_observations), mode
             settled = np.arange(len(est)) >= (10 if mode == "online" else 0)
             err = np.array([f.offset for f in est]) - seq.offset_true
             z[name] = np.abs(err / np.array([f.offset_sigma for f in est]))[settled]
@@ -234,3 +233,30 @@ def test_shared_match_error_widened_where_the_matches_disagree_with_the_rest() -
         z[name], err[name] = np.abs(e / res.offset_sigmas), np.sqrt(np.mean(e**2))
     assert np.median(z["prior"]) > 3.0  # the defect: pulled by the matches, confident
     assert np.max(z["data"]) < 3.0 and err["data"] < 0.2 * err["prior"]  # measured: 4.8 / 0.26; 72.7 / 3.6 ms
+
+
+@pytest.mark.parametrize("second", ["a consistent second clock", "scattered outliers"])
+def test_rejected_matches_agreeing_on_a_second_clock_widen_the_sigma(second: str) -> None:
+    """A fixed target whose time matches are 60 % right and 40 % (two frames in five) either all 120 ms off (two
+    clocks the data support alike: rooftop development seed 32) or scattered over +-0.3 s (outliers). The gate keeps
+    the majority either way; only the consistent minority makes the clock ambiguous: every sigma at least the
+    two-clock mixture's (sqrt(0.4 x 0.6) x 120 ms ~ 59 ms), the ok frames unverifiable with the reason."""
+    seq = make_sequence(SyntheticConfig(motion="fixed", n_frames=60, seed=5, match_rate=1.0, outlier_rate=0.0))
+    rng = np.random.default_rng(7)
+    minority = (np.arange(len(seq.frames)) % 5 < 2) & (np.arange(len(seq.frames)) >= 5)  # the gate locks on frames 0-4
+    frames = []
+    for k, m in enumerate(seq.frames):
+        if minority[k]:
+            shift = 0.12 if second == "a consistent second clock" else rng.uniform(-0.3, 0.3)
+            m = m.__class__(**{**m.__dict__, "offset_peak": m.offset_peak + shift})
+        frames.append(m)
+    est = Smoother(nav=seq.nav).run(frames).frames
+    err = np.array([f.offset for f in est]) - seq.offset_true
+    sigma = np.array([f.offset_sigma for f in est])
+    assert np.median(np.abs(err)) < 0.01  # the majority's clock, right
+    ok = np.array([f.status.value == "ok" for f in est])
+    if second == "scattered outliers":
+        assert ok.sum() >= 0.5 * len(est) and np.median(sigma) < 0.01
+    else:
+        assert not ok.any() and all("ambiguous clock" in f.reason for f in est if f.used["time_match"])
+        assert np.all(sigma > 0.05), sigma

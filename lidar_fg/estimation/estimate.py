@@ -24,14 +24,21 @@ from lidar_fg.types import FrameStatus
 
 
 def frame_status(used: dict, had_match: bool) -> FrameStatus:
-    """``ok`` when the frame has clock evidence of its own: an accepted time match, or a rig sighting of a target
-    without GNSS. With GNSS a sighting does not time the frame: the reference saw the rig at ``c`` at its time
-    ``t_c`` and GNSS puts the sensor at ``g(t_c)`` whatever the offset, so the pair fixes the rig's body offset; the
-    clock it seems to carry is the map registration's (rooftop development seed 21, 40 frames: 36 frames ``ok`` on
-    sightings alone, 595 ms off with a 79 ms sigma)."""
-    if used.get("time_match") or (used.get("rig", 0) > 0 and not used.get("gnss")):
+    """``ok`` when reference evidence tied the frame (an accepted time match or a rig sighting), ``rejected`` when
+    its match failed the gate and nothing else tied it, else ``unverifiable``."""
+    if used.get("time_match") or used.get("rig", 0) > 0:
         return FrameStatus.OK
     return FrameStatus.REJECTED if had_match else FrameStatus.UNVERIFIABLE
+
+
+def timed_by_the_map(used: dict) -> bool:
+    """Whether the frame's clock rests on its map registration alone, so that its sigma is at least that
+    registration's own (:func:`~lidar_fg.estimation.coupling.single_frame_offset_sigma`): no accepted time match, and
+    no rig sighting or GNSS beside it. With GNSS a sighting does not time the frame: the reference saw the rig at
+    ``c`` at its time ``t_c`` and GNSS puts the sensor at ``g(t_c)`` whatever the offset, so the pair fixes the rig's
+    body offset and the clock it seems to carry is the registration's (rooftop development seed 21, 40 frames: 36
+    frames on sightings alone, 595 ms off with a 79 ms sigma; with the floor 175 ms)."""
+    return not used.get("time_match") and (not used.get("rig", 0) or bool(used.get("gnss")))
 
 
 def status_reason(status: FrameStatus, m) -> str:
@@ -43,9 +50,6 @@ def status_reason(status: FrameStatus, m) -> str:
         return m.problem + "; estimate from the clock model"
     if status == FrameStatus.REJECTED:
         return "time match rejected as an outlier (gate); estimate from the clock model"
-    if m.rig_observations:
-        return ("no time match; its rig sightings and GNSS place the rig, they do not time it (the clock from the map "
-                "registration and the clock model)")
     if m.offset_peak is not None and m.offset_on_edge:
         return "best time match on the edge of the search window (the clock may lie outside it); no rig sighting"
     if m.offset_peak is not None and not m.offset_informative:

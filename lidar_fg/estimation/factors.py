@@ -20,7 +20,8 @@ Factors (the custom ones have analytic Jacobians, checked numerically in tests/t
 * time match: ``PriorFactorDouble`` on ``O(k)`` with a Huber or Cauchy kernel (a wrong match is an outlier); for a
   target moving at least ``COUPLING_MIN_SPEED`` by its GNSS (``time_match_on_pose``) a custom factor on ``O(k),
   X(k)`` [, ``S(j)``]: the peak moves with the estimated position by the match's pose gradient, and the matches of a
-  segment share a systematic error ``S(j)``;
+  segment share a systematic error ``S(j)`` (uncoupled matches with a pose gradient share it too, a custom factor on
+  ``O(k), S(j)``);
 * registration bias (a target with GNSS, ``map_bias_from_registration`` or ``map_bias_sigma`` > 0): the map
   registrations of a segment (``map_bias_segment_m`` along the GNSS track) measure ``M(j)^-1 X(k)``, ``M(j)`` a
   translation shared by the segment's frames with a zero-mean prior: by default the mean position covariance of the
@@ -50,6 +51,7 @@ from gtsam.symbol_shorthand import B, D, L, M, O, S, X
 from lidar_fg.config import Config
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import T_from_rpy
+from lidar_fg.guarantee.position import position_covariance
 
 __all__ = ["B", "D", "L", "M", "O", "S", "X", "FactorBuilder", "FactorConfig", "FrameFactors", "rpy_to_body_jacobian"]
 
@@ -111,6 +113,10 @@ class FactorConfig(Config):
     # errors come from the structure in view (one deck, one facade), the same for every frame, not independent: with
     # them independent the map's clock evidence averaged over a segment into a small, wrong sigma (rooftop
     # development seeds 11 / 13, offline 40 frames: 37.8 / 424 ms off with sigmas of 7 / 47 ms; docs/similarity.md)
+    map_correlation_frames: float = 5.3  # frames: the map registrations' integrated autocorrelation time, the part of
+    # SyncConfig.map_inflation (4900 = 929 NEES per dof x 5.3 frames, rooftop seed 1) that stands for their correlation
+    # over frames, not for one frame's error: a single registration's covariance is the graph's x 1 / 5.3
+    # (match_position_covariance)
     map_bias_sigma: float = 0.0  # m: without map_bias_from_registration, > 0: M(j) with this prior sigma per axis
     map_bias_segment_m: float = 10.0  # m along the GNSS track: the segment of M(j) (the structure in view changes)
     map_bias_segment_s: float = 10.0  # s: the segment of the matches' shared error S(j)
@@ -185,6 +191,20 @@ def time_match_error(peak: float, gradient: np.ndarray, position: np.ndarray):
             if len(k) > 2:
                 H[2] = -np.ones((1, 1))
         return np.array([v.atDouble(k[0]) - peak - J @ (pose.translation() - p0) - sys_s])
+
+    return error
+
+
+def time_match_shared_error(peak: float):
+    """r = O - peak - S over keys (O(k), S(j)): a match whose peak does not move with the pose (a fixed or slow
+    target) with the systematic error ``S(j)`` (s) its segment's matches share."""
+    J = [np.ones((1, 1)), -np.ones((1, 1))]
+
+    def error(this: gtsam.CustomFactor, v: gtsam.Values, H: list | None) -> np.ndarray:
+        k = this.keys()
+        if H is not None:
+            H[0], H[1] = J[0], J[1]
+        return np.array([v.atDouble(k[0]) - peak - v.atDouble(k[1])])
 
     return error
 
@@ -348,6 +368,8 @@ class FactorBuilder:
         c = self.cfg
         noise = _robust(c.time_match_kernel, c.time_match_kernel_k, gtsam.noiseModel.Isotropic.Sigma(1, sigma))
         if gradient is None or position is None:
+            if systematic_key is not None:
+                return gtsam.CustomFactor(noise, [O(k), systematic_key], time_match_shared_error(float(peak)))
             return gtsam.PriorFactorDouble(O(k), float(peak), noise)
         keys = [O(k), X(k)] + ([systematic_key] if systematic_key is not None else [])
         return gtsam.CustomFactor(noise, keys, time_match_error(peak, gradient, position))
@@ -371,6 +393,13 @@ class FactorBuilder:
         return (m.has_time_match and m.offset_pose_gradient is not None and m.offset_position is not None
                 and self.couples_time_to_pose(m.stamp + offset_guess))
 
+    def shares_systematic(self, m: FrameMeasurements) -> bool:
+        """Frame ``m``'s time match carries its segment's shared error ``S(j)``: it has a pose gradient (the prior's
+        scale), coupled to the pose or not. Two scanners see an actor's surfaces from different sides whether the
+        target moves or stands: uncoupled, the matches of a fixed target averaged that shared error away (playground
+        development seed 6, 40 frames: 29 ms off with a 4.3 ms sigma)."""
+        return m.has_time_match and m.offset_pose_gradient is not None
+
     def systematic_key(self, stamp: float, stamp0: float) -> int | None:
         """``S(j)`` for a coupled time match at ``stamp`` (segments of ``map_bias_segment_s``), None when not
         modelled (``time_match_systematic_m`` 0)."""
@@ -378,11 +407,29 @@ class FactorBuilder:
             return None
         return S(self.segment(stamp, stamp0))
 
-    def systematic_prior(self, key: int, gradient: np.ndarray, sigma: float | None = None) -> gtsam.NonlinearFactor:
+    def systematic_prior(self, key: int, gradient: np.ndarray, sigma: float | None = None,
+                         position_covariance: np.ndarray | None = None) -> gtsam.NonlinearFactor:
         """Zero-mean prior of ``S(j)``: ``time_match_systematic_m`` of surface times ``|J|`` (s/m) of the match that
-        opens the segment, or ``sigma`` (s) when larger (the smoother's estimate from the data)."""
-        base = max(self.cfg.time_match_systematic_m * float(np.linalg.norm(gradient)), 1e-6)
+        opens the segment, or ``sigma`` (s) when larger (the smoother's estimate from the data). A match that does not
+        move with the pose (not coupled) was made at its frame's registered position, whose error the segment's
+        matches share too (a fixed target's registrations see the same structure): ``position_covariance`` (3x3, map
+        frame) adds ``J' C J`` in quadrature (playground development seed 10, 40 frames: registered 20-30 cm off,
+        every match ~J.dp = 60-80 ms late; 134 ms off with a 9 ms sigma)."""
+        base = self.cfg.time_match_systematic_m * float(np.linalg.norm(gradient))
+        if position_covariance is not None:
+            base = float(np.hypot(base, np.sqrt(max(gradient @ position_covariance @ gradient, 0.0))))
+        base = max(base, 1e-6)
         return gtsam.PriorFactorDouble(key, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, max(base, sigma or 0.0)))
+
+    def match_position_covariance(self, m: FrameMeasurements, offset_guess: float) -> np.ndarray | None:
+        """The registered position covariance (3x3, map) an uncoupled match of frame ``m`` was made at, for
+        :meth:`systematic_prior` (one registration's: the graph's ``map_information`` x ``map_correlation_frames``
+        as information); None when the match is coupled (the graph moves it with the pose) or the frame has
+        no registration."""
+        if self.coupled_match(m, offset_guess) or not m.has_map:
+            return None
+        single = m.map_information * max(self.cfg.map_correlation_frames, 1.0)  # one frame's error, not a share
+        return position_covariance(single, m.T_map_sensor[:3, :3])
 
     def gnss(self, k: int, stamp: float, offset_guess: float) -> gtsam.NonlinearFactor | None:
         """GNSS pose-time factor, or None when the GNSS track does not cover ``stamp + offset_guess``."""
@@ -492,7 +539,7 @@ class FactorBuilder:
         if m.has_time_match and accept_match:
             coupled = self.coupled_match(m, offset_guess)
             g.add(self.time_match(k, m.offset_peak, m.offset_sigma, m.offset_pose_gradient if coupled else None,
-                                  m.offset_position, systematic_key if coupled else None))
+                                  m.offset_position, systematic_key if self.shares_systematic(m) else None))
             used["time_match"] = True
         f = self.gnss(k, m.stamp, offset_guess)
         if f is not None:

@@ -30,13 +30,12 @@ import numpy as np
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockPrediction, ClockTracker
 from lidar_fg.estimation.coupling import single_frame_offset_sigma
-from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
+from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason, timed_by_the_map
 from lidar_fg.estimation.factors import MAP_BIAS_RECENT, PPM, B, D, FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
 from lidar_fg.guarantee.position import position_covariance
 from lidar_fg.timing import Timings
-from lidar_fg.types import FrameStatus
 
 
 @dataclass
@@ -153,14 +152,14 @@ class OnlineSynchronizer:
             restart_priors = (max(self._bias_sigma, 1e-4), cfg.factors.prior_drift_sigma,
                               last.pose_covariance if last.pose_covariance is not None else np.diag([1.0] * 6))
         self._stamp0 = m.stamp if self._stamp0 is None else self._stamp0
-        sys_key, bias_key = self._segment_variables(m, accepted, offset_guess)
+        sys_key, bias_key = self._segment_variables(m, accepted)
         ff = self.builder.frame(m, first=first, dt=dt, offset_guess=offset_guess, drift_guess=drift_guess,
                                 T_guess=T_guess, T_prev_curr_guess=motion, accept_match=accepted,
                                 step=gate is not None and gate.step, rig_velocity=rig_velocity,
                                 initial_pose=self.initial_pose, restart_priors=restart_priors,
                                 map_bias_key=bias_key, systematic_key=sys_key)
         keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if cfg.factors.estimate_drift else [])
-        keys += self._rig_offset_key(ff) + self._segment_keys(ff, m, sys_key, bias_key)
+        keys += self._rig_offset_key(ff) + self._segment_keys(ff, m, sys_key, bias_key, offset_guess)
         stamps = {k: m.stamp for k in keys}
         t1 = time.perf_counter()
         try:
@@ -192,14 +191,15 @@ class OnlineSynchronizer:
             ff.values.insertPoint3(L(0), self.builder.rig_offset_sensor)
         return [L(0)]  # in the graph once an update with it succeeds (:meth:`_updated`)
 
-    def _segment_variables(self, m: FrameMeasurements, accepted: bool, offset_guess: float):
-        """The keys of the segment's shared match error ``S(j)`` (an accepted, coupled match) and registration
-        bias ``M(j)`` (a registered frame) that frame ``m`` uses, None where it uses none."""
+    def _segment_variables(self, m: FrameMeasurements, accepted: bool):
+        """The keys of the segment's shared match error ``S(j)`` (an accepted match with a pose gradient) and
+        registration bias ``M(j)`` (a registered frame) that frame ``m`` uses, None where it uses none."""
         sys_key = self.builder.systematic_key(m.stamp, self._stamp0) if (
-            accepted and self.builder.coupled_match(m, offset_guess)) else None
+            accepted and self.builder.shares_systematic(m)) else None
         return sys_key, self.builder.map_bias_key(m.stamp) if m.has_map else None
 
-    def _segment_keys(self, ff, m: FrameMeasurements, sys_key: int | None, bias_key: int | None) -> list[int]:
+    def _segment_keys(self, ff, m: FrameMeasurements, sys_key: int | None, bias_key: int | None,
+                      offset_guess: float) -> list[int]:
         """The segment's shared variables (:meth:`FactorBuilder.systematic_key`, ``map_bias_key``): inserted with their
         priors on first use (``M(j)``'s from the last ``MAP_BIAS_RECENT`` registrations) and re-stamped with every
         frame of their segment, so the lag window keeps them while it lasts; a past segment's leave with the lag
@@ -213,7 +213,9 @@ class OnlineSynchronizer:
         self._shared_in_graph = {k for k in self._shared_in_graph
                                  if gtsam.Symbol(k).index() == segment.get(chr(gtsam.Symbol(k).chr()))}
         gradient, recent = m.offset_pose_gradient, [c for _, c in self._recent_map_cov]
-        for key, prior, value in ((sys_key, lambda k: self.builder.systematic_prior(k, gradient), 0.0),
+        match_cov = self.builder.match_position_covariance(m, offset_guess) if sys_key is not None else None
+        for key, prior, value in ((sys_key, lambda k: self.builder.systematic_prior(k, gradient, None, match_cov),
+                                   0.0),
                                   (bias_key, lambda k: self.builder.map_bias_prior(k, recent), gtsam.Pose3())):
             if key is not None and key not in self._shared_in_graph:
                 ff.graph.add(prior(key))
@@ -239,8 +241,8 @@ class OnlineSynchronizer:
         cov = s.marginalCovariance(X(k)) if self.cfg.pose_covariance else None
         st = frame_status(used, m.has_time_match)
         sigma = float(np.sqrt(off_var))
-        if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
-            # (M(j) does not say all of it: the trajectory's shape still ties a shared translation to the clock)
+        if timed_by_the_map(used):  # not better than its own registration and GNSS (M(j) does not say all of
+            # it: the trajectory's shape still ties a shared translation to the clock)
             sigma = max(sigma, single_frame_offset_sigma(m, self.nav, offset, self.cfg.factors))
         return FrameEstimate(m.frame, m.stamp, offset, sigma, pose, cov, st,
                              nis=float("nan") if gate is None else gate.nis, used=used, reason=status_reason(st, m))
@@ -256,12 +258,12 @@ class OnlineSynchronizer:
         cov = last.pose_covariance if last is not None and last.pose_covariance is not None else np.eye(6)
         priors = (max(self._bias_sigma, 1e-4), self.cfg.factors.prior_drift_sigma, cov)
         accepted = gate is not None and gate.accepted
-        sys_key, bias_key = self._segment_variables(m, accepted, offset_guess)
+        sys_key, bias_key = self._segment_variables(m, accepted)
         ff2 = self.builder.frame(m, first=True, dt=0.0, offset_guess=offset_guess, drift_guess=drift_guess,
                                  T_guess=T_guess, T_prev_curr_guess=None, accept_match=accepted, restart_priors=priors,
                                  map_bias_key=bias_key, systematic_key=sys_key)
         keys = [X(m.frame), O(m.frame), B(m.frame)] + ([D(m.frame)] if self.cfg.factors.estimate_drift else [])
-        keys += self._rig_offset_key(ff2) + self._segment_keys(ff2, m, sys_key, bias_key)
+        keys += self._rig_offset_key(ff2) + self._segment_keys(ff2, m, sys_key, bias_key, offset_guess)
         try:
             self._smoother.update(ff2.graph, ff2.values, {k: m.stamp for k in keys})
             self._updated(keys)

@@ -22,7 +22,7 @@ import numpy as np
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
 from lidar_fg.estimation.coupling import single_frame_offset_sigma
-from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason
+from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason, timed_by_the_map
 from lidar_fg.estimation.factors import B, FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.estimation.scale import variance_factor
@@ -41,11 +41,38 @@ class SmootherConfig(Config):
     relative_error_tol: float = 1e-7
     covariances: bool = True  # marginal covariances (offset sigma, pose covariance) per frame
     rescale_matches: bool = True  # solve again with the time matches' sigmas x their a posteriori scale when > 1
+    ambiguity_check: bool = True  # the gate's rejected time matches agreeing on a second clock widen every sigma
+    # and make the ok frames unverifiable (Smoother._rejected_alternative)
+    ambiguity_min_matches: int = 3
+    ambiguity_min_share: float = 0.2  # of the informative matches
     systematic_from_data: bool = False  # solve again with a segment's shared match error S(j) as large as the
     # matches' disagreement with the clock the rest of the evidence gives, where that exceeds both their sigmas. Off:
     # it cannot tell which side errs and follows the match-free clock; evaluation seeds (7a2978f, on): street 1002
     # 12.2 -> 9.2 ms but rooftop 1002 / 1003 14.0 / 11.9 -> 50.5 / 53.0 ms (benchmarks/results/
     # generality_7a2978f_systematic_tried); street development seed 206 18.7 -> 6.3 ms
+
+
+@dataclass
+class AlternativeClock:
+    """A second clock the gate's rejected time matches agree on (:meth:`Smoother._rejected_alternative`): ``delta``
+    (s) from the smoothed clock, their robust ``spread`` (s), how many were rejected and accepted."""
+
+    delta: float
+    spread: float
+    n_rejected: int
+    n_accepted: int
+
+    @property
+    def sigma(self) -> float:
+        """The standard deviation the two clocks add as a mixture weighted by their matches: ``sqrt(p (1 - p))
+        |delta|``, p the rejected share."""
+        p = self.n_rejected / (self.n_rejected + self.n_accepted)
+        return float(np.sqrt(p * (1.0 - p)) * abs(self.delta))
+
+    def describe(self) -> str:
+        return (f"ambiguous clock: {self.n_rejected} time matches the gate rejected agree on a clock "
+                f"{1e3 * self.delta:+.0f} ms from the {self.n_accepted} accepted ones (spread "
+                f"{1e3 * self.spread:.0f} ms); sigma widened by {1e3 * self.sigma:.0f} ms")
 
 
 @dataclass
@@ -222,6 +249,9 @@ class Smoother:
             iterations += more
         tracker = lin[-1]
         err0 = graph.error(values)
+        alternative = self._rejected_alternative(frames, lin, used, result) if cfg.ambiguity_check else None
+        if alternative is not None:
+            log.warning("smoother: %s", alternative.describe())
         t2 = time.perf_counter()
         marg = marginals(graph, result) if cfg.covariances else None
         if cfg.covariances and marg is None:
@@ -231,12 +261,16 @@ class Smoother:
             off_sigma = float(np.sqrt(marg.marginalCovariance(O(k))[0, 0])) if marg else float("nan")
             cov = marg.marginalCovariance(X(k)) if marg else None
             st = frame_status(used[k], m.has_time_match)
-            if st != FrameStatus.OK:  # no time evidence of its own: not better than its own registration and GNSS
-                # (M(j) does not say all of it: the trajectory's shape still ties a shared translation to the clock)
+            if timed_by_the_map(used[k]):  # not better than its own registration and GNSS (M(j) does not say all
+                # of it: the trajectory's shape still ties a shared translation to the clock)
                 off_sigma = max(off_sigma, single_frame_offset_sigma(m, nav, result.atDouble(O(k)), cfg.factors))
+            reason = status_reason(st, m)
+            if alternative is not None:
+                off_sigma = float(np.hypot(off_sigma, alternative.sigma))
+                if st == FrameStatus.OK:
+                    st, reason = FrameStatus.UNVERIFIABLE, alternative.describe()
             out.append(FrameEstimate(m.frame, m.stamp, result.atDouble(O(k)), off_sigma,
-                                     result.atPose3(X(k)).matrix(), cov, st, used=used[k],
-                                     reason=status_reason(st, m)))
+                                     result.atPose3(X(k)).matrix(), cov, st, used=used[k], reason=reason))
         t3 = time.perf_counter()
         rig_offset = result.atPoint3(L(0)) if result.exists(L(0)) else None
         return SmootherResult(out, rig_offset, iterations, err0, graph.error(result),
@@ -309,11 +343,12 @@ class Smoother:
                 graph.add(self.builder.map_bias_prior(bias_key, segment_covariances[bias_key]))
                 values.insert(bias_key, gtsam.Pose3())
             sys_key = None
-            if accept[k] and self.builder.coupled_match(m, off_guess[k]):
+            if accept[k] and self.builder.shares_systematic(m):
                 sys_key = self.builder.systematic_key(m.stamp, frames[0].stamp)
                 if sys_key is not None and not values.exists(sys_key):
                     graph.add(self.builder.systematic_prior(sys_key, m.offset_pose_gradient,
-                                                            (systematic_sigma or {}).get(sys_key)))
+                                                            (systematic_sigma or {}).get(sys_key),
+                                                            self.builder.match_position_covariance(m, off_guess[k])))
                     values.insert(sys_key, 0.0)
             ff = self.builder.frame(m, first=k == 0, dt=dt, offset_guess=off_guess[k], drift_guess=drift_guess[k],
                                     T_guess=T_guess[k], T_prev_curr_guess=motion, accept_match=accept[k],
@@ -365,6 +400,37 @@ class Smoother:
             if s * s - v > prior**2:
                 out[key] = float(np.sqrt(s * s - v))
         return out
+
+    def _rejected_alternative(self, frames: list[FrameMeasurements], lin, used: list[dict],
+                              result: gtsam.Values) -> AlternativeClock | None:
+        """The clock the gate's rejected time matches agree on, when they are many and agree with one another
+        more than with the smoothed clock (:class:`AlternativeClock`), else None.
+
+        Each match's offset at the estimated pose (a coupled match moved by its pose gradient) against the smoothed
+        bias ``B(k)``: the accepted ones scatter about 0; rejected ones that are scattered outliers do not form a
+        cluster, but a share of at least ``ambiguity_min_share`` (and ``ambiguity_min_matches``) whose robust spread
+        (1.4826 MAD) is under half their median distance from the clock is a second clock the data support as well
+        (rooftop development seed 32, 40 frames: 18 accepted about a clock 92 ms off, 16 rejected about the true one;
+        sigma 24 ms)."""
+        cfg, off_guess = self.cfg, lin[2]
+        d_acc, d_rej = [], []
+        for k, m in enumerate(frames):
+            if not m.has_time_match:
+                continue
+            implied = m.offset_peak
+            if self.builder.coupled_match(m, off_guess[k]):
+                implied += float(m.offset_pose_gradient @ (result.atPose3(X(k)).translation() - m.offset_position))
+            d = implied - result.atDouble(B(k))
+            (d_acc if used[k]["time_match"] else d_rej).append(d)
+        n_acc, n_rej = len(d_acc), len(d_rej)
+        if not n_acc or n_rej < cfg.ambiguity_min_matches or n_rej < cfg.ambiguity_min_share * (n_acc + n_rej):
+            return None
+        d_rej = np.asarray(d_rej)
+        delta = float(np.median(d_rej))
+        spread = 1.4826 * float(np.median(np.abs(d_rej - delta)))
+        if spread >= 0.5 * abs(delta):
+            return None
+        return AlternativeClock(delta, spread, n_rej, n_acc)
 
     def _match_scale(self, frames, result: gtsam.Values, used: list[dict], n_steps: int) -> float:
         """Variance factor (:mod:`lidar_fg.estimation.scale`) of the accepted time matches about the smoothed clock

@@ -36,10 +36,11 @@ class PoseConfig(Config):
     # and the time match places them by it (estimation.coupling.placement). Off by default: 0.3 m helped on rooftop
     # development seed 202 (14.6 -> 3.0 ms), street 201 (5.3 -> 2.5 ms) and rooftop evaluation seed 1004 (188 -> 60 ms)
     # but hurt rooftop seed 201 (5.8 -> 10.0 ms) and seed 1 (45 frames: 4.1 -> 28.3 ms, which made clean frames fail the
-    # integrity tests); docs/similarity.md. With the map factor corrected for the kept start (SyncConfig.basin_correction,
-    # on) at 0.3 m, rooftop development seeds 11, 13, 18, 21-25 (40 frames, offline): 21 595 -> 474 ms (offset NEES
-    # 54 -> 21), 23 141 -> 40 ms, 22 28 -> 71 ms (NEES 1.0 -> 26: the time matches' placement); with the placement off
-    # 22 32 ms, 23 99 ms: not a fix of seed 21 (its registrations err by ~1 m across the track, not by their start)
+    # integrity tests); docs/similarity.md. With the map factor corrected for the kept start
+    # (SyncConfig.basin_correction, on) at 0.3 m, rooftop development seeds 11, 13, 18, 21-25 (40 frames, offline): 21
+    # 595 -> 474 ms (offset NEES 54 -> 21), 23 141 -> 40 ms, 22 28 -> 71 ms (NEES 1.0 -> 26: the time matches'
+    # placement); with the placement off 22 32 ms, 23 99 ms: not a fix of seed 21 (its registrations err by ~1 m
+    # across the track, not by their start)
     probe_across: bool = True  # probe across the velocity too
     probe_scales_information: bool = False  # also scale the map factor's information along a probe by (1 - r)^2
     # (off: measured worse on every development seed it changed, e.g. rooftop seed 1, 22 frames: 24.6 vs 7.8 ms; the
