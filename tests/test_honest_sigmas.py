@@ -235,12 +235,14 @@ def test_shared_match_error_widened_where_the_matches_disagree_with_the_rest() -
     assert np.max(z["data"]) < 3.0 and err["data"] < 0.2 * err["prior"]  # measured: 4.8 / 0.26; 72.7 / 3.6 ms
 
 
+@pytest.mark.parametrize("mode", ["offline", "online"])
 @pytest.mark.parametrize("second", ["a consistent second clock", "scattered outliers"])
-def test_rejected_matches_agreeing_on_a_second_clock_widen_the_sigma(second: str) -> None:
+def test_rejected_matches_agreeing_on_a_second_clock_widen_the_sigma(second: str, mode: str) -> None:
     """A fixed target whose time matches are 60 % right and 40 % (two frames in five) either all 120 ms off (two
     clocks the data support alike: rooftop development seed 32) or scattered over +-0.3 s (outliers). The gate keeps
     the majority either way; only the consistent minority makes the clock ambiguous: every sigma at least the
-    two-clock mixture's (sqrt(0.4 x 0.6) x 120 ms ~ 59 ms), the ok frames unverifiable with the reason."""
+    two-clock mixture's (sqrt(0.4 x 0.6) x 120 ms ~ 59 ms), the ok frames unverifiable with the reason (online once
+    the last 10 s hold three such rejections: from frame 12 here)."""
     seq = make_sequence(SyntheticConfig(motion="fixed", n_frames=60, seed=5, match_rate=1.0, outlier_rate=0.0))
     rng = np.random.default_rng(7)
     minority = (np.arange(len(seq.frames)) % 5 < 2) & (np.arange(len(seq.frames)) >= 5)  # the gate locks on frames 0-4
@@ -250,7 +252,12 @@ def test_rejected_matches_agreeing_on_a_second_clock_widen_the_sigma(second: str
             shift = 0.12 if second == "a consistent second clock" else rng.uniform(-0.3, 0.3)
             m = m.__class__(**{**m.__dict__, "offset_peak": m.offset_peak + shift})
         frames.append(m)
-    est = Smoother(nav=seq.nav).run(frames).frames
+    if mode == "offline":
+        est = Smoother(nav=seq.nav).run(frames).frames
+    else:
+        sync = OnlineSynchronizer(nav=seq.nav)
+        est = [sync.push_target(m) for m in frames]
+    settled = np.arange(len(est)) >= (0 if mode == "offline" else 12)
     err = np.array([f.offset for f in est]) - seq.offset_true
     sigma = np.array([f.offset_sigma for f in est])
     assert np.median(np.abs(err)) < 0.01  # the majority's clock, right
@@ -258,5 +265,6 @@ def test_rejected_matches_agreeing_on_a_second_clock_widen_the_sigma(second: str
     if second == "scattered outliers":
         assert ok.sum() >= 0.5 * len(est) and np.median(sigma) < 0.01
     else:
-        assert not ok.any() and all("ambiguous clock" in f.reason for f in est if f.used["time_match"])
-        assert np.all(sigma > 0.05), sigma
+        assert not ok[settled].any()
+        assert all("ambiguous clock" in f.reason for f, s in zip(est, settled, strict=True) if f.used["time_match"] and s)
+        assert np.all(sigma[settled] > 0.05), sigma

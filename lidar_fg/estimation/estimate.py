@@ -14,6 +14,7 @@ Every frame gets an estimate (offset, pose and their sigmas), whatever its statu
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -39,6 +40,46 @@ def timed_by_the_map(used: dict) -> bool:
     body offset and the clock it seems to carry is the registration's (rooftop development seed 21, 40 frames: 36
     frames on sightings alone, 595 ms off with a 79 ms sigma; with the floor 175 ms)."""
     return not used.get("time_match") and (not used.get("rig", 0) or bool(used.get("gnss")))
+
+
+@dataclass
+class AlternativeClock:
+    """A second clock the gate's rejected time matches agree on (:func:`alternative_clock`): ``delta`` (s) from the
+    estimated clock, their robust ``spread`` (s), how many were rejected and accepted."""
+
+    delta: float
+    spread: float
+    n_rejected: int
+    n_accepted: int
+
+    @property
+    def sigma(self) -> float:
+        """The standard deviation the two clocks add as a mixture weighted by their matches: ``sqrt(p (1 - p))
+        |delta|``, p the rejected share."""
+        p = self.n_rejected / (self.n_rejected + self.n_accepted)
+        return float(np.sqrt(p * (1.0 - p)) * abs(self.delta))
+
+    def describe(self) -> str:
+        return (f"ambiguous clock: {self.n_rejected} time matches the gate rejected agree on a clock "
+                f"{1e3 * self.delta:+.0f} ms from the {self.n_accepted} accepted ones (spread "
+                f"{1e3 * self.spread:.0f} ms); sigma widened by {1e3 * self.sigma:.0f} ms")
+
+
+def alternative_clock(accepted: Sequence[float], rejected: Sequence[float], min_matches: int = 3,
+                      min_share: float = 0.2) -> AlternativeClock | None:
+    """The second clock the rejected matches support, from each informative match's offset less the estimated clock
+    (s; accepted and rejected by the gate): None unless at least ``min_matches`` and ``min_share`` of the matches were
+    rejected and their robust spread (1.4826 MAD) is under half their median distance from the clock (scattered
+    outliers do not form a cluster); none either without an accepted match (nothing to be ambiguous with)."""
+    n_acc, n_rej = len(accepted), len(rejected)
+    if not n_acc or n_rej < min_matches or n_rej < min_share * (n_acc + n_rej):
+        return None
+    d = np.asarray(rejected, float)
+    delta = float(np.median(d))
+    spread = 1.4826 * float(np.median(np.abs(d - delta)))
+    if spread >= 0.5 * abs(delta):
+        return None
+    return AlternativeClock(delta, spread, n_rej, n_acc)
 
 
 def status_reason(status: FrameStatus, m) -> str:

@@ -30,12 +30,20 @@ import numpy as np
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockPrediction, ClockTracker
 from lidar_fg.estimation.coupling import single_frame_offset_sigma
-from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason, timed_by_the_map
+from lidar_fg.estimation.estimate import (
+    AlternativeClock,
+    FrameEstimate,
+    alternative_clock,
+    frame_status,
+    status_reason,
+    timed_by_the_map,
+)
 from lidar_fg.estimation.factors import MAP_BIAS_RECENT, PPM, B, D, FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.geometry import invert
 from lidar_fg.guarantee.position import position_covariance
 from lidar_fg.timing import Timings
+from lidar_fg.types import FrameStatus
 
 
 @dataclass
@@ -54,6 +62,11 @@ class OnlineConfig(Config):
     # ms (median 10 ms);
     # rooftop / playground unchanged (13.9 / 31.6 ms). `lidar-fg sync /tmp/st --mode online` + `lidar-fg eval`
     rig_buffer: int = 256  # buffered reference observations at most
+    ambiguity_check: bool = True  # the gate's rejected time matches of the last ambiguity_window_s agreeing on a
+    # second clock widen the sigma and make an ok frame unverifiable (estimate.alternative_clock, as offline)
+    ambiguity_window_s: float = 10.0
+    ambiguity_min_matches: int = 3
+    ambiguity_min_share: float = 0.2
 
     choices = {"factorization": ("QR", "CHOLESKY")}
 
@@ -82,6 +95,7 @@ class OnlineSynchronizer:
         self._rig_offset_in_graph = False  # L(0) inserted (estimate_rig_offset): re-stamped every frame to stay
         self._shared_in_graph: set[int] = set()  # segment variables S(j), M(j) in the graph (re-stamped while used)
         self._stamp0: float | None = None  # first frame's stamp: the segments count from it
+        self._recent_matches: deque[tuple[float, float, bool]] = deque()  # (stamp, offset it implies, accepted)
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         p = gtsam.ISAM2Params()
@@ -244,8 +258,32 @@ class OnlineSynchronizer:
         if timed_by_the_map(used):  # not better than its own registration and GNSS (M(j) does not say all of
             # it: the trajectory's shape still ties a shared translation to the clock)
             sigma = max(sigma, single_frame_offset_sigma(m, self.nav, offset, self.cfg.factors))
+        reason = status_reason(st, m)
+        alternative = self._alternative(m, used, pose, offset) if self.cfg.ambiguity_check else None
+        if alternative is not None:
+            sigma = float(np.hypot(sigma, alternative.sigma))
+            if st == FrameStatus.OK:
+                st, reason = FrameStatus.UNVERIFIABLE, alternative.describe()
         return FrameEstimate(m.frame, m.stamp, offset, sigma, pose, cov, st,
-                             nis=float("nan") if gate is None else gate.nis, used=used, reason=status_reason(st, m))
+                             nis=float("nan") if gate is None else gate.nis, used=used, reason=reason)
+
+    def _alternative(self, m: FrameMeasurements, used: dict, T_map_sensor: np.ndarray,
+                     offset: float) -> AlternativeClock | None:
+        """The second clock the gate's rejected matches of the last ``ambiguity_window_s`` agree on
+        (:func:`~lidar_fg.estimation.estimate.alternative_clock`; each match's offset at the pose estimated when it
+        came, less the current clock extrapolated to its stamp), or None."""
+        cfg = self.cfg
+        if m.has_time_match:
+            implied = m.offset_peak
+            if self.builder.coupled_match(m, offset):
+                implied += float(m.offset_pose_gradient @ (T_map_sensor[:3, 3] - m.offset_position))
+            self._recent_matches.append((m.stamp, implied, bool(used.get("time_match"))))
+        while self._recent_matches and self._recent_matches[0][0] < m.stamp - cfg.ambiguity_window_s:
+            self._recent_matches.popleft()
+        d_acc, d_rej = [], []
+        for stamp, implied, accepted in self._recent_matches:
+            (d_acc if accepted else d_rej).append(implied - (self._bias + self._drift * (stamp - m.stamp)))
+        return alternative_clock(d_acc, d_rej, cfg.ambiguity_min_matches, cfg.ambiguity_min_share)
 
     def _restart(self, m: FrameMeasurements, ff, gate, T_guess: np.ndarray, offset_guess: float,
                  drift_guess: float) -> FrameEstimate:

@@ -22,7 +22,14 @@ import numpy as np
 from lidar_fg.config import Config
 from lidar_fg.estimation.clock import ClockConfig, ClockTracker
 from lidar_fg.estimation.coupling import single_frame_offset_sigma
-from lidar_fg.estimation.estimate import FrameEstimate, frame_status, status_reason, timed_by_the_map
+from lidar_fg.estimation.estimate import (
+    AlternativeClock,
+    FrameEstimate,
+    alternative_clock,
+    frame_status,
+    status_reason,
+    timed_by_the_map,
+)
 from lidar_fg.estimation.factors import B, FactorBuilder, FactorConfig, L, O, X, pose_guess
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.estimation.scale import variance_factor
@@ -50,29 +57,6 @@ class SmootherConfig(Config):
     # it cannot tell which side errs and follows the match-free clock; evaluation seeds (7a2978f, on): street 1002
     # 12.2 -> 9.2 ms but rooftop 1002 / 1003 14.0 / 11.9 -> 50.5 / 53.0 ms (benchmarks/results/
     # generality_7a2978f_systematic_tried); street development seed 206 18.7 -> 6.3 ms
-
-
-@dataclass
-class AlternativeClock:
-    """A second clock the gate's rejected time matches agree on (:meth:`Smoother._rejected_alternative`): ``delta``
-    (s) from the smoothed clock, their robust ``spread`` (s), how many were rejected and accepted."""
-
-    delta: float
-    spread: float
-    n_rejected: int
-    n_accepted: int
-
-    @property
-    def sigma(self) -> float:
-        """The standard deviation the two clocks add as a mixture weighted by their matches: ``sqrt(p (1 - p))
-        |delta|``, p the rejected share."""
-        p = self.n_rejected / (self.n_rejected + self.n_accepted)
-        return float(np.sqrt(p * (1.0 - p)) * abs(self.delta))
-
-    def describe(self) -> str:
-        return (f"ambiguous clock: {self.n_rejected} time matches the gate rejected agree on a clock "
-                f"{1e3 * self.delta:+.0f} ms from the {self.n_accepted} accepted ones (spread "
-                f"{1e3 * self.spread:.0f} ms); sigma widened by {1e3 * self.sigma:.0f} ms")
 
 
 @dataclass
@@ -411,7 +395,7 @@ class Smoother:
         cluster, but a share of at least ``ambiguity_min_share`` (and ``ambiguity_min_matches``) whose robust spread
         (1.4826 MAD) is under half their median distance from the clock is a second clock the data support as well
         (rooftop development seed 32, 40 frames: 18 accepted about a clock 92 ms off, 16 rejected about the true one;
-        sigma 24 ms)."""
+        sigma 24 ms; :func:`~lidar_fg.estimation.estimate.alternative_clock`)."""
         cfg, off_guess = self.cfg, lin[2]
         d_acc, d_rej = [], []
         for k, m in enumerate(frames):
@@ -422,15 +406,7 @@ class Smoother:
                 implied += float(m.offset_pose_gradient @ (result.atPose3(X(k)).translation() - m.offset_position))
             d = implied - result.atDouble(B(k))
             (d_acc if used[k]["time_match"] else d_rej).append(d)
-        n_acc, n_rej = len(d_acc), len(d_rej)
-        if not n_acc or n_rej < cfg.ambiguity_min_matches or n_rej < cfg.ambiguity_min_share * (n_acc + n_rej):
-            return None
-        d_rej = np.asarray(d_rej)
-        delta = float(np.median(d_rej))
-        spread = 1.4826 * float(np.median(np.abs(d_rej - delta)))
-        if spread >= 0.5 * abs(delta):
-            return None
-        return AlternativeClock(delta, spread, n_rej, n_acc)
+        return alternative_clock(d_acc, d_rej, cfg.ambiguity_min_matches, cfg.ambiguity_min_share)
 
     def _match_scale(self, frames, result: gtsam.Values, used: list[dict], n_steps: int) -> float:
         """Variance factor (:mod:`lidar_fg.estimation.scale`) of the accepted time matches about the smoothed clock
