@@ -266,5 +266,49 @@ def test_rejected_matches_agreeing_on_a_second_clock_widen_the_sigma(second: str
         assert ok.sum() >= 0.5 * len(est) and np.median(sigma) < 0.01
     else:
         assert not ok[settled].any()
-        assert all("ambiguous clock" in f.reason for f, s in zip(est, settled, strict=True) if f.used["time_match"] and s)
+        judged = [f for f, s in zip(est, settled, strict=True) if f.used["time_match"] and s]
+        assert all("ambiguous clock" in f.reason for f in judged)
         assert np.all(sigma[settled] > 0.05), sigma
+
+
+def test_registrations_off_across_the_track_widen_the_shared_bias_along_it(monkeypatch) -> None:
+    """A walk whose registrations all err by 30 cm along and 30 cm across the track (rooftop development seed 21: up
+    to 1.2 m, sigmas 0.3-0.5 m), no time match, no rig sighting. Along the track the error is a 250 ms clock error;
+    across it the registrations disagree with GNSS by 30 cm, which GNSS noise (4 cm) does not explain, so the
+    segment's bias M(j) and each frame's floor get that scale along the track too. Offline the shared bias then
+    takes the shift and the clock comes out right; online (M(j)'s prior from the first frames) the sigma covers it.
+    Without the across-track residual (the defect) both are confidently wrong."""
+    from lidar_fg.estimation import coupling
+    from lidar_fg.estimation.factors import FactorBuilder
+
+    seq = make_sequence(SyntheticConfig(motion="walk", n_frames=40, seed=33, match_rate=0.0, rig_rate=0.0,
+                                        outlier_rate=0.0))
+    frames = []
+    for k, m in enumerate(seq.frames):
+        if m.has_map:
+            v = seq.T_true[min(k + 1, len(seq.frames) - 1), :3, 3] - seq.T_true[max(k - 1, 0), :3, 3]
+            u = v / np.linalg.norm(v)
+            T = m.T_map_sensor.copy()
+            T[:3, 3] += 0.3 * u + 0.3 * np.array([-u[1], u[0], 0.0]) / np.hypot(u[0], u[1])
+            m = m.__class__(**{**m.__dict__, "T_map_sensor": T})
+        frames.append(m)
+
+    def z_scores(mode: str) -> tuple[np.ndarray, np.ndarray]:
+        if mode == "offline":
+            est = Smoother(nav=seq.nav).run(frames).frames
+        else:
+            sync = OnlineSynchronizer(nav=seq.nav)
+            est = [sync.push_target(m) for m in frames]
+        err = (np.array([f.offset for f in est]) - seq.offset_true)[10:]
+        return np.abs(err), np.abs(err / np.array([f.offset_sigma for f in est])[10:])
+
+    for mode in ("offline", "online"):
+        err, z = z_scores(mode)
+        assert np.max(z) < 3.0, (mode, z)
+        if mode == "offline":
+            assert np.median(err) < 0.02, err
+    monkeypatch.setattr(FactorBuilder, "across_track_residual", lambda self, m, offset: None)
+    monkeypatch.setattr(coupling, "across_track_residual", lambda m, nav, cfg, offset: None)
+    for mode in ("offline", "online"):
+        err, z = z_scores(mode)
+        assert np.median(err) > 0.1 and np.median(z) > 4.0, (mode, z)  # the defect

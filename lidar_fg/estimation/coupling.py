@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lidar_fg.estimation.factors import FactorConfig
+from lidar_fg.estimation.factors import FactorConfig, across_track_residual
 from lidar_fg.estimation.measurements import FrameMeasurements, Navigation
 from lidar_fg.guarantee.position import Placement, TargetPose, position_covariance, translation_covariance
 from lidar_fg.pipeline.locate import pose_from_gnss_ahrs
@@ -161,7 +161,9 @@ def single_frame_offset_sigma(m: FrameMeasurements, nav: Navigation, offset: flo
     along the GNSS velocity over the speed. The graph's marginal for a frame without time evidence of its own
     (``unverifiable``) averages this over many frames as if their registration errors were independent; they are
     not (one deck, one facade, one bias: rooftop development seed 203 was 70 ms off with sigma 14 ms), so such a
-    frame's sigma is at least this. 0 when the target is slower than ``min_speed`` or lacks map or GNSS."""
+    frame's sigma is at least this; along the velocity the registration's variance is at least what its residual to
+    GNSS across the track shows beyond GNSS noise (:func:`~lidar_fg.estimation.factors.across_track_residual`).
+    0 when the target is slower than ``min_speed`` or lacks map or GNSS."""
     if not m.has_map or nav.track is None:
         return 0.0
     cap = cfg.prior_offset_sigma  # a frame whose own map says nothing along the velocity: no more than the prior
@@ -175,4 +177,8 @@ def single_frame_offset_sigma(m: FrameMeasurements, nav: Navigation, offset: flo
         return 0.0
     cov = position_covariance(m.map_information, m.T_map_sensor[:3, :3])
     u = v / speed
-    return float(min(np.sqrt(u @ cov @ u + u @ np.diag(s**2) @ u) / speed, cap))
+    var = float(u @ cov @ u)
+    across = across_track_residual(m, nav, cfg, offset)
+    if across is not None:  # off across the track beyond GNSS noise: as far off along it, where the clock absorbs it
+        var = max(var, across[0] ** 2 - across[1])
+    return float(min(np.sqrt(var + u @ np.diag(s**2) @ u) / speed, cap))
