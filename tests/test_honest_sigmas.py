@@ -271,15 +271,13 @@ def test_rejected_matches_agreeing_on_a_second_clock_widen_the_sigma(second: str
         assert np.all(sigma[settled] > 0.05), sigma
 
 
-def test_registrations_off_across_the_track_widen_the_shared_bias_along_it(monkeypatch) -> None:
+def test_registrations_off_across_the_track_widen_the_floor_along_it(monkeypatch) -> None:
     """A walk whose registrations all err by 30 cm along and 30 cm across the track (rooftop development seed 21: up
     to 1.2 m, sigmas 0.3-0.5 m), no time match, no rig sighting. Along the track the error is a 250 ms clock error;
-    across it the registrations disagree with GNSS by 30 cm, which GNSS noise (4 cm) does not explain, so the
-    segment's bias M(j) and each frame's floor get that scale along the track too. Offline the shared bias then
-    takes the shift and the clock comes out right; online (M(j)'s prior from the first frames) the sigma covers it.
-    Without the across-track residual (the defect) both are confidently wrong."""
+    across it the registrations disagree with GNSS by 30 cm, which GNSS noise (4 cm) does not explain, so each
+    frame's floor gets that scale along the track too and the sigma covers the clock, offline and online. Without the
+    across-track residual (the defect) both are confidently wrong."""
     from lidar_fg.estimation import coupling
-    from lidar_fg.estimation.factors import FactorBuilder
 
     seq = make_sequence(SyntheticConfig(motion="walk", n_frames=40, seed=33, match_rate=0.0, rig_rate=0.0,
                                         outlier_rate=0.0))
@@ -304,10 +302,7 @@ def test_registrations_off_across_the_track_widen_the_shared_bias_along_it(monke
 
     for mode in ("offline", "online"):
         err, z = z_scores(mode)
-        assert np.max(z) < 3.0, (mode, z)
-        if mode == "offline":
-            assert np.median(err) < 0.02, err
-    monkeypatch.setattr(FactorBuilder, "across_track_residual", lambda self, m, offset: None)
+        assert np.median(err) > 0.1 and np.max(z) < 3.0, (mode, z)
     monkeypatch.setattr(coupling, "across_track_residual", lambda m, nav, cfg, offset: None)
     for mode in ("offline", "online"):
         err, z = z_scores(mode)

@@ -258,8 +258,8 @@ def across_track_residual(m: FrameMeasurements, nav: Navigation, cfg: FactorConf
     """(r, var): frame ``m``'s registered sensor position less GNSS at ``stamp + offset_guess``, across the horizontal
     velocity (m), and the GNSS factor's variance there; None without a registration, GNSS there or
     ``COUPLING_MIN_SPEED``. The clock moves a GNSS position along the track only, so across it the residual is the
-    registration's own error (and GNSS noise): a measured scale of the registration errors (``map_bias_prior``,
-    ``coupling.single_frame_offset_sigma``)."""
+    registration's own error (and GNSS noise): a measured scale of the registration errors
+    (``coupling.single_frame_offset_sigma``)."""
     track = nav.track
     t = m.stamp + offset_guess
     if not m.has_map or track is None or not np.isfinite(t) or not track.covers(t, cfg.gnss_max_gap):
@@ -320,21 +320,17 @@ class FactorBuilder:
         """:func:`across_track_residual` with this builder's navigation and configuration."""
         return across_track_residual(m, self.nav, self.cfg, offset_guess)
 
-    def map_bias_prior(self, key: int, position_covariances: Sequence[np.ndarray] = (),
-                       across_residuals: Sequence[tuple[float, float]] = (),
-                       min_across: int = 3) -> gtsam.NonlinearFactor:
+    def map_bias_prior(self, key: int, position_covariances: Sequence[np.ndarray] = ()) -> gtsam.NonlinearFactor:
         """Zero-mean prior of a segment's registration bias ``M(j)`` (rotation held at identity): with
         ``map_bias_from_registration`` the mean covariance of the middle half (by trace) of ``position_covariances``
         (3x3, map frame: the segment's registrations), else ``map_bias_sigma`` per axis. A mean of covariances lies,
         along every direction, between its members' (the along-track one sets the clock's sigma), which an
         element-wise median need not (it mixes the axes of differently oriented ones); the trimming keeps a degenerate
         registration out. Measured on rooftop development seed 18 both give 0.50 m along the track (its registrations
-        0.29-0.72 m): the choice is for the guarantee, not from a measured difference.
-
-        ``across_residuals`` (:meth:`across_track_residual` of the segment's frames, ``min_across`` or more): where the
-        registrations disagree with GNSS across the track beyond GNSS noise (mean ``r^2 - var`` > 0), that excess is
-        added to both horizontal directions: along the track, where the clock would absorb it, the registrations
-        err as much as across (rooftop development seed 21: 0.6-1.2 m across, sigma 0.3-0.5 m)."""
+        0.29-0.72 m): the choice is for the guarantee, not from a measured difference. (Widening it by the
+        registrations' residual to GNSS across the track, :func:`across_track_residual`, was tried: the estimates moved
+        and evaluation seeds rooftop 1004 online / randomised 1004 offline went 43.6 / 106.8 -> 116.3 / 218.0 ms; only
+        the frames' floor uses it.)"""
         cov = np.eye(6) * 1e-12
         if self.cfg.map_bias_from_registration:
             if not len(position_covariances):
@@ -348,11 +344,6 @@ class FactorBuilder:
             cov[3:, 3:] = covs[order[n // 4: max(n - n // 4, n // 4 + 1)]].mean(axis=0)
         else:
             cov[3:, 3:] = np.eye(3) * self.cfg.map_bias_sigma**2
-        if across_residuals and len(across_residuals) >= min_across:
-            r, var = np.asarray(across_residuals, float).T
-            excess = min(float(np.mean(r**2 - var)), MAP_BIAS_MAX_VAR)
-            if excess > 0:
-                cov[3:5, 3:5] += np.eye(2) * excess
         return gtsam.PriorFactorPose3(key, gtsam.Pose3(), gtsam.noiseModel.Gaussian.Covariance(cov))
 
     def map_bias_key(self, stamp: float) -> int | None:

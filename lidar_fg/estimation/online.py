@@ -92,7 +92,6 @@ class OnlineSynchronizer:
         self._bias_sigma = self.cfg.factors.prior_offset_sigma
         self._in_graph = False
         self._recent_map_cov: deque[tuple[int, np.ndarray]] = deque(maxlen=MAP_BIAS_RECENT)  # (frame, 3x3 position cov)
-        self._recent_across: deque[tuple[float, float]] = deque(maxlen=MAP_BIAS_RECENT)  # their across-track residuals
         self._rig_offset_in_graph = False  # L(0) inserted (estimate_rig_offset): re-stamped every frame to stay
         self._shared_in_graph: set[int] = set()  # segment variables S(j), M(j) in the graph (re-stamped while used)
         self._stamp0: float | None = None  # first frame's stamp: the segments count from it
@@ -221,9 +220,6 @@ class OnlineSynchronizer:
         (segments only move forward: ``S`` in time, ``M`` along the track)."""
         if m.has_map and not (self._recent_map_cov and self._recent_map_cov[-1][0] == m.frame):  # once per frame
             self._recent_map_cov.append((m.frame, position_covariance(m.map_information, m.T_map_sensor[:3, :3])))
-            across = self.builder.across_track_residual(m, offset_guess)
-            if across is not None:
-                self._recent_across.append(across)
         current = {key for key in (sys_key, bias_key) if key is not None}
         segment = {"s": self.builder.segment(m.stamp, self._stamp0)}
         if self.builder.models_map_bias:
@@ -231,10 +227,9 @@ class OnlineSynchronizer:
         self._shared_in_graph = {k for k in self._shared_in_graph
                                  if gtsam.Symbol(k).index() == segment.get(chr(gtsam.Symbol(k).chr()))}
         gradient, recent = m.offset_pose_gradient, [c for _, c in self._recent_map_cov]
-        across = list(self._recent_across)
         match_cov = self.builder.match_position_covariance(m, offset_guess) if sys_key is not None else None
         priors = ((sys_key, lambda k: self.builder.systematic_prior(k, gradient, None, match_cov), 0.0),
-                  (bias_key, lambda k: self.builder.map_bias_prior(k, recent, across, 1), gtsam.Pose3()))
+                  (bias_key, lambda k: self.builder.map_bias_prior(k, recent), gtsam.Pose3()))
         for key, prior, value in priors:
             if key is not None and key not in self._shared_in_graph:
                 ff.graph.add(prior(key))

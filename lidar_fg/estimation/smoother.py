@@ -315,21 +315,16 @@ class Smoother:
         graph, values, used = gtsam.NonlinearFactorGraph(), gtsam.Values(), []
         bias_keys = [self.builder.map_bias_key(m.stamp) if m.has_map else None for m in frames]
         segment_covariances: dict[int, list[np.ndarray]] = {}  # each M(j)'s registrations' position covariances
-        segment_across: dict[int, list[tuple[float, float]]] = {}  # and their across-track residuals to GNSS
-        for k, (m, key) in enumerate(zip(frames, bias_keys, strict=True)):
+        for m, key in zip(frames, bias_keys, strict=True):
             if key is not None:
                 segment_covariances.setdefault(key, []).append(position_covariance(m.map_information,
                                                                                    m.T_map_sensor[:3, :3]))
-                across = self.builder.across_track_residual(m, off_guess[k])
-                if across is not None:
-                    segment_across.setdefault(key, []).append(across)
         for k, m in enumerate(frames):
             dt = m.stamp - frames[k - 1].stamp if k else 0.0
             motion = invert(T_guess[k - 1]) @ T_guess[k] if k else None
             bias_key = bias_keys[k]
             if bias_key is not None and not values.exists(bias_key):
-                graph.add(self.builder.map_bias_prior(bias_key, segment_covariances[bias_key],
-                                                      segment_across.get(bias_key, ())))
+                graph.add(self.builder.map_bias_prior(bias_key, segment_covariances[bias_key]))
                 values.insert(bias_key, gtsam.Pose3())
             sys_key = None
             if accept[k] and self.builder.shares_systematic(m):
