@@ -394,7 +394,7 @@ class Smoother:
         bias ``B(k)``: the accepted ones scatter about 0; rejected ones that are scattered outliers do not form a
         cluster, but a share of at least ``ambiguity_min_share`` (and ``ambiguity_min_matches``) whose robust spread
         (1.4826 MAD) is under half their median distance from the clock is a second clock the data support as well
-        (rooftop development seed 32, 40 frames: 18 accepted about a clock 92 ms off, 16 rejected about the true one;
+        (rooftop development seed 32, 40 frames: 18 accepted about a clock 145 ms off, 16 rejected about the true one;
         sigma 24 ms; :func:`~lidar_fg.estimation.estimate.alternative_clock`)."""
         cfg, off_guess = self.cfg, lin[2]
         d_acc, d_rej = [], []
