@@ -29,8 +29,9 @@ def _reference(name: str, origin, points: np.ndarray):
     frame = SimpleNamespace(points=points)
     nothing = np.zeros(len(points), bool)
     basemap = SimpleNamespace(points=points, static_mask=lambda P: np.zeros(len(P), bool))
+    reach = float(np.max(np.linalg.norm(points - origin, axis=1))) if len(points) else 0.0  # as ReferenceModel.reach
     return SimpleNamespace(name=name, T_map_sensor=T_map_sensor, times=np.array([0.0, 0.1]), frames=[frame, frame],
-                           basemap=basemap, moving=[nothing, nothing], clusters=[[], []], tracks=[])
+                           basemap=basemap, moving=[nothing, nothing], clusters=[[], []], tracks=[], reach=reach)
 
 
 WALL = _grid(10.0, (-3.0, 3.0), (0.5, 3.0), 0.02)  # what the near reference returns from

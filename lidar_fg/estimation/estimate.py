@@ -38,7 +38,7 @@ def timed_by_the_map(used: dict) -> bool:
     no rig sighting or GNSS beside it. With GNSS a sighting does not time the frame: the reference saw the rig at
     ``c`` at its time ``t_c`` and GNSS puts the sensor at ``g(t_c)`` whatever the offset, so the pair fixes the rig's
     body offset and the clock it seems to carry is the registration's (rooftop development seed 21, 40 frames: 36
-    frames on sightings alone, 595 ms off with a 79 ms sigma; with the floor 175 ms)."""
+    frames on sightings alone, 595 ms off with a 79 ms sigma; with the floor a median of 342 ms, offset NEES 17)."""
     return not used.get("time_match") and (not used.get("rig", 0) or bool(used.get("gnss")))
 
 

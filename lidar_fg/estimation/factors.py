@@ -428,6 +428,13 @@ class FactorBuilder:
         development seed 6, 40 frames: 29 ms off with a 4.3 ms sigma)."""
         return m.has_time_match and m.offset_pose_gradient is not None
 
+    def match_offset(self, m: FrameMeasurements, position: np.ndarray, offset_guess: float) -> float:
+        """The offset frame ``m``'s time match says with the sensor at ``position`` (map frame): its peak, moved by
+        its pose gradient when it is coupled (:meth:`coupled_match`, :func:`time_match_error`)."""
+        if not self.coupled_match(m, offset_guess):
+            return float(m.offset_peak)
+        return float(m.offset_peak + m.offset_pose_gradient @ (np.asarray(position, float) - m.offset_position))
+
     def systematic_key(self, stamp: float, stamp0: float) -> int | None:
         """``S(j)`` for a coupled time match at ``stamp`` (segments of ``map_bias_segment_s``), None when not
         modelled (``time_match_systematic_m`` 0)."""

@@ -274,9 +274,7 @@ class OnlineSynchronizer:
         came, less the current clock extrapolated to its stamp), or None."""
         cfg = self.cfg
         if m.has_time_match:
-            implied = m.offset_peak
-            if self.builder.coupled_match(m, offset):
-                implied += float(m.offset_pose_gradient @ (T_map_sensor[:3, 3] - m.offset_position))
+            implied = self.builder.match_offset(m, T_map_sensor[:3, 3], offset)
             self._recent_matches.append((m.stamp, implied, bool(used.get("time_match"))))
         while self._recent_matches and self._recent_matches[0][0] < m.stamp - cfg.ambiguity_window_s:
             self._recent_matches.popleft()

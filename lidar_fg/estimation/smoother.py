@@ -375,8 +375,8 @@ class Smoother:
             return {}
         out = {}
         for key, ks in segments.items():
-            s_k = np.array([res.atDouble(O(k)) - frames[k].offset_peak - frames[k].offset_pose_gradient
-                            @ (res.atPose3(X(k)).translation() - frames[k].offset_position) for k in ks])
+            s_k = np.array([res.atDouble(O(k)) - self.builder.match_offset(frames[k], res.atPose3(X(k)).translation(),
+                                                                             off_guess[k]) for k in ks])
             w = 1.0 / np.array([frames[k].offset_sigma ** 2 + self.cfg.factors.jitter_sigma**2 for k in ks])
             s = float(np.sum(w * s_k) / np.sum(w))
             v = 1.0 / float(np.sum(w)) + float(np.mean([marg.marginalCovariance(O(k))[0, 0] for k in ks]))
@@ -401,9 +401,7 @@ class Smoother:
         for k, m in enumerate(frames):
             if not m.has_time_match:
                 continue
-            implied = m.offset_peak
-            if self.builder.coupled_match(m, off_guess[k]):
-                implied += float(m.offset_pose_gradient @ (result.atPose3(X(k)).translation() - m.offset_position))
+            implied = self.builder.match_offset(m, result.atPose3(X(k)).translation(), off_guess[k])
             d = implied - result.atDouble(B(k))
             (d_acc if used[k]["time_match"] else d_rej).append(d)
         return alternative_clock(d_acc, d_rej, cfg.ambiguity_min_matches, cfg.ambiguity_min_share)

@@ -102,7 +102,7 @@ def gather_evidence(run: SyncRun, cfg: IntegrityConfig, progress: bool = False) 
     if run.reference is None or run.sequence is None:
         raise ConfigError("integrity tests need a factor-graph sync run (method 'fg'): it keeps stage d's output")
     seq = run.sequence
-    problem = run.target_init.pose_problem if run.target_init is not None else ""
+    problem = _pose_problem(run)
     if problem:  # the frames stand at a guessed place: nothing there is evidence for or against them
         return [FrameEvidence(est.frame, problem=problem) for est in run.estimates]
     judges = reference_judges([ReferenceViews(m, cfg) for m in run.reference.all_references], run.target_init)
@@ -353,11 +353,9 @@ def detect(
     return run
 
 
-def _pose_problem(run) -> str:
-    """Why the target's pose is not verified (``TargetInit.pose_problem``) for a sync or integrity run, else ""."""
-    sync_run = getattr(run, "sync", run)
-    init = getattr(sync_run, "target_init", None)
-    return init.pose_problem if init is not None else ""
+def _pose_problem(run: SyncRun) -> str:
+    """Why the target's pose is not verified (``TargetInit.pose_problem``), else ""."""
+    return run.target_init.pose_problem if run.target_init is not None else ""
 
 
 def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
@@ -381,7 +379,7 @@ def write_detect_outputs(out: str | Path, run: IntegrityRun) -> dict[str, Path]:
         save_npz(out / "reference_map.npz", points=pts + run.sync.origin_world)
         paths["reference_map"] = out / "reference_map.npz"
     paths["detect_config"] = run.cfg.save(out / "detect_config.json")
-    unverified = _pose_problem(run)
+    unverified = _pose_problem(run.sync)
     if unverified:  # its nulls were fitted on evidence taken at a guessed place: no calibration for another run
         log.warning("%s: no calibration.json written: %s", out, unverified)
     else:
@@ -400,7 +398,7 @@ def fit_calibration(ds: Dataset, cfg: DetectConfig | None = None,
     """Run ``detect`` on the clean recording ``ds`` and return ``(calibration, fitted_on, run)``: the nulls it
     fitted on itself and the record of where and how (:func:`fitted_on`)."""
     run = detect(ds, cfg, progress=progress)
-    unverified = _pose_problem(run)
+    unverified = _pose_problem(run.sync)
     if unverified:
         raise InputError(f"cannot fit the integrity nulls on this recording: {unverified}; its spatial and time "
                          "evidence was taken at a guessed pose (give the target an initial pose or navigation, or "

@@ -125,8 +125,7 @@ class ReferenceViews:
         """Whether any point of ``P`` lies within this reference's reach: the farthest point of its base map from
         its origin, plus 10 % (no base map: always)."""
         if self._reach is None:
-            pts = self.ref.basemap.points
-            self._reach = 1.1 * float(np.max(np.linalg.norm(pts - self.origin, axis=1))) if len(pts) else np.inf
+            self._reach = 1.1 * self.ref.reach if len(self.ref.basemap.points) else np.inf
         return bool(len(P)) and float(np.min(np.linalg.norm(P - self.origin, axis=1))) <= self._reach
 
     def gap(self, t: float) -> float:
